@@ -1,0 +1,247 @@
+"""Milestones and the plateau rule (SHAPER paper, sections 3.3-3.4 and 4).
+
+The paper trains with one score table (a "milestone") at a time and moves to the next one when
+the average score plateaus; the same plateau test, "the average score has not risen by 10 % over
+a 100-generation window", also doubles the GA's mutation rate. Both uses go through the one
+definition here, `plateaued`.
+
+The plateau window is a ring buffer of per-generation mean scores:
+  history: (window,) float32, the k-th mean recorded since the last reset is at k % window;
+  count:   int32, how many means were recorded since the last reset.
+`record` writes one mean, `plateaued` reads the newest and the oldest of the window.
+
+Milestone curriculum, three modes (`CurriculumConfig.mode`):
+  "plateau":  switch to the next milestone when the mean score plateaus (same rule), but not
+              before `min_generations` generations in the milestone;
+  "schedule": a fixed number of generations per milestone, e.g. (300, 300, 100);
+  "single":   one score table (default "all") for the whole run, never switches.
+The milestone names are the score-table names owned by shaper.rules; this module only passes the
+strings around. Everything that runs per generation (`record`, `plateaued`, `update`) is pure jnp
+and jit-able with the config static.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+# Score tables, in the order the paper trains them (names of shaper.rules' tables).
+MILESTONES: tuple[str, ...] = ("contact", "safe_wall", "goal_box")
+MODES: tuple[str, ...] = ("plateau", "schedule", "single")
+
+# Floor on |mean_then| so that a "10 % rise" is defined when the old mean is zero.
+TINY = 1e-6
+
+
+# --------------------------------------------------------------------------------------------
+# The plateau rule (one definition, used by the GA's mutation doubling and by the curriculum)
+# --------------------------------------------------------------------------------------------
+
+
+def empty_history(window: int) -> jax.Array:
+    """A fresh ring buffer of means: (window,) float32 zeros (ignored until `window` are recorded)."""
+    if int(window) < 1:
+        raise ValueError(f"plateau window must be >= 1, got {window!r}")
+    return jnp.zeros((int(window),), jnp.float32)
+
+
+def record(history: jax.Array, count: jax.Array, mean: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Append one generation's mean score to the ring buffer.
+
+    history: (window,) float32; count: int32 scalar (means recorded since the last reset);
+    mean: float scalar. A non-finite mean (e.g. a population that all failed) is replaced by the
+    previous recorded mean (0 right after a reset) so it cannot poison the plateau arithmetic.
+    Returns (history, count + 1).
+    """
+    window = history.shape[0]
+    count = jnp.asarray(count, jnp.int32)
+    previous = jnp.where(count > 0, history[(count - 1) % window], 0.0)
+    mean = jnp.asarray(mean, jnp.float32)
+    mean = jnp.where(jnp.isfinite(mean), mean, previous)
+    return history.at[count % window].set(mean), count + 1
+
+
+def plateaued(history: jax.Array, count: jax.Array, window: int, gain: float) -> jax.Array:
+    """Has the mean score failed to rise by `gain` (e.g. 0.10 = 10 %) over the last window?
+
+    history: (window,) ring buffer written by `record`; count: int32 means recorded since the
+    last reset; window: the buffer length (static); gain: required relative rise.
+    With now = the newest mean and then = the oldest mean still in the window (recorded
+    window - 1 generations before now), returns a bool scalar that is True exactly when
+
+        count >= window  and  now - then < gain * max(|then|, 1e-6)
+
+    The absolute value keeps "rose by 10 %" meaningful for negative means (from -100 a rise
+    to -90 is needed), and the 1e-6 floor for a zero mean (any rise above 1e-7 counts).
+    """
+    if history.shape[0] != int(window):
+        raise ValueError(
+            f"history has length {history.shape[0]} but window is {window!r}; they must match"
+        )
+    count = jnp.asarray(count, jnp.int32)
+    now = history[(count - 1) % window]
+    then = history[count % window]  # the slot the next record overwrites: the oldest
+    required = gain * jnp.maximum(jnp.abs(then), TINY)
+    return (count >= window) & (now - then < required)
+
+
+# --------------------------------------------------------------------------------------------
+# Milestone curriculum
+# --------------------------------------------------------------------------------------------
+
+
+def parse_schedule(text: str) -> tuple[int, ...]:
+    """Parse a schedule such as "300,300,100" into (300, 300, 100).
+
+    Each entry is a positive whole number of generations for one milestone. Raises ValueError,
+    quoting the input, on empty input, non-integers or entries < 1.
+    """
+    if not isinstance(text, str):
+        raise ValueError(f"schedule must be a string like '300,300,100', got {text!r}")
+    parts = [p.strip() for p in text.split(",")]
+    if not text.strip() or any(p == "" for p in parts):
+        raise ValueError(
+            f"bad schedule {text!r}: expected comma-separated generation counts like '300,300,100'"
+        )
+    counts = []
+    for p in parts:
+        try:
+            n = int(p)
+        except ValueError:
+            raise ValueError(
+                f"bad schedule {text!r}: {p!r} is not a whole number of generations"
+            ) from None
+        if n < 1:
+            raise ValueError(f"bad schedule {text!r}: every entry must be >= 1, got {n}")
+        counts.append(n)
+    return tuple(counts)
+
+
+@dataclasses.dataclass(frozen=True)
+class CurriculumConfig:
+    """Static curriculum settings (hashable, so it can be a static argument of jit).
+
+    mode: "plateau" | "schedule" | "single".
+    milestones: score-table names in training order (plateau and schedule modes).
+    window, gain: the plateau rule (mean not up by `gain` over `window` generations).
+    min_generations: least generations per milestone in plateau mode; None means `window`.
+    schedule: generations per milestone in schedule mode, a tuple or a string "300,300,100";
+        one entry per milestone; the last entry is the last milestone's share of the run.
+    single_table: the table used for the whole run in single mode.
+    """
+
+    mode: str = "plateau"
+    milestones: tuple[str, ...] = MILESTONES
+    window: int = 100
+    gain: float = 0.10
+    min_generations: int | None = None
+    schedule: tuple[int, ...] | str = (300, 300, 100)
+    single_table: str = "all"
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"unknown curriculum mode {self.mode!r}; valid modes: {MODES}")
+        milestones = tuple(self.milestones)
+        if not milestones or not all(isinstance(m, str) and m for m in milestones):
+            raise ValueError(f"milestones must be non-empty table names, got {self.milestones!r}")
+        object.__setattr__(self, "milestones", milestones)
+        if int(self.window) < 1:
+            raise ValueError(f"window must be >= 1, got {self.window!r}")
+        if not self.gain >= 0:
+            raise ValueError(f"gain must be >= 0, got {self.gain!r}")
+        min_gens = self.window if self.min_generations is None else self.min_generations
+        if int(min_gens) < 0:
+            raise ValueError(f"min_generations must be >= 0, got {self.min_generations!r}")
+        object.__setattr__(self, "min_generations", int(min_gens))
+        schedule = self.schedule
+        if isinstance(schedule, str):
+            schedule = parse_schedule(schedule)
+        schedule = tuple(schedule)
+        if any(not isinstance(n, int) or isinstance(n, bool) or n < 1 for n in schedule):
+            raise ValueError(f"schedule entries must be whole numbers >= 1, got {self.schedule!r}")
+        if self.mode == "schedule" and len(schedule) != len(milestones):
+            raise ValueError(
+                f"schedule {schedule!r} has {len(schedule)} entries but there are "
+                f"{len(milestones)} milestones {milestones!r}; give one count per milestone"
+            )
+        object.__setattr__(self, "schedule", schedule)
+        if self.mode == "single" and not (isinstance(self.single_table, str) and self.single_table):
+            raise ValueError(f"single_table must be a table name, got {self.single_table!r}")
+
+
+@struct.dataclass
+class CurriculumState:
+    """Where the run is in the curriculum (a pytree).
+
+    milestone: int32, index into `tables(config)`.
+    generations_in_milestone: int32, generations completed under the current milestone.
+    mean_history: (window,) float32 ring buffer of mean scores (see `record`).
+    count: int32, means recorded since the last milestone change.
+    """
+
+    milestone: jax.Array
+    generations_in_milestone: jax.Array
+    mean_history: jax.Array
+    count: jax.Array
+
+
+def tables(config: CurriculumConfig) -> tuple[str, ...]:
+    """The score-table names this run uses, indexed by `CurriculumState.milestone`."""
+    return (config.single_table,) if config.mode == "single" else config.milestones
+
+
+def init(config: CurriculumConfig) -> CurriculumState:
+    """The state at the start of a run: first milestone, empty window."""
+    return CurriculumState(
+        milestone=jnp.zeros((), jnp.int32),
+        generations_in_milestone=jnp.zeros((), jnp.int32),
+        mean_history=empty_history(config.window),
+        count=jnp.zeros((), jnp.int32),
+    )
+
+
+def update(
+    config: CurriculumConfig, state: CurriculumState, mean_score: jax.Array
+) -> tuple[CurriculumState, jax.Array]:
+    """Close one generation: record its mean score and decide whether to change milestone.
+
+    config: static; state: CurriculumState; mean_score: float scalar, the population's average
+    score this generation under the current milestone's table.
+    Returns (state, switched) with switched a bool scalar: True when this generation ended the
+    milestone, so the next generation is scored with `tables(config)[state.milestone]`. On a
+    switch the generation count and the plateau window restart (the new table's scores are on
+    another scale). The last milestone is never left.
+    """
+    history, count = record(state.mean_history, state.count, mean_score)
+    generations = state.generations_in_milestone + 1
+    last = len(tables(config)) - 1
+    can_advance = state.milestone < last
+
+    if config.mode == "single":
+        switched = jnp.zeros((), bool)
+    elif config.mode == "schedule":
+        quota = jnp.asarray(config.schedule, jnp.int32)[state.milestone]
+        switched = can_advance & (generations >= quota)
+    else:  # plateau
+        flat = plateaued(history, count, config.window, config.gain)
+        switched = can_advance & flat & (generations >= config.min_generations)
+
+    state = CurriculumState(
+        milestone=state.milestone + switched.astype(jnp.int32),
+        generations_in_milestone=jnp.where(switched, 0, generations).astype(jnp.int32),
+        mean_history=history,
+        count=jnp.where(switched, 0, count).astype(jnp.int32),
+    )
+    return state, switched
+
+
+def schedule_total(config: CurriculumConfig) -> int:
+    """Total generations of a schedule-mode run (sum of the schedule), e.g. 700 for 300,300,100."""
+    if config.mode != "schedule":
+        raise ValueError(
+            f"schedule_total needs mode 'schedule', but the curriculum mode is {config.mode!r}"
+        )
+    return int(sum(config.schedule))

@@ -1,0 +1,405 @@
+"""The paper's genetic algorithm (SHAPER section 3.3) behind an ask/tell seam.
+
+A genome is one flat float32 vector of G network weights (G = 3100 for the 28 -> 100 -> 3
+network); a population is (P, G). Scores are HIGHER-IS-BETTER (we maximise).
+
+One generation:
+  1. `ask(key, state)` breeds the next population from the last told one:
+       truncation selection: the best `parents` survive unchanged, at the front, best first;
+       the other P - parents rows are children, each from two random distinct parents by the
+       crossover, then mutated (swap mutation over a fraction eta of the genes with nudges up to
+       gamma, then uniform mutation up to gamma) and normalised into [-1, 1].
+     The very first ask (nothing told yet) returns the initial population unchanged.
+  2. the caller scores the population;
+  3. `tell(population, fitness, state)` records the scores.
+
+Mutation schedule (where each step happens, once):
+  - decay, in `ask`: every breeding uses the current (eta, gamma) and then decays them,
+    eta <- max(eta * eta_decay, eta_floor), gamma <- max(gamma * gamma_decay, gamma_floor),
+    so the first children are bred with eta0 and gamma0 exactly;
+  - doubling, in `tell`: the told population's mean score goes into a ring buffer, and when
+    `curriculum.plateaued` says it has not risen by plateau_gain over plateau_window
+    generations, eta <- min(2 eta, 1) and gamma <- 2 gamma, and the window restarts (so the rule
+    cannot fire again before another full window). `state.boost` is 2.0 after a tell that
+    doubled, else 1.0.
+After `tell`, `state.eta` and `state.gamma` are the rates the next breeding will use (log them).
+
+Operators are pure functions of one genome, lifted to the population with jax.vmap.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from shaper.evolve.curriculum import empty_history, plateaued, record
+
+# --------------------------------------------------------------------------------------------
+# Per-genome operators: a, b, x are (G,) float32 genomes
+# --------------------------------------------------------------------------------------------
+
+
+def uniform_crossover(key: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    """Each gene from a or from b with probability 1/2. a, b: (G,) -> (G,)."""
+    take_a = jax.random.bernoulli(key, 0.5, a.shape)
+    return jnp.where(take_a, a, b)
+
+
+def single_point_crossover(key: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    """Genes [0, c) from a and [c, G) from b, with the cut c uniform in [1, G-1].
+
+    a, b: (G,) with G >= 2 -> (G,). Both parents always contribute at least one gene. Which
+    parent gives the prefix does not matter: the GA draws the pair in random order.
+    """
+    n = a.shape[0]
+    cut = jax.random.randint(key, (), 1, n)  # maxval exclusive: c in [1, n-1]
+    return jnp.where(jnp.arange(n) < cut, a, b)
+
+
+def average_crossover(key: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    """The mean of the two parents, (a + b) / 2 (key unused; kept for a common signature)."""
+    del key
+    return (a + b) / 2
+
+
+CROSSOVERS = {
+    "uniform": uniform_crossover,
+    "single_point": single_point_crossover,
+    "average": average_crossover,
+}
+
+
+def get_crossover(name: str):
+    """Look up a crossover by name; ValueError naming the value and the valid choices."""
+    if name not in CROSSOVERS:
+        raise ValueError(f"unknown crossover {name!r}; valid choices: {tuple(CROSSOVERS)}")
+    return CROSSOVERS[name]
+
+
+def swap_mutation(key: jax.Array, x: jax.Array, eta: jax.Array, gamma: jax.Array) -> jax.Array:
+    """Shuffle round(eta * G) randomly chosen genes among their positions and nudge each of them.
+
+    x: (G,); eta: traced float in [0, 1], the fraction of genes touched; gamma: float, the
+    nudge bound, each chosen gene gets uniform noise in [-gamma, gamma]. Returns (G,).
+    With gamma = 0 the result is a permutation of x (same multiset of values). Shapes do not
+    depend on eta: the k chosen positions are the first k of a random permutation, selected by
+    a mask, and their values are shuffled by sorting random keys that pin the others in place.
+    """
+    n = x.shape[0]
+    k_pos, k_shuffle, k_nudge = jax.random.split(key, 3)
+    k = jnp.round(jnp.clip(eta, 0.0, 1.0) * n).astype(jnp.int32)
+    positions = jax.random.permutation(k_pos, n)  # positions[:k] are the chosen ones
+    slot = jnp.arange(n)
+    chosen_slot = slot < k
+    # Random keys in [0, 1) for chosen slots, 1 + slot for the rest: argsort permutes the first
+    # k slots at random and leaves the others where they are.
+    order = jnp.argsort(jnp.where(chosen_slot, jax.random.uniform(k_shuffle, (n,)), 1.0 + slot))
+    values = x[positions][order]
+    shuffled = x.at[positions].set(values)
+    chosen = jnp.zeros((n,), bool).at[positions].set(chosen_slot)
+    nudge = jax.random.uniform(k_nudge, (n,), x.dtype, -1.0, 1.0) * gamma
+    return shuffled + jnp.where(chosen, nudge, 0.0)
+
+
+def uniform_mutation(key: jax.Array, x: jax.Array, gamma: jax.Array) -> jax.Array:
+    """Add uniform noise in [-gamma, gamma] to every gene. x: (G,) -> (G,)."""
+    return x + jax.random.uniform(key, x.shape, x.dtype, -1.0, 1.0) * gamma
+
+
+NORMALISATIONS = ("scale", "clip", "minmax", "none")
+
+
+def normalise(x: jax.Array, mode: str = "scale") -> jax.Array:
+    """Bring a genome into [-1, 1] after mutation. x: (G,) -> (G,); mode is static.
+
+    "scale":  divide by max |x| when it exceeds 1 (keeps the genome's shape; default);
+    "clip":   clip each gene to [-1, 1] (what the original program did);
+    "minmax": affine map of [min x, max x] onto [-1, 1] (a constant genome is only clipped);
+    "none":   unchanged.
+    Non-finite genes are zeroed first (except in "none") so a NaN can never spread.
+    """
+    if mode not in NORMALISATIONS:
+        raise ValueError(f"unknown normalisation {mode!r}; valid choices: {NORMALISATIONS}")
+    if mode == "none":
+        return x
+    x = jnp.where(jnp.isfinite(x), x, 0.0)
+    if mode == "scale":
+        return x / jnp.maximum(jnp.max(jnp.abs(x)), 1.0)
+    if mode == "clip":
+        return jnp.clip(x, -1.0, 1.0)
+    lo, hi = jnp.min(x), jnp.max(x)
+    span = hi - lo
+    mapped = 2.0 * (x - lo) / jnp.where(span > 0, span, 1.0) - 1.0
+    return jnp.where(span > 0, mapped, jnp.clip(x, -1.0, 1.0))
+
+
+# Mutation steps: "swap+uniform" is the paper's (swap with nudges, then uniform noise).
+MUTATIONS = ("swap+uniform", "swap", "uniform", "none")
+
+
+def mutate(key: jax.Array, x: jax.Array, eta: jax.Array, gamma: jax.Array, mode: str) -> jax.Array:
+    """Apply the mutation steps named by `mode` (static, one of MUTATIONS). x: (G,) -> (G,)."""
+    k_swap, k_uniform = jax.random.split(key)
+    if mode in ("swap+uniform", "swap"):
+        x = swap_mutation(k_swap, x, eta, gamma)
+    if mode in ("swap+uniform", "uniform"):
+        x = uniform_mutation(k_uniform, x, gamma)
+    return x
+
+
+# --------------------------------------------------------------------------------------------
+# Selection
+# --------------------------------------------------------------------------------------------
+
+
+def rank_fitness(fitness: jax.Array) -> jax.Array:
+    """fitness: (P,) -> (P,) with NaN and +-inf mapped to -inf, so they rank below any finite."""
+    return jnp.where(jnp.isfinite(fitness), fitness, -jnp.inf).astype(jnp.float32)
+
+
+def select_parents(fitness: jax.Array, n_parents: int) -> jax.Array:
+    """Truncation selection: indices (n_parents,) of the best genomes, best first.
+
+    fitness: (P,), higher is better; ties keep the lower index first. A genome with non-finite
+    fitness is never chosen while a finite one exists: if fewer than n_parents are finite, the
+    remaining slots repeat the finite ones in rank order. If none is finite, rank order is kept.
+    """
+    ranked = rank_fitness(fitness)
+    order = jnp.argsort(-ranked, stable=True)  # -(-inf) = +inf sorts last
+    n_finite = jnp.sum(jnp.isfinite(ranked))
+    slot = jnp.arange(n_parents)
+    refill = (n_finite > 0) & (slot >= n_finite)
+    slot = jnp.where(refill, slot % jnp.maximum(n_finite, 1), slot)
+    return order[slot]
+
+
+def pick_pairs(key: jax.Array, n_children: int, n_parents: int) -> tuple[jax.Array, jax.Array]:
+    """Two distinct parent slots per child: (n_children,) int32 each, i != j elementwise.
+
+    j is drawn from the n_parents - 1 other slots (shifted past i). With a single parent both
+    are that parent (distinct is impossible; the child is then a mutated copy).
+    """
+    k_i, k_j = jax.random.split(key)
+    i = jax.random.randint(k_i, (n_children,), 0, n_parents)
+    if n_parents < 2:
+        return i, i
+    j = jax.random.randint(k_j, (n_children,), 0, n_parents - 1)
+    return i, j + (j >= i)
+
+
+# --------------------------------------------------------------------------------------------
+# The GA
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class GAConfig:
+    """Every tunable number of the GA, defaults from the original program and the paper.
+
+    population, parents: P genomes, of which the best `parents` survive each generation.
+    crossover: "uniform" | "single_point" | "average".
+    mutation: "swap+uniform" (paper: swap over a fraction eta with nudges up to gamma, then
+        uniform noise up to gamma) | "swap" | "uniform" | "none".
+    normalisation: "scale" | "clip" | "minmax" | "none" (see `normalise`).
+    eta0, eta_decay, eta_floor: fraction of genes swapped, decayed per breeding to a floor.
+    gamma0, gamma_decay, gamma_floor: mutation amplitude, likewise.
+    plateau_window, plateau_gain: the doubling rule (mean not up 10 % over 100 generations).
+    """
+
+    population: int = 16
+    parents: int = 6
+    crossover: str = "uniform"
+    mutation: str = "swap+uniform"
+    normalisation: str = "scale"
+    eta0: float = 0.9
+    eta_decay: float = 0.95
+    eta_floor: float = 0.5
+    gamma0: float = 0.01
+    gamma_decay: float = 0.9
+    gamma_floor: float = 0.001
+    plateau_window: int = 100
+    plateau_gain: float = 0.10
+
+    def __post_init__(self):
+        if not isinstance(self.population, int) or self.population < 2:
+            raise ValueError(f"population must be an integer >= 2, got {self.population!r}")
+        if not isinstance(self.parents, int) or not 1 <= self.parents < self.population:
+            raise ValueError(
+                f"parents must be an integer with 1 <= parents < population "
+                f"({self.population}), got {self.parents!r}"
+            )
+        get_crossover(self.crossover)
+        if self.mutation not in MUTATIONS:
+            raise ValueError(f"unknown mutation {self.mutation!r}; valid choices: {MUTATIONS}")
+        if self.normalisation not in NORMALISATIONS:
+            raise ValueError(
+                f"unknown normalisation {self.normalisation!r}; valid choices: {NORMALISATIONS}"
+            )
+        for name in ("eta0", "eta_floor"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)!r}")
+        for name in ("eta_decay", "gamma_decay"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must lie in (0, 1], got {getattr(self, name)!r}")
+        for name in ("gamma0", "gamma_floor", "plateau_gain"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not isinstance(self.plateau_window, int) or self.plateau_window < 1:
+            raise ValueError(f"plateau_window must be an integer >= 1, got {self.plateau_window!r}")
+
+
+@struct.dataclass
+class GAState:
+    """Everything that changes during a GA run (a pytree).
+
+    population: (P, G) float32, the last told population (the initial one before any tell).
+    fitness: (P,) float32, its scores, non-finite mapped to -inf; all -inf before the first tell.
+    eta, gamma: float32, the rates the next breeding uses.
+    generation: int32, number of tells so far.
+    mean_history: (plateau_window,) float32 ring buffer of mean scores; history_count: int32,
+        means recorded since the last doubling (see curriculum.record / plateaued).
+    boost: float32, the factor the doubling rule applied in the latest tell (2.0 or 1.0).
+    best_genome: (G,) float32 and best_fitness: float32, the best ever told (-inf at first).
+    """
+
+    population: jax.Array
+    fitness: jax.Array
+    eta: jax.Array
+    gamma: jax.Array
+    generation: jax.Array
+    mean_history: jax.Array
+    history_count: jax.Array
+    boost: jax.Array
+    best_genome: jax.Array
+    best_fitness: jax.Array
+
+
+class GA:
+    """The paper's GA. Holds only static settings; all that changes lives in GAState.
+
+    ga = GA(GAConfig(), n_genes=3100)
+    state = ga.init(key, population)          # population: (P, G)
+    population, state = ga.ask(key, state)    # first call: the initial population
+    state = ga.tell(population, scores, state)  # scores: (P,), higher is better
+    """
+
+    def __init__(self, config: GAConfig = GAConfig(), n_genes: int = 3100):
+        if not isinstance(config, GAConfig):
+            raise TypeError(f"config must be a GAConfig, got {type(config).__name__}")
+        if int(n_genes) < 2:
+            raise ValueError(f"n_genes must be >= 2 (crossover needs a cut point), got {n_genes!r}")
+        self.config = config
+        self.n_genes = int(n_genes)
+
+    def _check_population(self, population: jax.Array) -> None:
+        expected = (self.config.population, self.n_genes)
+        if tuple(population.shape) != expected:
+            raise ValueError(
+                f"population has shape {tuple(population.shape)}, expected {expected} "
+                "(config.population, n_genes)"
+            )
+
+    @partial(jax.jit, static_argnums=0)
+    def init(self, key: jax.Array, population: jax.Array) -> GAState:
+        """Start a run from an initial population (P, G) (e.g. uniform in [-1, 1]).
+
+        key is unused (the population is given); it keeps the Strategy signature.
+        """
+        del key
+        self._check_population(population)
+        cfg = self.config
+        return GAState(
+            population=jnp.asarray(population, jnp.float32),
+            fitness=jnp.full((cfg.population,), -jnp.inf, jnp.float32),
+            eta=jnp.asarray(cfg.eta0, jnp.float32),
+            gamma=jnp.asarray(cfg.gamma0, jnp.float32),
+            generation=jnp.zeros((), jnp.int32),
+            mean_history=empty_history(cfg.plateau_window),
+            history_count=jnp.zeros((), jnp.int32),
+            boost=jnp.ones((), jnp.float32),
+            best_genome=jnp.asarray(population[0], jnp.float32),
+            best_fitness=jnp.asarray(-jnp.inf, jnp.float32),
+        )
+
+    def breed(self, key: jax.Array, state: GAState) -> jax.Array:
+        """The next population (P, G) from the last told one, with the current rates."""
+        cfg = self.config
+        n_children = cfg.population - cfg.parents
+        k_pairs, k_cross, k_mutate = jax.random.split(key, 3)
+
+        parents = state.population[select_parents(state.fitness, cfg.parents)]
+        i, j = pick_pairs(k_pairs, n_children, cfg.parents)
+        crossover = get_crossover(cfg.crossover)
+        children = jax.vmap(crossover)(jax.random.split(k_cross, n_children), parents[i], parents[j])
+        children = jax.vmap(mutate, in_axes=(0, 0, None, None, None))(
+            jax.random.split(k_mutate, n_children), children, state.eta, state.gamma, cfg.mutation
+        )
+        children = jax.vmap(normalise, in_axes=(0, None))(children, cfg.normalisation)
+        return jnp.concatenate([parents, children], axis=0)
+
+    @partial(jax.jit, static_argnums=0)
+    def ask(self, key: jax.Array, state: GAState) -> tuple[jax.Array, GAState]:
+        """Breed the next population (P, G); then decay eta and gamma for the next breeding.
+
+        Before the first tell there is nothing to select from, so the initial population comes
+        back unchanged and the rates are not decayed. Call once per tell.
+        """
+        cfg = self.config
+        first = state.generation == 0
+        population = jnp.where(first, state.population, self.breed(key, state))
+        eta = jnp.maximum(state.eta * cfg.eta_decay, cfg.eta_floor)
+        gamma = jnp.maximum(state.gamma * cfg.gamma_decay, cfg.gamma_floor)
+        state = state.replace(
+            eta=jnp.where(first, state.eta, eta).astype(jnp.float32),
+            gamma=jnp.where(first, state.gamma, gamma).astype(jnp.float32),
+        )
+        return population, state
+
+    @partial(jax.jit, static_argnums=0)
+    def tell(self, population: jax.Array, fitness: jax.Array, state: GAState) -> GAState:
+        """Record the scores (P,) of `population` (P, G) (higher is better) and apply the
+        doubling rule: eta <- min(2 eta, 1), gamma <- 2 gamma when the mean score plateaued."""
+        self._check_population(population)
+        cfg = self.config
+        population = jnp.asarray(population, jnp.float32)
+        ranked = rank_fitness(jnp.asarray(fitness).reshape(cfg.population))
+        finite = jnp.isfinite(ranked)
+        # Mean over the agents that produced a score; NaN if none did (record() handles that).
+        mean = jnp.sum(jnp.where(finite, ranked, 0.0)) / jnp.sum(finite)
+
+        history, count = record(state.mean_history, state.history_count, mean)
+        double = plateaued(history, count, cfg.plateau_window, cfg.plateau_gain)
+        eta = jnp.where(double, jnp.minimum(2.0 * state.eta, 1.0), state.eta)
+        gamma = jnp.where(double, 2.0 * state.gamma, state.gamma)
+
+        top = jnp.argmax(ranked)
+        improved = ranked[top] > state.best_fitness
+        return state.replace(
+            population=population,
+            fitness=ranked,
+            eta=eta.astype(jnp.float32),
+            gamma=gamma.astype(jnp.float32),
+            generation=state.generation + 1,
+            mean_history=history,
+            history_count=jnp.where(double, 0, count).astype(jnp.int32),
+            boost=jnp.where(double, 2.0, 1.0).astype(jnp.float32),
+            best_genome=jnp.where(improved, population[top], state.best_genome),
+            best_fitness=jnp.where(improved, ranked[top], state.best_fitness),
+        )
+
+    def rates(self, state: GAState) -> dict[str, jax.Array]:
+        """Loggable numbers: eta, gamma (rates of the next breeding) and boost."""
+        return {"eta": state.eta, "gamma": state.gamma, "boost": state.boost}
+
+    def best(self, state: GAState) -> tuple[jax.Array, jax.Array]:
+        """The best genome ever told (G,) and its fitness (scalar; -inf before any tell)."""
+        return state.best_genome, state.best_fitness
+
+
+def uniform_population(key: jax.Array, population: int, n_genes: int) -> jax.Array:
+    """A random initial population (population, n_genes), uniform in [-1, 1] like the program."""
+    return jax.random.uniform(key, (population, n_genes), jnp.float32, -1.0, 1.0)

@@ -1,0 +1,194 @@
+"""Strategies behind one ask/tell seam: the paper's GA, and evosax's OpenAI-ES and CMA-ES.
+
+Every strategy offers
+    init(key, population_or_mean) -> state
+    ask(key, state) -> (population (P, G), state)
+    tell(population (P, G), fitness (P,), state) -> state     # fitness: HIGHER IS BETTER
+    rates(state) -> dict of loggable scalars
+    best(state) -> (genome (G,), fitness)                     # best ever told, higher is better
+so the training loop can swap the GA for another strategy without touching the simulator.
+
+Sign convention: evosax MINIMISES. The only place where our scores cross into evosax is
+`to_evosax_fitness`, which negates them (after replacing non-finite scores by the worst finite
+one); `EvosaxStrategy.best` negates evosax's best fitness back. Nothing else flips signs.
+
+evosax 0.3.2 API used here (checked against the installed source):
+  algo = evosax.algorithms.Open_ES(population_size, solution, use_antithetic_sampling=True,
+             optimizer=optax.sgd(1e-3), std_schedule=optax.constant_schedule(1.0))
+  algo = evosax.algorithms.CMA_ES(population_size, solution)
+  params = algo.default_params   (a flax struct; CMA_ES's step size is params.std_init = 1.0)
+  state = algo.init(key, mean, params)
+  population, state = algo.ask(key, state, params)
+  state, metrics = algo.tell(key, population, fitness, state, params)   # fitness minimised
+  state.best_solution, state.best_fitness (minimised; inf before the first tell), state.std
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+from typing import Any, Protocol, runtime_checkable
+
+import jax
+import jax.numpy as jnp
+import optax
+from evosax import algorithms as evosax_algorithms
+from flax import struct
+
+from shaper.evolve.ga import GA, GAConfig
+
+STRATEGIES = ("ga", "openes", "cmaes")
+
+# Stand-in score when a whole population failed (all scores non-finite): all equal, so no
+# direction is preferred; large and negative so it reads as "very bad" if logged.
+FAILED_SCORE = -1e30
+
+
+@runtime_checkable
+class Strategy(Protocol):
+    """The ask/tell seam. Fitness is higher-is-better everywhere on this side of it."""
+
+    def init(self, key: jax.Array, population_or_mean: jax.Array) -> Any: ...
+
+    def ask(self, key: jax.Array, state: Any) -> tuple[jax.Array, Any]: ...
+
+    def tell(self, population: jax.Array, fitness: jax.Array, state: Any) -> Any: ...
+
+    def rates(self, state: Any) -> dict[str, jax.Array]: ...
+
+    def best(self, state: Any) -> tuple[jax.Array, jax.Array]: ...
+
+
+def to_evosax_fitness(fitness: jax.Array) -> jax.Array:
+    """Our scores (P,) (higher is better) -> evosax fitness (P,) (lower is better).
+
+    Non-finite scores (NaN, +-inf from a failed episode) first become the worst finite score of
+    the population (FAILED_SCORE if there is none), so they rank last and never reach evosax.
+    """
+    fitness = jnp.asarray(fitness, jnp.float32)
+    finite = jnp.isfinite(fitness)
+    worst = jnp.min(jnp.where(finite, fitness, jnp.inf))
+    worst = jnp.where(jnp.any(finite), worst, FAILED_SCORE)
+    return -jnp.where(finite, fitness, worst)
+
+
+@dataclasses.dataclass(frozen=True)
+class ESConfig:
+    """Settings of the evosax strategies.
+
+    population: P (even for OpenES, which samples antithetic pairs).
+    sigma: OpenES's constant noise std, CMA-ES's initial step size (genes live in [-1, 1], so
+        evosax's default of 1.0 would be too coarse).
+    learning_rate: Adam step for OpenES's mean (unused by CMA-ES).
+    """
+
+    population: int = 16
+    sigma: float = 0.1
+    learning_rate: float = 0.05
+
+    def __post_init__(self):
+        if not isinstance(self.population, int) or self.population < 2:
+            raise ValueError(f"population must be an integer >= 2, got {self.population!r}")
+        if not self.sigma > 0:
+            raise ValueError(f"sigma must be > 0, got {self.sigma!r}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate!r}")
+
+
+@struct.dataclass
+class ESState:
+    """An evosax state plus the key its next tell uses (our tell takes no key)."""
+
+    inner: Any
+    tell_key: jax.Array
+
+
+class EvosaxStrategy:
+    """An evosax 0.3 distribution-based algorithm behind our higher-is-better ask/tell.
+
+    Genomes are not normalised: the distribution's mean and step size keep them in range.
+    """
+
+    def __init__(self, name: str, algorithm: Any, params: Any, n_genes: int):
+        self.name = name
+        self.algorithm = algorithm
+        self.params = params
+        self.n_genes = int(n_genes)
+
+    @partial(jax.jit, static_argnums=0)
+    def init(self, key: jax.Array, population_or_mean: jax.Array) -> ESState:
+        """Start from a mean genome (G,), or from a population (P, G) whose row mean is used."""
+        x = jnp.asarray(population_or_mean, jnp.float32)
+        mean = x if x.ndim == 1 else x.mean(axis=0)
+        if mean.shape != (self.n_genes,):
+            raise ValueError(
+                f"{self.name}: expected a mean ({self.n_genes},) or a population (P, "
+                f"{self.n_genes}), got shape {tuple(x.shape)}"
+            )
+        k_init, k_tell = jax.random.split(key)
+        inner = self.algorithm.init(k_init, mean, self.params)
+        return ESState(inner=inner, tell_key=k_tell)
+
+    @partial(jax.jit, static_argnums=0)
+    def ask(self, key: jax.Array, state: ESState) -> tuple[jax.Array, ESState]:
+        """Sample a population (P, G) from the search distribution."""
+        k_ask, k_tell = jax.random.split(key)
+        population, inner = self.algorithm.ask(k_ask, state.inner, self.params)
+        return population, ESState(inner=inner, tell_key=k_tell)
+
+    @partial(jax.jit, static_argnums=0)
+    def tell(self, population: jax.Array, fitness: jax.Array, state: ESState) -> ESState:
+        """Update the distribution with scores (P,), higher is better (negated for evosax)."""
+        inner, _metrics = self.algorithm.tell(
+            state.tell_key, population, to_evosax_fitness(fitness), state.inner, self.params
+        )
+        return state.replace(inner=inner)
+
+    def rates(self, state: ESState) -> dict[str, jax.Array]:
+        """Loggable numbers: the distribution's step size `std`."""
+        return {"std": jnp.asarray(state.inner.std, jnp.float32)}
+
+    def best(self, state: ESState) -> tuple[jax.Array, jax.Array]:
+        """Best genome ever told (G,) and its score, higher is better (-inf before any tell)."""
+        return state.inner.best_solution, -state.inner.best_fitness
+
+    def mean(self, state: ESState) -> jax.Array:
+        """The distribution's mean genome (G,)."""
+        return state.inner.mean
+
+
+def make_strategy(name: str, config: Any = None, n_genes: int = 3100) -> Strategy:
+    """Build a strategy by name.
+
+    name: "ga" (config: GAConfig or None for defaults), "openes" or "cmaes" (config: ESConfig
+    or None). n_genes: G, the genome length. Raises ValueError for an unknown name and
+    TypeError for a config of the wrong kind.
+    """
+    if name not in STRATEGIES:
+        raise ValueError(f"unknown strategy {name!r}; valid choices: {STRATEGIES}")
+    if name == "ga":
+        config = GAConfig() if config is None else config
+        if not isinstance(config, GAConfig):
+            raise TypeError(f"strategy 'ga' needs a GAConfig, got {type(config).__name__}")
+        return GA(config, n_genes)
+
+    config = ESConfig() if config is None else config
+    if not isinstance(config, ESConfig):
+        raise TypeError(f"strategy {name!r} needs an ESConfig, got {type(config).__name__}")
+    solution = jnp.zeros((int(n_genes),), jnp.float32)  # evosax only reads its shape
+    if name == "openes":
+        if config.population % 2:
+            raise ValueError(
+                f"openes samples antithetic pairs: population must be even, got {config.population}"
+            )
+        algorithm = evosax_algorithms.Open_ES(
+            population_size=config.population,
+            solution=solution,
+            optimizer=optax.adam(config.learning_rate),
+            std_schedule=optax.constant_schedule(config.sigma),
+        )
+        params = algorithm.default_params
+    else:  # cmaes: a full G x G covariance, eigendecomposed every ask (O(G^3))
+        algorithm = evosax_algorithms.CMA_ES(population_size=config.population, solution=solution)
+        params = algorithm.default_params.replace(std_init=jnp.asarray(config.sigma, jnp.float32))
+    return EvosaxStrategy(name, algorithm, params, n_genes)

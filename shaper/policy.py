@@ -1,0 +1,83 @@
+"""The controller: a feedforward network 28 -> 100 -> 3, one flat genome per agent.
+
+The paper's network is linear on both layers with no biases: 28*100 + 100*3 = 3,100 genes,
+initialised uniform in [-1, 1]. Its three outputs are joint rates: scaled by `output_scale`
+(the original's earlier version used 2.5 to 4) and clipped to the actuators' range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+
+ACTIVATIONS = {
+    "linear": lambda x: x,
+    "tanh": jnp.tanh,
+    "relu": jax.nn.relu,
+}
+N_INPUTS = 28
+N_OUTPUTS = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    hidden: tuple = (100,)
+    activation: str = "linear"
+    biases: bool = False
+    output_scale: float = 4.0     # network output 1 -> 4 rad/s before clipping
+    max_rate: float = 4.0         # rad/s: the scene's control range
+
+    def __post_init__(self):
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation={self.activation!r}: choose one of {tuple(ACTIVATIONS)}")
+        if any(int(h) < 1 for h in self.hidden):
+            raise ValueError(f"hidden={self.hidden!r}: every layer needs >= 1 unit")
+
+    @property
+    def layer_sizes(self):
+        return (N_INPUTS, *map(int, self.hidden), N_OUTPUTS)
+
+    @property
+    def n_genes(self) -> int:
+        sizes = self.layer_sizes
+        return sum(a * b + (b if self.biases else 0) for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def unflatten(config: PolicyConfig, genome):
+    """Split a genome (G,) into [(W (in, out), b (out,) or None), ...] layer by layer."""
+    layers, at = [], 0
+    sizes = config.layer_sizes
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        w = genome[at: at + a * b].reshape(a, b)
+        at += a * b
+        bias = None
+        if config.biases:
+            bias = genome[at: at + b]
+            at += b
+        layers.append((w, bias))
+    return layers
+
+
+def forward(config: PolicyConfig, genome, obs):
+    """Network outputs (3,) for one genome (G,) and observation (28,)."""
+    act = ACTIVATIONS[config.activation]
+    x = obs
+    for w, b in unflatten(config, genome):
+        x = act(x @ w + (0.0 if b is None else b))
+    return x
+
+
+def make_policy(config: PolicyConfig):
+    """policy(genome, obs) -> joint-rate commands in the control range."""
+    def policy(genome, obs):
+        out = forward(config, genome, obs) * config.output_scale
+        return jnp.clip(out, -config.max_rate, config.max_rate)
+    return policy
+
+
+def init_population(config: PolicyConfig, key, size: int):
+    """(size, G) genomes, uniform in [-1, 1]."""
+    return jax.random.uniform(key, (size, config.n_genes), minval=-1.0, maxval=1.0)

@@ -1,0 +1,461 @@
+"""The episode rules, defined once: launches, observation, events and milestone scores.
+
+Everything here is a pure JAX function of one simulation (callers vmap it) and of arrays that
+both backends produce: qpos, qvel and sensordata of the scene. `shaper.sim.mjx` and
+`shaper.sim.cpu` only step physics and write back what these functions decide.
+
+Per control step a backend does:
+    view = make_view(consts, qpos, qvel, sensordata)     # after the physics substeps
+    episode, reset, events = advance(config, consts, table, episode, view)
+    (apply `reset` to the physics state)
+    obs = observe(config, consts, episode, with_reset(view, reset))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from shaper import scene as scene_lib
+
+# Event counters of an episode, in this order.
+EVENTS = ("arm_contact", "target_wall", "safe_wall", "neutral_wall", "goal_box", "cannon",
+          "timeout", "nan", "launches")
+# The ways a flight can end; each completed flight ends in exactly one of them.
+OUTCOMES = ("target_wall", "safe_wall", "neutral_wall", "goal_box", "cannon", "timeout")
+
+# Milestone score tables: points per event. -250 target wall and +250 cannon hold throughout.
+TABLES = {
+    "contact": {"arm_contact": 10.0, "target_wall": -250.0, "cannon": 250.0},
+    "safe_wall": {"safe_wall": 50.0, "target_wall": -250.0, "cannon": 250.0},
+    "goal_box": {"goal_box": 300.0, "target_wall": -250.0, "cannon": 250.0},
+    # The original program's scores, all at once: the single-table baseline.
+    "all": {"arm_contact": 10.0, "safe_wall": 50.0, "goal_box": 300.0,
+            "target_wall": -250.0, "cannon": 250.0},
+}
+MILESTONES = ("contact", "safe_wall", "goal_box")
+NAN_SCORE = -1.0e9  # the score of an episode whose physics blew up: worse than any real one
+
+
+def table_weights(name: str) -> np.ndarray:
+    """Points per event of a named table, (len(EVENTS),)."""
+    if name not in TABLES:
+        raise ValueError(f"score table {name!r}: choose one of {tuple(TABLES)}")
+    return np.array([TABLES[name].get(e, 0.0) for e in EVENTS], np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class RulesConfig:
+    """Every tunable number of the episode rules. Defaults follow the original program."""
+
+    cannon_side: str = "random"                # "left" (fires right), "right" (fires left) or "random"
+    cannon_x: float = 4.5                      # |x| of the cannon: px 300 or 1200
+    cannon_height: tuple = (-1.25, 1.25)       # z range: px y in [300, 550]
+    # Elevation above horizontal, degrees: the original's [-60, 20] firing right and
+    # [160, 220] firing left, in pygame's y-down angles.
+    elevation_right: tuple = (-20.0, 60.0)
+    elevation_left: tuple = (-20.0, 40.0)
+    speed: tuple = (7500.0 / 1200.0, 12500.0 / 1200.0)  # impulse / mass, px/s -> m/s
+    aim_at_target: bool = True                 # keep only launches whose free flight hits the target wall
+    launch_tries: int = 32
+    # Launches drawn per episode up front; flight n takes launch n (mod the pool), so every agent
+    # meets the same sequence of launches whatever its earlier flights did.
+    launch_pool: int = 256
+    flight_timeout: float = 10.0               # s
+    contact_dv: float = 0.25                   # m/s change of velocity: the original's 300 impulse / 12 mass
+    count_per_step: bool = False               # the original counted arm contact every step
+    obs_scaling: str = "program"               # "program" (pixels, y down, clip, /10) or "metric"
+
+    def __post_init__(self):
+        if self.cannon_side not in ("random", "left", "right"):
+            raise ValueError(f"cannon_side={self.cannon_side!r}: choose 'random', 'left' or 'right'")
+        if self.obs_scaling not in ("program", "metric"):
+            raise ValueError(f"obs_scaling={self.obs_scaling!r}: choose 'program' or 'metric'")
+        if self.launch_pool < 1:
+            raise ValueError(f"launch_pool={self.launch_pool!r}: must be >= 1")
+        if self.launch_tries < 1:
+            raise ValueError(f"launch_tries={self.launch_tries!r}: must be >= 1")
+        if not self.flight_timeout > 0:
+            raise ValueError(f"flight_timeout={self.flight_timeout!r}: must be > 0 s")
+
+    @property
+    def timeout_steps(self) -> int:
+        return int(round(self.flight_timeout * scene_lib.CONTROL_HZ))
+
+
+@struct.dataclass
+class Consts:
+    """The scene's numbers the rules need, as arrays (a pytree, so it can enter jit)."""
+
+    polygon_origin: jax.Array   # (2,)
+    polygon_qpos: jax.Array     # (3,) int
+    polygon_dof: jax.Array      # (3,) int
+    arm_qpos: jax.Array         # (3,) int
+    arm_dof: jax.Array          # (3,) int
+    touch: jax.Array            # (S, O) int sensordata addresses
+    walls: jax.Array            # (4,) left, right, ceiling, floor inner faces
+    muzzle_offset: jax.Array
+    goal_centre: jax.Array      # (2,) for a cannon on the left
+    goal_half: jax.Array        # (2,)
+    shape_radius: jax.Array     # (S,)
+    shape_home: jax.Array       # (S, 3) geom_pos of each shape when in play
+    link_lengths: jax.Array     # (3,)
+    gravity: jax.Array
+    control_dt: jax.Array
+
+
+def make_consts(scene: scene_lib.Scene) -> Consts:
+    g, ids = scene.geometry, scene.ids
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    return Consts(
+        polygon_origin=f32(g.polygon_origin), polygon_qpos=jnp.asarray(ids.polygon_qpos),
+        polygon_dof=jnp.asarray(ids.polygon_dof), arm_qpos=jnp.asarray(ids.arm_qpos),
+        arm_dof=jnp.asarray(ids.arm_dof), touch=jnp.asarray(ids.touch_sensors),
+        walls=f32([g.wall_left, g.wall_right, g.wall_ceiling, g.wall_floor]),
+        muzzle_offset=f32(g.muzzle_offset), goal_centre=f32(g.goal_centre),
+        goal_half=f32(g.goal_half), shape_radius=f32(g.shape_radius),
+        shape_home=f32(g.shape_home),
+        link_lengths=f32(g.link_lengths), gravity=f32(scene.physics.gravity),
+        control_dt=f32(scene_lib.CONTROL_DT))
+
+
+_O = {name: i for i, name in enumerate(scene_lib.OBJECTS)}
+_E = {name: i for i, name in enumerate(EVENTS)}
+
+
+@struct.dataclass
+class Launch:
+    """One polygon launch."""
+
+    shape: jax.Array        # int index into the scene's shapes
+    angle: jax.Array        # direction of flight, radians counter-clockwise from +x
+    speed: jax.Array        # m/s
+    power: jax.Array        # speed scaled to [0, 1] over the speed range
+    position: jax.Array     # (2,) start of the polygon's centre, world x, z
+    velocity: jax.Array     # (2,)
+
+
+@struct.dataclass
+class Episode:
+    """Everything about one episode that changes; physics state lives with the backend."""
+
+    fires_right: jax.Array  # bool: the cannon stands on the left and fires at the right wall
+    cannon_pos: jax.Array   # (2,)
+    goal_centre: jax.Array  # (2,)
+    launch: Launch
+    flight: jax.Array       # int32 index of the current flight in the episode's launch pool
+    flight_steps: jax.Array  # int32 control steps since the launch
+    prev_vel: jax.Array     # (2,) polygon velocity after the previous control step
+    arm_latched: jax.Array  # bool: the current arm contact was already counted
+    counts: jax.Array       # (len(EVENTS),) int32
+    score: jax.Array        # float32 under the active table
+    alive: jax.Array        # bool: False once the physics produced NaN
+
+
+@struct.dataclass
+class View:
+    """What the rules read of one simulation after a control step."""
+
+    polygon_pos: jax.Array     # (2,)
+    polygon_angle: jax.Array
+    polygon_vel: jax.Array     # (2,)
+    polygon_angvel: jax.Array
+    joint_angle: jax.Array     # (3,)
+    joint_vel: jax.Array       # (3,)
+    touching: jax.Array        # (O,) bool, the shape in play touches each object
+    finite: jax.Array          # bool: the state is finite
+
+
+@struct.dataclass
+class Reset:
+    """What a backend writes into its physics state after `advance`."""
+
+    relaunch: jax.Array        # bool: put the polygon at `polygon_qpos` / `polygon_qvel`
+    polygon_qpos: jax.Array    # (3,) slide x, slide z, angle
+    polygon_qvel: jax.Array    # (3,)
+    shape_offsets: jax.Array   # (S, 3) geom_pos of every shape geom: 0 in play, parked otherwise
+    cannon_quat: jax.Array     # (4,) mocap_quat that aims the barrel
+    revive: jax.Array          # bool: also zero the arm (after a blow-up)
+
+
+@struct.dataclass
+class Placement:
+    """Per-episode placement of the mocap bodies."""
+
+    cannon_pos: jax.Array      # (3,)
+    goal_pos: jax.Array        # (3,)
+    goal_quat: jax.Array       # (4,)
+
+
+# ----------------------------------------------------------------------------- launches
+
+def _elevation_range(config: RulesConfig, fires_right):
+    lo = jnp.where(fires_right, config.elevation_right[0], config.elevation_left[0])
+    hi = jnp.where(fires_right, config.elevation_right[1], config.elevation_left[1])
+    return jnp.deg2rad(lo), jnp.deg2rad(hi)
+
+
+def launch_start(consts: Consts, cannon_pos, angle, radius):
+    """Start position of the polygon's centre: out of the muzzle by its own radius."""
+    direction = jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+    return cannon_pos + direction * (consts.muzzle_offset + radius)
+
+
+def free_flight_hits_target(consts: Consts, fires_right, goal_centre, start, velocity, radius):
+    """Whether a flight with no arm in the way reaches the target wall, missing the ceiling,
+    the floor and the goal box (all kept `radius` away). Closed form of the parabola."""
+    g = consts.gravity
+    left, right, ceiling, floor = consts.walls
+    sign = jnp.where(fires_right, 1.0, -1.0)
+    wall_x = jnp.where(fires_right, right - radius, left + radius)
+    vx, vz = velocity
+    ok_dir = sign * vx > 1e-3
+    safe_vx = jnp.where(ok_dir, vx, sign * 1.0)
+
+    def z_range(x0, x1):
+        """Lowest and highest z of the flight while x is between x0 and x1 (x0 nearer)."""
+        t0 = jnp.clip((x0 - start[0]) / safe_vx, 0.0, None)
+        t1 = jnp.clip((x1 - start[0]) / safe_vx, 0.0, None)
+        z = lambda t: start[1] + vz * t - 0.5 * g * t * t
+        t_apex = jnp.clip(vz / jnp.maximum(g, 1e-6), t0, t1)
+        zs = jnp.stack([z(t0), z(t1), z(t_apex)])
+        return zs.min(), zs.max()
+
+    lo, hi = z_range(start[0], wall_x)
+    in_arena = (hi < ceiling - radius) & (lo > floor + radius)
+    gx = goal_centre[0] + jnp.array([-1.0, 1.0]) * (consts.goal_half[0] + radius)
+    gx_near = jnp.where(fires_right, gx[0], gx[1])
+    gx_far = jnp.where(fires_right, gx[1], gx[0])
+    glo, ghi = z_range(gx_near, gx_far)
+    gz = goal_centre[1] + jnp.array([-1.0, 1.0]) * (consts.goal_half[1] + radius + 0.1)
+    misses_goal = (ghi < gz[0]) | (glo > gz[1])
+    return ok_dir & in_arena & misses_goal
+
+
+def draw_launch(config: RulesConfig, consts: Consts, key, fires_right, cannon_pos, goal_centre):
+    """Draw one launch: shape, angle and speed from the original's ranges; with
+    `config.aim_at_target`, the first of `launch_tries` candidates whose free flight reaches
+    the target wall (a 10-degree shot at top speed if none does)."""
+    n_shapes = consts.shape_radius.shape[0]
+    k_shape, k_elev, k_speed = jax.random.split(key, 3)
+    shape = jax.random.randint(k_shape, (), 0, n_shapes)
+    radius = consts.shape_radius[shape]
+    lo, hi = _elevation_range(config, fires_right)
+    n = config.launch_tries
+    elevation = jax.random.uniform(k_elev, (n,), minval=lo, maxval=hi)
+    speed = jax.random.uniform(k_speed, (n,), minval=config.speed[0], maxval=config.speed[1])
+    if config.aim_at_target:
+        elevation = jnp.append(elevation, jnp.deg2rad(10.0))
+        speed = jnp.append(speed, config.speed[1])
+    angle = jnp.where(fires_right, elevation, jnp.pi - elevation)
+    velocity = jnp.stack([jnp.cos(angle), jnp.sin(angle)], -1) * speed[:, None]
+    start = jax.vmap(lambda a: launch_start(consts, cannon_pos, a, radius))(angle)
+    if config.aim_at_target:
+        ok = jax.vmap(lambda s, v: free_flight_hits_target(
+            consts, fires_right, goal_centre, s, v, radius))(start, velocity)
+        pick = jnp.argmax(ok.at[-1].set(True))
+    else:
+        pick = 0
+    power = (speed[pick] - config.speed[0]) / (config.speed[1] - config.speed[0])
+    return Launch(shape=shape, angle=angle[pick], speed=speed[pick], power=power,
+                  position=start[pick], velocity=velocity[pick])
+
+
+def aim_quat(angle):
+    """mocap_quat that turns the cannon's barrel (local +x) to `angle` about the hinge axis -y."""
+    return jnp.stack([jnp.cos(angle / 2), 0.0, -jnp.sin(angle / 2), 0.0])
+
+
+def launch_reset(consts: Consts, launch: Launch, relaunch, revive=False) -> Reset:
+    n_shapes = consts.shape_radius.shape[0]
+    in_play = jnp.arange(n_shapes) == launch.shape
+    parked = jnp.asarray(scene_lib.PARKED_OFFSET, jnp.float32)
+    offsets = consts.shape_home + jnp.where(in_play[:, None], 0.0, parked)
+    qpos = jnp.concatenate([launch.position - consts.polygon_origin, launch.angle[None]])
+    qvel = jnp.concatenate([launch.velocity, jnp.zeros(1)])
+    return Reset(relaunch=jnp.asarray(relaunch), polygon_qpos=qpos, polygon_qvel=qvel,
+                 shape_offsets=offsets, cannon_quat=aim_quat(launch.angle),
+                 revive=jnp.asarray(revive))
+
+
+def reset_episode(config: RulesConfig, consts: Consts, key):
+    """Start an episode: the cannon's side and height, the goal box's side, its launches.
+
+    Returns (episode, pool, reset, placement); pool is a Launch with a leading
+    (config.launch_pool,) axis, shared by every agent that meets this episode."""
+    k_side, k_height, k_launch = jax.random.split(key, 3)
+    fires_right = {"random": jax.random.bernoulli(k_side), "left": jnp.bool_(True),
+                   "right": jnp.bool_(False)}[config.cannon_side]
+    height = jax.random.uniform(k_height, minval=config.cannon_height[0],
+                                maxval=config.cannon_height[1])
+    cannon_x = jnp.where(fires_right, -config.cannon_x, config.cannon_x)
+    cannon_pos = jnp.stack([cannon_x, height])
+    goal_centre = consts.goal_centre * jnp.stack([jnp.where(fires_right, 1.0, -1.0), 1.0])
+    pool = jax.vmap(lambda k: draw_launch(config, consts, k, fires_right, cannon_pos, goal_centre))(
+        jax.random.split(k_launch, config.launch_pool))
+    launch = jax.tree.map(lambda x: x[0], pool)
+    episode = Episode(
+        fires_right=fires_right, cannon_pos=cannon_pos, goal_centre=goal_centre,
+        launch=launch, flight=jnp.int32(0), flight_steps=jnp.int32(0), prev_vel=launch.velocity,
+        arm_latched=jnp.bool_(False), counts=jnp.zeros(len(EVENTS), jnp.int32).at[_E["launches"]].set(1),
+        score=jnp.float32(0.0), alive=jnp.bool_(True))
+    # The goal box's XML place serves a cannon on the left; a half turn about z mirrors it.
+    goal_quat = jnp.where(fires_right, jnp.array([1.0, 0, 0, 0]), jnp.array([0.0, 0, 0, 1]))
+    # The goal body sits at the region's centre minus the site's offset (0 in the XML).
+    placement = Placement(cannon_pos=jnp.stack([cannon_x, 0.0, height]),
+                          goal_pos=jnp.stack([goal_centre[0], 0.0, goal_centre[1]]),
+                          goal_quat=goal_quat)
+    return episode, pool, launch_reset(consts, launch, True), placement
+
+
+# ----------------------------------------------------------------------------- observing
+
+def make_view(consts: Consts, qpos, qvel, sensordata) -> View:
+    """The rules' view of one simulation from its qpos (nq,), qvel (nv,), sensordata (ns,)."""
+    pq, pd = qpos[consts.polygon_qpos], qvel[consts.polygon_dof]
+    touching = sensordata[consts.touch].max(axis=0) > 0  # any shape: parked ones never touch
+    finite = jnp.isfinite(qpos).all() & jnp.isfinite(qvel).all()
+    return View(polygon_pos=consts.polygon_origin + pq[:2], polygon_angle=pq[2],
+                polygon_vel=pd[:2], polygon_angvel=pd[2],
+                joint_angle=qpos[consts.arm_qpos], joint_vel=qvel[consts.arm_dof],
+                touching=touching, finite=finite)
+
+
+def with_reset(view: View, reset: Reset, consts: Consts) -> View:
+    """The view after a backend applied `reset` (the polygon's new launch, a revived arm)."""
+    pick = lambda new, old: jnp.where(reset.relaunch, new, old)
+    zero_arm = lambda x: jnp.where(reset.revive, jnp.zeros_like(x), x)
+    return view.replace(
+        polygon_pos=pick(consts.polygon_origin + reset.polygon_qpos[:2], view.polygon_pos),
+        polygon_angle=pick(reset.polygon_qpos[2], view.polygon_angle),
+        polygon_vel=pick(reset.polygon_qvel[:2], view.polygon_vel),
+        polygon_angvel=pick(reset.polygon_qvel[2], view.polygon_angvel),
+        joint_angle=zero_arm(view.joint_angle), joint_vel=zero_arm(view.joint_vel),
+        touching=view.touching & ~reset.relaunch)
+
+
+def link_geometry(consts: Consts, joint_angle, joint_vel):
+    """World angles (3,), angular rates (3,), start and end points (3, 2) of the links.
+
+    Zero angles hang the arm straight down from the base at the origin; positive is
+    counter-clockwise."""
+    angle = jnp.cumsum(joint_angle)
+    rate = jnp.cumsum(joint_vel)
+    step = consts.link_lengths[:, None] * jnp.stack([jnp.sin(angle), -jnp.cos(angle)], -1)
+    ends = jnp.cumsum(step, axis=0)
+    starts = ends - step
+    return angle, rate, starts, ends
+
+
+def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
+    """The 28 inputs of the paper's network, (28,) float32.
+
+    Polygon: x, z, angle, angular rate, vx, vz. Each link: angle, angular rate, start x, z,
+    end x, z. Cannon: aim angle, x, z. Launch power in [0, 1].
+    "program" scaling is the original's: pixel positions over the window size with y down,
+    angles over 2 pi, the polygon's velocity over 2500 px/s, link rates over 4; clipped to
+    [-1, 1] and divided by 10. "metric" centres positions on the arena and scales them by its
+    half sizes, velocities by 10 m/s, angles by pi, rates by the joint limit of 4 rad/s."""
+    angle, rate, starts, ends = link_geometry(consts, view.joint_angle, view.joint_vel)
+    launch = episode.launch
+    if config.obs_scaling == "program":
+        px = lambda p: jnp.stack([(p[..., 0] * 100 + 750) / 1500, (425 - p[..., 1] * 100) / 850], -1)
+        turn = lambda a: -a / (2 * math.pi)          # pygame angles turn clockwise (y down)
+        pvel = view.polygon_vel * jnp.array([100.0, -100.0]) / 2500
+        spin, link_rate = -view.polygon_angvel, -rate / 4
+    else:
+        px = lambda p: p / jnp.array([7.5, 4.25])
+        turn = lambda a: jnp.angle(jnp.exp(1j * a)) / math.pi
+        pvel = view.polygon_vel / 10
+        spin, link_rate = view.polygon_angvel / 10, rate / 4
+    links = jnp.concatenate([turn(angle)[:, None], link_rate[:, None],
+                             px(starts), px(ends)], axis=1).reshape(-1)
+    obs = jnp.concatenate([
+        px(view.polygon_pos), jnp.stack([turn(view.polygon_angle), spin]), pvel,
+        links,
+        jnp.stack([turn(launch.angle)]), px(episode.cannon_pos), jnp.stack([launch.power]),
+    ]).astype(jnp.float32)
+    if config.obs_scaling == "program":
+        obs = jnp.clip(obs, -1.0, 1.0) / 10.0
+    return jnp.where(jnp.isfinite(obs), obs, 0.0)
+
+
+# ----------------------------------------------------------------------------- events
+
+def detect_events(config: RulesConfig, consts: Consts, episode: Episode, view: View):
+    """This step's events, (len(EVENTS),) int32, the arm latch, and whether the flight ended.
+
+    A contact event needs the polygon touching the object (a contact sensor) while its
+    velocity changed by more than `contact_dv` beyond gravity in this step (grazing and
+    resting do not count). Arm contact counts once when a contact starts, or every step with
+    `count_per_step`. The goal box counts when the polygon's centre is inside its region."""
+    touch = view.touching
+    expected = episode.prev_vel - jnp.array([0.0, consts.gravity * consts.control_dt])
+    strong = jnp.linalg.norm(view.polygon_vel - expected) > config.contact_dv
+    hit = touch & strong
+    arm_touch = touch[_O["link1"]] | touch[_O["link2"]] | touch[_O["link3"]]
+    arm_hit = arm_touch & strong
+    if config.count_per_step:
+        arm_event, latched = arm_hit, jnp.bool_(False)
+    else:
+        arm_event = arm_hit & ~episode.arm_latched
+        latched = arm_touch & (episode.arm_latched | arm_event)
+
+    target_obj = jnp.where(episode.fires_right, _O["right_wall"], _O["left_wall"])
+    safe_obj = jnp.where(episode.fires_right, _O["left_wall"], _O["right_wall"])
+    target = hit[target_obj]
+    safe = hit[safe_obj]
+    neutral = hit[_O["ceiling"]] | hit[_O["floor"]]
+    cannon = hit[_O["cannon"]]
+    inside = jnp.abs(view.polygon_pos - episode.goal_centre) < consts.goal_half
+    goal = inside.all()
+    timeout = episode.flight_steps + 1 >= config.timeout_steps
+    nan = ~view.finite
+
+    # One outcome per flight, in this order of precedence.
+    outcome = jnp.stack([nan, goal, cannon, target, safe, neutral, timeout])
+    first = jnp.argmax(outcome)
+    ended = outcome.any()
+    which = lambda i: ended & (first == i)
+    events = jnp.zeros(len(EVENTS), jnp.int32)
+    for i, name in enumerate(("nan", "goal_box", "cannon", "target_wall", "safe_wall",
+                              "neutral_wall", "timeout")):
+        events = events.at[_E[name]].set(which(i).astype(jnp.int32))
+    events = events.at[_E["arm_contact"]].set((arm_event & ~nan).astype(jnp.int32))
+    return events, latched & ~ended, ended
+
+
+def advance(config: RulesConfig, consts: Consts, table, episode: Episode, view: View, pool: Launch):
+    """Apply one control step's events to the episode and launch the next polygon of `pool`
+    if the flight ended. `table`: (len(EVENTS),) points per event.
+
+    Returns (episode, reset, events)."""
+    events, latched, ended = detect_events(config, consts, episode, view)
+    events = jnp.where(episode.alive, events, 0)
+    alive = episode.alive & view.finite
+    relaunch = ended | ~alive
+    flight = episode.flight + ended.astype(jnp.int32)
+    new_launch = jax.tree.map(lambda x: x[flight % config.launch_pool], pool)
+    relaunched = relaunch & alive
+    events = events.at[_E["launches"]].add(relaunched.astype(jnp.int32))
+    score = jnp.where(alive, episode.score + jnp.dot(events.astype(jnp.float32), table), NAN_SCORE)
+    launch = jax.tree.map(lambda new, old: jnp.where(relaunch, new, old), new_launch, episode.launch)
+    episode = episode.replace(
+        launch=launch, flight=flight,
+        flight_steps=jnp.where(relaunch, 0, episode.flight_steps + 1),
+        prev_vel=jnp.where(relaunch, new_launch.velocity, view.polygon_vel),
+        arm_latched=latched & ~relaunch,
+        counts=episode.counts + events,
+        score=score, alive=alive)
+    reset = launch_reset(consts, new_launch, relaunch, revive=~alive)
+    return episode, reset, events
+
+
+def action(consts: Consts, outputs, max_rate):
+    """Joint-rate commands (3,) from the network's outputs, clipped to the control range."""
+    return jnp.clip(outputs, -max_rate, max_rate)

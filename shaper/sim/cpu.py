@@ -1,0 +1,188 @@
+"""The same episodes with C MuJoCo: mujoco.batch.Batch steps every simulation on a thread pool.
+
+Only the stepping lives here. After each control step one jitted call of
+`episode.control_step` (vmapped over agents and episodes) decides events, scores, relaunches
+and the next commands, and this module writes them back into the batch's live arrays.
+The episode state crosses that call packed into one float array, the per-step outputs into
+another: on a small CPU the cost of a jitted call grows with the number of arrays it moves.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+from mujoco import batch as mj_batch
+
+from shaper import rules
+from shaper import scene as scene_lib
+from shaper.sim import episode as episode_lib
+
+# Layout of the packed per-step output of one simulation.
+_OUT = {"ctrl": 3, "relaunch": 1, "revive": 1, "polygon_qpos": 3, "polygon_qvel": 3,
+        "cannon_quat": 4, "shape": 1, "aim": 1, "events": len(rules.EVENTS)}
+_SLICES, _at = {}, 0
+for _name, _size in _OUT.items():
+    _SLICES[_name] = slice(_at, _at + _size)
+    _at += _size
+
+
+def default_threads() -> int:
+    """The cores this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+class CpuBackend:
+    """Runs episodes of a scene with C MuJoCo on `threads` threads (default: all cores)."""
+
+    name = "cpu"
+
+    def __init__(self, scene: scene_lib.Scene, config: rules.RulesConfig = rules.RulesConfig(),
+                 threads: int | None = None):
+        threads = default_threads() if threads is None else int(threads)
+        if threads < 1:
+            raise ValueError(f"threads={threads!r}: must be >= 1")
+        self.scene, self.config, self.threads = scene, config, threads
+        self.consts = rules.make_consts(scene)
+        self._batches = {}
+        episode, pool, _, _ = rules.reset_episode(config, self.consts, jax.random.key(0))
+        _, self._unravel_episode = ravel_pytree(episode)
+        _, self._unravel_launch = ravel_pytree(jax.tree.map(lambda x: x[0], pool))
+        n = len(scene.shapes)
+        home = scene.geometry.shape_home
+        # geom_pos of every shape geom when shape s is in play: (S, S, 3).
+        self._shape_offsets = np.stack([home + np.where((np.arange(n) == s)[:, None], 0.0,
+                                                        scene_lib.PARKED_OFFSET) for s in range(n)])
+
+    def _batch(self, nsim: int):
+        """One Batch per simulation count, made once and reused across generations."""
+        if nsim not in self._batches:
+            b = mj_batch.Batch(self.scene.model, nsim, nthread=self.threads, persistent=True)
+            arrays = {name: b.bind(name) for name in
+                      ("qpos", "qvel", "ctrl", "sensordata", "mocap_pos", "mocap_quat", "time")}
+            arrays["geom_pos"] = b.expand("geom_pos")
+            self._batches[nsim] = (b, arrays)
+        return self._batches[nsim]
+
+    # ------------------------------------------------------------------ jitted rules
+    def _pack_out(self, reset: rules.Reset, episode: rules.Episode, events, ctrl):
+        return jnp.concatenate([
+            ctrl, reset.relaunch[None].astype(jnp.float32), reset.revive[None].astype(jnp.float32),
+            reset.polygon_qpos, reset.polygon_qvel, reset.cannon_quat,
+            episode.launch.shape[None].astype(jnp.float32), episode.launch.angle[None],
+            events.astype(jnp.float32)])
+
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2))
+    def _start(self, policy, n_agents, params, keys, qpos, qvel, sensordata):
+        """Episode starts (shared by all agents) and every agent's first command."""
+        episode, pool, reset, placement = jax.vmap(
+            lambda k: rules.reset_episode(self.config, self.consts, k))(keys)
+        tile = lambda x: jnp.broadcast_to(x[None], (n_agents,) + x.shape)
+        episodes, resets = jax.tree.map(tile, (episode, reset))
+        first = functools.partial(episode_lib.first_command, self.config, self.consts, policy)
+        ctrl = _per_agent(lambda p, ep, q, v, s, r: first(p, ep, q, v, s, r), params,
+                          (episodes, qpos, qvel, sensordata, resets))
+        zeros = jnp.zeros(len(rules.EVENTS))
+        out = jax.vmap(jax.vmap(lambda r, ep, c: self._pack_out(r, ep, zeros, c)))(resets, episodes, ctrl)
+        packed = jax.vmap(jax.vmap(lambda ep: ravel_pytree(ep)[0]))(episodes)
+        pool = jax.vmap(jax.vmap(lambda l: ravel_pytree(l)[0]))(pool)
+        return packed, pool, out, placement
+
+    @functools.partial(jax.jit, static_argnums=(0, 1))
+    def _step(self, policy, params, table, packed, pool, qpos, qvel, sensordata):
+        def one(p, flat, q, v, s, pool_flat):
+            episode = self._unravel_episode(flat)
+            launches = jax.vmap(self._unravel_launch)(pool_flat)
+            episode, reset, events, ctrl = episode_lib.control_step(
+                self.config, self.consts, policy, p, table, episode, launches, q, v, s)
+            return ravel_pytree(episode)[0], self._pack_out(reset, episode, events, ctrl)
+        inner = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0))
+        return jax.vmap(inner, in_axes=(0, 0, 0, 0, 0, None))(params, packed, qpos, qvel,
+                                                               sensordata, pool)
+
+    # ------------------------------------------------------------------ writing back
+    def _write_back(self, b, arrays, out):
+        """Write the rules' commands, relaunches and revivals into the batch's state."""
+        ids = self.scene.ids
+        arrays["ctrl"][:] = out[:, _SLICES["ctrl"]]
+        revive = out[:, _SLICES["revive"]][:, 0] > 0
+        if revive.any():
+            sims = np.flatnonzero(revive)
+            time = arrays["time"][sims].copy()
+            b.reset(sims, stage=0)
+            arrays["time"][sims] = time
+        relaunch = out[:, _SLICES["relaunch"]][:, 0] > 0
+        if relaunch.any():
+            sims = np.flatnonzero(relaunch)
+            rows = out[sims]
+            arrays["qpos"][np.ix_(sims, ids.polygon_qpos)] = rows[:, _SLICES["polygon_qpos"]]
+            arrays["qvel"][np.ix_(sims, ids.polygon_dof)] = rows[:, _SLICES["polygon_qvel"]]
+            arrays["mocap_quat"][sims, ids.cannon_mocap] = rows[:, _SLICES["cannon_quat"]]
+            shape = rows[:, _SLICES["shape"]][:, 0].astype(int)
+            arrays["geom_pos"][np.ix_(sims, ids.shape_geoms)] = self._shape_offsets[shape]
+
+    def run(self, policy, params, keys, table, steps: int, record: bool = False):
+        """Same contract as MjxBackend.run: E episodes (keys (E,)) for each of P agents."""
+        n_agents = jax.tree.leaves(params)[0].shape[0]
+        n_eps = keys.shape[0]
+        nsim = n_agents * n_eps
+        b, arrays = self._batch(nsim)
+        ids = self.scene.ids
+        table = jnp.asarray(table, jnp.float32)
+        dt = scene_lib.CONTROL_DT
+        substeps = self.scene.physics.substeps
+        shape = (n_agents, n_eps)
+        view = lambda name: arrays[name].reshape(shape + arrays[name].shape[1:])
+
+        b.reset(stage=0)
+        arrays["time"][:] = 0.0
+        arrays["geom_pos"][:] = self.scene.model.geom_pos
+        # The first commands need the start state, which _start itself decides: the polygon's
+        # part of the observation comes from the reset, the arm's from qpos0.
+        packed, pool, out, placement = self._start(policy, n_agents, params, keys, view("qpos"),
+                                                   view("qvel"), view("sensordata"))
+        place = lambda x: np.tile(np.asarray(x), (n_agents,) + (1,) * (np.ndim(x) - 1))
+        arrays["mocap_pos"][:, ids.cannon_mocap] = place(placement.cannon_pos)
+        arrays["mocap_pos"][:, ids.goal_mocap] = place(placement.goal_pos)
+        arrays["mocap_quat"][:, ids.goal_mocap] = place(placement.goal_quat)
+        out = np.asarray(out).reshape(nsim, -1)
+        self._write_back(b, arrays, out)
+        b.forward()
+        trace = {"qpos": [], "events": [], "shape": [], "aim": []} if record else None
+        for t in range(int(steps)):
+            b.step(nstep=substeps)
+            qpos = view("qpos")
+            # C MuJoCo resets a simulation whose state blew up (and its clock with it): the
+            # rules see that as the non-finite state it was.
+            blown = arrays["time"] < (t + 0.5) * dt
+            if blown.any():
+                qpos = qpos.copy()
+                qpos.reshape(nsim, -1)[blown] = np.nan
+            packed, out = self._step(policy, params, table, packed, pool, qpos,
+                                     view("qvel"), view("sensordata"))
+            out = np.asarray(out).reshape(nsim, -1)
+            if record:
+                trace["qpos"].append(qpos.reshape(nsim, -1).copy())
+                trace["events"].append(out[:, _SLICES["events"]].astype(np.int32))
+            self._write_back(b, arrays, out)
+            if record:
+                trace["shape"].append(out[:, _SLICES["shape"]][:, 0].astype(np.int32))
+                trace["aim"].append(out[:, _SLICES["aim"]][:, 0])
+        episode = jax.vmap(jax.vmap(self._unravel_episode))(packed)
+        result = episode_lib.Result(score=episode.score, counts=episode.counts)
+        if not record:
+            return result
+        trace = {k: np.stack(v, 1).reshape(shape + (int(steps),) + np.shape(v[0])[1:])
+                 for k, v in trace.items()}
+        trace["placement"] = jax.tree.map(np.asarray, placement)
+        return result, trace
+
+
+def _per_agent(f, params, per_sim):
+    """vmap `f(params_of_agent, *per_sim)` over agents (axis 0) and their episodes (axis 1)."""
+    inner = jax.vmap(f, in_axes=(None,) + (0,) * len(per_sim))
+    return jax.vmap(inner, in_axes=(0,) + (0,) * len(per_sim))(params, *per_sim)

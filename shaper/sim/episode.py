@@ -1,0 +1,49 @@
+"""The backend-independent part of one control step, and the episode's result."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from shaper import rules
+
+# policy(params, obs (28,)) -> joint-rate commands (3,), already in the control range.
+Policy = Callable[[object, jax.Array], jax.Array]
+
+
+@struct.dataclass
+class Result:
+    """What E episodes of P agents did: scores (P, E) and counts (P, E, len(rules.EVENTS))."""
+
+    score: jax.Array
+    counts: jax.Array
+
+    def count(self, event: str):
+        return self.counts[..., rules.EVENTS.index(event)]
+
+
+def control_step(config: rules.RulesConfig, consts: rules.Consts, policy: Policy,
+                 params, table, episode: rules.Episode, pool: rules.Launch, qpos, qvel, sensordata):
+    """Rules after the physics of one control step, then the policy's next command.
+
+    Returns (episode, reset, events (E,), ctrl (3,))."""
+    view = rules.make_view(consts, qpos, qvel, sensordata)
+    episode, reset, events = rules.advance(config, consts, table, episode, view, pool)
+    obs = rules.observe(config, consts, episode, rules.with_reset(view, reset, consts))
+    ctrl = jnp.where(episode.alive, policy(params, obs), 0.0)
+    return episode, reset, events, ctrl
+
+
+def first_command(config, consts, policy, params, episode, qpos, qvel, sensordata, reset):
+    """The policy's command for the first step of an episode."""
+    view = rules.with_reset(rules.make_view(consts, qpos, qvel, sensordata), reset, consts)
+    return policy(params, rules.observe(config, consts, episode, view))
+
+
+def still_policy(params, obs):
+    """A still arm: commands zero joint rates."""
+    del params
+    return jnp.zeros(3, obs.dtype)

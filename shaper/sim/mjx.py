@@ -1,0 +1,107 @@
+"""Batched episodes with mjx.step: jax.lax.scan over control steps, vmap over agents and episodes."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from shaper import rules
+from shaper import scene as scene_lib
+from shaper.sim import episode as episode_lib
+
+
+class MjxBackend:
+    """Runs episodes of a scene on whatever device JAX uses (a GPU where there is one)."""
+
+    name = "mjx"
+
+    def __init__(self, scene: scene_lib.Scene, config: rules.RulesConfig = rules.RulesConfig()):
+        self.scene, self.config = scene, config
+        self.consts = rules.make_consts(scene)
+        self.model = mjx.put_model(scene.model)
+        self.ids = scene.ids
+        self._data0 = mjx.make_data(scene.model)
+
+    # ------------------------------------------------------------------ one simulation
+    def _apply_reset(self, model, data, reset: rules.Reset, geom_pos):
+        ids = self.ids
+        data = jax.tree.map(lambda fresh, d: jnp.where(reset.revive, fresh, d), self._data0, data)
+        pq = jnp.asarray(ids.polygon_qpos)
+        pd = jnp.asarray(ids.polygon_dof)
+        qpos = data.qpos.at[pq].set(jnp.where(reset.relaunch, reset.polygon_qpos, data.qpos[pq]))
+        qvel = data.qvel.at[pd].set(jnp.where(reset.relaunch, reset.polygon_qvel, data.qvel[pd]))
+        quat = data.mocap_quat.at[ids.cannon_mocap].set(
+            jnp.where(reset.relaunch, reset.cannon_quat, data.mocap_quat[ids.cannon_mocap]))
+        geom_pos = geom_pos.at[jnp.asarray(ids.shape_geoms)].set(
+            jnp.where(reset.relaunch, reset.shape_offsets, geom_pos[jnp.asarray(ids.shape_geoms)]))
+        return data.replace(qpos=qpos, qvel=qvel, mocap_quat=quat), geom_pos
+
+    def _start(self, key):
+        """Episode start, shared by every agent that meets it."""
+        episode, pool, reset, placement = rules.reset_episode(self.config, self.consts, key)
+        data = self._data0
+        ids = self.ids
+        data = data.replace(
+            mocap_pos=data.mocap_pos.at[ids.cannon_mocap].set(placement.cannon_pos)
+                                    .at[ids.goal_mocap].set(placement.goal_pos),
+            mocap_quat=data.mocap_quat.at[ids.goal_mocap].set(placement.goal_quat))
+        data, geom_pos = self._apply_reset(self.model, data, reset, self.model.geom_pos)
+        # Kinematics and contacts of the start state, so the first view is current.
+        data = mjx.forward(self.model.replace(geom_pos=geom_pos), data)
+        return (episode, pool, reset, data, geom_pos), placement
+
+    def _episode(self, policy, steps, record, params, start, table):
+        config, consts, model = self.config, self.consts, self.model
+        substeps = self.scene.physics.substeps
+        episode, pool, reset, data, geom_pos = start
+        ctrl = episode_lib.first_command(config, consts, policy, params, episode,
+                                         data.qpos, data.qvel, data.sensordata, reset)
+
+        def body(carry, _):
+            data, geom_pos, episode, ctrl = carry
+            m = model.replace(geom_pos=geom_pos)
+            data = data.replace(ctrl=ctrl)
+            data = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), data)
+            episode, reset, events, ctrl = episode_lib.control_step(
+                config, consts, policy, params, table, episode, pool,
+                data.qpos, data.qvel, data.sensordata)
+            trace = None
+            if record:  # the same record as the cpu backend's: qpos before any relaunch
+                trace = {"qpos": data.qpos, "events": events,
+                         "shape": episode.launch.shape, "aim": episode.launch.angle}
+            data, geom_pos = self._apply_reset(m, data, reset, geom_pos)
+            return (data, geom_pos, episode, ctrl), trace
+
+        (_, _, episode, _), trace = jax.lax.scan(body, (data, geom_pos, episode, ctrl), None,
+                                                 length=steps)
+        return episode, trace
+
+    # ------------------------------------------------------------------ batched
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+    def _run(self, policy, steps, record, params, keys, table):
+        starts, placement = jax.vmap(self._start)(keys)
+        one = functools.partial(self._episode, policy, steps, record)
+        per_agent = jax.vmap(one, in_axes=(None, 0, None))          # episodes share the agent
+        episode, trace = jax.vmap(per_agent, in_axes=(0, None, None))(params, starts, table)
+        return episode, trace, placement
+
+    def run(self, policy, params, keys, table, steps: int, record: bool = False):
+        """Run len(keys) episodes for each of the P agents in `params` (a pytree with a leading
+        P axis); every agent meets the same launches (`keys`: (E,) PRNG keys).
+
+        Returns a Result with (P, E) scores, and with `record` also a trace, a dict of numpy
+        arrays: qpos (P, E, T, nq) after each control step's physics (before any relaunch),
+        events (P, E, T, len(EVENTS)), shape and aim (P, E, T) of the flight in play, and
+        placement (rules.Placement of the E episodes)."""
+        episode, trace, placement = self._run(policy, int(steps), bool(record), params, keys,
+                                              jnp.asarray(table, jnp.float32))
+        result = episode_lib.Result(score=episode.score, counts=episode.counts)
+        if not record:
+            return result
+        trace = jax.tree.map(np.asarray, trace)
+        trace["placement"] = jax.tree.map(np.asarray, placement)
+        return result, trace

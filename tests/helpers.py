@@ -1,0 +1,36 @@
+"""Scripted policies and launches for tests."""
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from shaper import rules, scene
+
+FASTEST = rules.RulesConfig().speed[1]
+
+
+def aimed(elevation, speed, height, side="left", **kw):
+    """Rules whose every launch has this elevation (degrees), speed and cannon height."""
+    key = "elevation_right" if side == "left" else "elevation_left"
+    return rules.RulesConfig(cannon_side=side, cannon_height=(height, height), speed=(speed, speed),
+                             **{key: (elevation, elevation)}, **kw)
+
+
+def spin_policy(rate):
+    """Every joint at `rate` rad/s."""
+    def policy(params, obs):
+        del params
+        return jnp.full(3, rate, obs.dtype)
+    return policy
+
+
+def outcomes(result):
+    """Completed flights per outcome, summed over agents and episodes."""
+    counts = np.asarray(result.counts).reshape(-1, len(rules.EVENTS)).sum(0)
+    return {name: int(counts[rules.EVENTS.index(name)]) for name in rules.EVENTS}
+
+
+def polygon_xz(scn: scene.Scene, qpos):
+    """World x, z of the polygon's centre from qpos (..., nq)."""
+    return scn.geometry.polygon_origin + qpos[..., scn.ids.polygon_qpos[:2]]

@@ -1,0 +1,88 @@
+"""The MJCF scene: loads everywhere with no edits, and is what the docs say it is."""
+
+import os
+import tempfile
+
+import mujoco
+import numpy as np
+import pytest
+
+from shaper import scene
+
+
+def test_loads_from_path_without_warnings():
+    model = mujoco.MjModel.from_xml_path(str(scene.MODEL_PATH))
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("launch").id)
+    for _ in range(240):
+        mujoco.mj_step(model, data)
+    assert all(w.number == 0 for w in data.warning)
+    assert model.nu == 3 and model.nq == 6
+
+
+def test_loads_in_mjx():
+    from mujoco import mjx
+    mx = mjx.put_model(scene.load().model)
+    assert mx.nu == 3
+
+
+def test_save_last_xml_round_trip():
+    model = mujoco.MjModel.from_xml_path(str(scene.MODEL_PATH))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "saved.xml")
+        mujoco.mj_saveLastXML(path, model)
+        again = mujoco.MjModel.from_xml_path(path)
+    assert again.ngeom == model.ngeom and again.nsensor == model.nsensor
+    np.testing.assert_allclose(again.geom_pos, model.geom_pos, atol=1e-6)
+    for name in ("arrow", "triangle", "square", "pentagon", "quad"):
+        assert again.mesh(name).vertnum == model.mesh(name).vertnum
+
+
+def test_names_and_layout():
+    s = scene.load()
+    m = s.model
+    for name in ("left_wall", "right_wall", "ceiling", "floor", "cannon", "goal_top",
+                 "goal_bottom", "goal_back", "link1", "link2", "link3", *scene.SHAPES):
+        assert m.geom(name).id >= 0
+    assert m.site("goal_region").id >= 0 and m.site("muzzle").id >= 0
+    g = s.geometry
+    assert (g.wall_left, g.wall_right, g.wall_ceiling, g.wall_floor) == (-7.0, 7.0, 3.75, -3.75)
+    np.testing.assert_allclose(g.link_lengths, [1.75, 1.25, 0.5])
+    np.testing.assert_allclose(g.goal_centre, [4.5, 2.5])
+    # Walls are thick enough that the fastest flight (~25 m/s after a swat) moves less than
+    # their thickness in one physics step.
+    for wall in ("left_wall", "right_wall", "ceiling", "floor"):
+        assert 2 * m.geom(wall).size.min() > 25 * s.physics.timestep * 2
+
+
+def test_links_collide_only_with_the_polygon():
+    m = scene.load().model
+    polygon = {m.geom(n).id for n in scene.SHAPES}
+    for i in range(m.ngeom):
+        for j in range(i + 1, m.ngeom):
+            if m.geom_bodyid[i] == m.geom_bodyid[j]:
+                continue
+            can = (m.geom_contype[i] & m.geom_conaffinity[j]) or (m.geom_contype[j] & m.geom_conaffinity[i])
+            if can:
+                assert i in polygon or j in polygon, (m.geom(i).name, m.geom(j).name)
+
+
+def test_physics_options():
+    assert scene.load(scene.Physics(gravity=10.0)).model.opt.gravity[2] == -10.0
+    fine = scene.load(scene.Physics().finer(4))
+    assert np.isclose(fine.model.opt.timestep * fine.physics.substeps, scene.CONTROL_DT)
+    one = scene.load(shapes=("arrow",))
+    assert one.model.nsensor == len(scene.OBJECTS)
+    assert np.all(scene.load(scene.Physics(max_joint_rate=1.2)).model.actuator_ctrlrange == [-1.2, 1.2])
+
+
+@pytest.mark.parametrize("bad", [dict(substeps=0), dict(max_joint_rate=0.0), dict(gravity=-1.0)])
+def test_bad_physics_named(bad):
+    (name, value), = bad.items()
+    with pytest.raises(ValueError, match=name):
+        scene.Physics(**bad)
+
+
+def test_unknown_shape_named():
+    with pytest.raises(ValueError, match="circle"):
+        scene.load(shapes=("circle",))

@@ -1,0 +1,87 @@
+"""Strategies behind the ask/tell seam (shaper.evolve.strategies)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from shaper.evolve.ga import GA, GAConfig, uniform_population
+from shaper.evolve.strategies import (
+    STRATEGIES,
+    ESConfig,
+    Strategy,
+    make_strategy,
+    to_evosax_fitness,
+)
+
+G = 20
+
+
+def score(x):
+    """Toy maximisation: (P, G) -> (P,), best 0 at x = 0.5."""
+    return -jnp.sum((x - 0.5) ** 2, axis=-1)
+
+
+def evolve(strategy, generations, seed=0, population=16):
+    """Run ask/score/tell in one jitted scan; return (state, mean score per generation)."""
+    start = uniform_population(jax.random.key(seed), population, G)
+    state = strategy.init(jax.random.key(seed), start)
+
+    def generation(state, key):
+        genomes, state = strategy.ask(key, state)
+        scores = score(genomes)
+        return strategy.tell(genomes, scores, state), jnp.mean(scores)
+
+    keys = jax.random.split(jax.random.key(seed + 1), generations)
+    return jax.lax.scan(generation, state, keys)
+
+
+@pytest.mark.parametrize("name", ["openes", "cmaes"])
+def test_evosax_strategies_get_better_at_maximising(name):
+    strategy = make_strategy(name, ESConfig(population=16, sigma=0.1), G)
+    assert isinstance(strategy, Strategy)
+    state, means = evolve(strategy, 100)
+    means = np.asarray(means)
+    # A sign slip would make them minimise the score, i.e. walk away from 0.5.
+    assert means[-10:].mean() > 0.2 * means[:5].mean()  # scores are negative: error cut 5x
+    genome, best = strategy.best(state)
+    assert float(best) > -0.5 and float(best) <= 0.0
+    np.testing.assert_allclose(float(score(genome[None])[0]), float(best), rtol=1e-4, atol=1e-5)
+    assert float(jnp.linalg.norm(strategy.mean(state) - 0.5)) < 0.5  # start mean ~0: ||.|| ~ 2.2
+    assert set(strategy.rates(state)) == {"std"}
+
+
+def test_non_finite_scores_become_the_worst_before_evosax():
+    evosax_fitness = to_evosax_fitness(jnp.array([1.0, jnp.nan, 3.0, -jnp.inf, jnp.inf]))
+    np.testing.assert_array_equal(evosax_fitness, [-1.0, -1.0, -3.0, -1.0, -1.0])
+    assert bool(jnp.all(jnp.isfinite(to_evosax_fitness(jnp.full(4, jnp.nan)))))
+
+
+def test_evosax_strategy_survives_failed_episodes():
+    strategy = make_strategy("cmaes", None, G)
+    state = strategy.init(jax.random.key(0), jnp.zeros(G))
+    genomes, state = strategy.ask(jax.random.key(1), state)
+    scores = score(genomes).at[::3].set(jnp.nan)
+    state = strategy.tell(genomes, scores, state)
+    genomes, state = strategy.ask(jax.random.key(2), state)
+    assert bool(jnp.all(jnp.isfinite(genomes)))
+    assert float(strategy.best(state)[1]) == pytest.approx(float(jnp.nanmax(scores)))
+
+
+def test_ga_through_make_strategy():
+    strategy = make_strategy("ga", GAConfig(population=16, parents=6), G)
+    assert isinstance(strategy, GA) and isinstance(strategy, Strategy)
+    state, means = evolve(strategy, 40)
+    assert float(means[-1]) > 0.2 * float(means[0])
+    assert set(strategy.rates(state)) == {"eta", "gamma", "boost"}
+    assert float(strategy.best(state)[1]) > -0.5
+
+
+def test_unknown_strategy_and_wrong_config():
+    with pytest.raises(ValueError, match="'pso'.*ga.*openes.*cmaes"):
+        make_strategy("pso", None, G)
+    with pytest.raises(TypeError, match="ESConfig"):
+        make_strategy("openes", GAConfig(), G)
+    with pytest.raises(ValueError, match="even"):
+        make_strategy("openes", ESConfig(population=15), G)
+    assert STRATEGIES == ("ga", "openes", "cmaes")
