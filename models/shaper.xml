@@ -46,7 +46,7 @@
     </default>
     <default class="link">
       <geom type="capsule" size="0.05" contype="0" conaffinity="1" condim="3" priority="1"
-            friction="0.5 0.005 0.0001" rgba="0.95 0.6 0.15 1"/>
+            friction="0.5 0.005 0.0001" solref="0.0084 1" rgba="0.95 0.6 0.15 1"/>
       <joint type="hinge" axis="0 -1 0" damping="0" armature="0.1"/>
     </default>
     <default class="polygon">
@@ -59,7 +59,7 @@
     <default class="joint_rate">
       <!-- Velocity actuators: kv is high enough that a loaded joint reaches 90 % of the command
            within a few control steps; the control range is the joint-rate limit in rad/s. -->
-      <velocity kv="6000" ctrlrange="-4 4"/>
+      <velocity kv="40000" ctrlrange="-4 4"/>
     </default>
   </default>
 

@@ -8,7 +8,6 @@ initialised uniform in [-1, 1]. Its three outputs are joint rates: scaled by `ou
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -78,6 +77,11 @@ def make_policy(config: PolicyConfig):
     return policy
 
 
+def uniform_genomes(key, size: int, n_genes: int):
+    """(size, n_genes) float32 genomes, uniform in [-1, 1] as the original program drew them."""
+    return jax.random.uniform(key, (size, n_genes), jnp.float32, -1.0, 1.0)
+
+
 def init_population(config: PolicyConfig, key, size: int):
-    """(size, G) genomes, uniform in [-1, 1]."""
-    return jax.random.uniform(key, (size, config.n_genes), minval=-1.0, maxval=1.0)
+    """(size, G) genomes for this network, uniform in [-1, 1]."""
+    return uniform_genomes(key, size, config.n_genes)

@@ -155,6 +155,7 @@ class Episode:
     counts: jax.Array       # (len(EVENTS),) int32
     score: jax.Array        # float32 under the active table
     alive: jax.Array        # bool: False once the physics produced NaN
+    command_ok: jax.Array   # bool: the last command was finite (a non-finite one is a blow-up)
 
 
 @struct.dataclass
@@ -303,7 +304,7 @@ def reset_episode(config: RulesConfig, consts: Consts, key):
         fires_right=fires_right, cannon_pos=cannon_pos, goal_centre=goal_centre,
         launch=launch, flight=jnp.int32(0), flight_steps=jnp.int32(0), prev_vel=launch.velocity,
         arm_latched=jnp.bool_(False), counts=jnp.zeros(len(EVENTS), jnp.int32).at[_E["launches"]].set(1),
-        score=jnp.float32(0.0), alive=jnp.bool_(True))
+        score=jnp.float32(0.0), alive=jnp.bool_(True), command_ok=jnp.bool_(True))
     # The goal box's XML place serves a cannon on the left; a half turn about z mirrors it.
     goal_quat = jnp.where(fires_right, jnp.array([1.0, 0, 0, 0]), jnp.array([0.0, 0, 0, 1]))
     # The goal body sits at the region's centre minus the site's offset (0 in the XML).
@@ -435,6 +436,7 @@ def advance(config: RulesConfig, consts: Consts, table, episode: Episode, view: 
     if the flight ended. `table`: (len(EVENTS),) points per event.
 
     Returns (episode, reset, events)."""
+    view = view.replace(finite=view.finite & episode.command_ok)
     events, latched, ended = detect_events(config, consts, episode, view)
     events = jnp.where(episode.alive, events, 0)
     alive = episode.alive & view.finite

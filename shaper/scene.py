@@ -32,7 +32,7 @@ class Physics:
     substeps: int = 2
     gravity: float = 5.0          # m/s^2 downwards; the original's 500 px/s^2. The paper: 10.
     max_joint_rate: float = 4.0   # rad/s, the velocity actuators' control range
-    joint_gain: float = 6000.0    # velocity actuators' kv
+    joint_gain: float = 40000.0   # velocity actuators' kv: ~1 control step to track under load
     solver_iterations: int = 8
     ls_iterations: int = 8
 

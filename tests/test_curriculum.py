@@ -157,6 +157,13 @@ def test_plateau_mode_respects_min_generations():
     assert [g for g, s in enumerate(switches) if s] == [6]
 
 
+def test_plateau_window_restarts_on_a_switch():
+    # With no minimum stay, only the restarted window keeps milestone 2 from following at once.
+    config = CurriculumConfig(mode="plateau", window=4, min_generations=1)
+    _, switches = run_curriculum(config, [1.0] * 10)
+    assert [g for g, s in enumerate(switches) if s] == [3, 7]
+
+
 def test_single_mode_never_switches():
     config = CurriculumConfig(mode="single")
     milestones, switches = run_curriculum(config, [1.0] * 250)

@@ -263,3 +263,15 @@ def test_ga_improves_a_toy_maximisation():
     assert last > first + 0.8 * abs(first)  # error cut at least five-fold
     assert last == pytest.approx(float(jnp.max(best)))
     assert int(state.generation) == 50
+
+
+def test_best_is_the_best_ever_told():
+    ga = GA(GAConfig(population=4, parents=2), 8)
+    good = uniform_population(jax.random.key(0), 4, 8)
+    state = ga.init(jax.random.key(0), good)
+    assert float(ga.best(state)[1]) == -np.inf
+    state = ga.tell(good, jnp.array([1.0, 9.0, jnp.nan, 2.0]), state)
+    state = ga.tell(good * 0.5, jnp.array([3.0, 4.0, 5.0, jnp.inf]), state)  # a worse generation
+    genome, fitness = ga.best(state)
+    assert float(fitness) == 9.0
+    np.testing.assert_array_equal(genome, good[1])

@@ -36,6 +36,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from shaper.policy import uniform_genomes
+
 from shaper.evolve.curriculum import empty_history, plateaued, record
 
 # --------------------------------------------------------------------------------------------
@@ -295,6 +297,16 @@ class GA:
         self.config = config
         self.n_genes = int(n_genes)
 
+    # jit treats `self` as static: GAs with equal settings share compiled code.
+    def __hash__(self):
+        return hash((self.config, self.n_genes))
+
+    def __eq__(self, other):
+        return isinstance(other, GA) and (self.config, self.n_genes) == (other.config, other.n_genes)
+
+    def __repr__(self):
+        return f"GA({self.config!r}, n_genes={self.n_genes})"
+
     def _check_population(self, population: jax.Array) -> None:
         expected = (self.config.population, self.n_genes)
         if tuple(population.shape) != expected:
@@ -400,6 +412,5 @@ class GA:
         return state.best_genome, state.best_fitness
 
 
-def uniform_population(key: jax.Array, population: int, n_genes: int) -> jax.Array:
-    """A random initial population (population, n_genes), uniform in [-1, 1] like the program."""
-    return jax.random.uniform(key, (population, n_genes), jnp.float32, -1.0, 1.0)
+# The initial population is the policy's business: one definition, there.
+uniform_population = uniform_genomes

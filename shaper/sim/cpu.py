@@ -84,8 +84,7 @@ class CpuBackend:
         tile = lambda x: jnp.broadcast_to(x[None], (n_agents,) + x.shape)
         episodes, resets = jax.tree.map(tile, (episode, reset))
         first = functools.partial(episode_lib.first_command, self.config, self.consts, policy)
-        ctrl = _per_agent(lambda p, ep, q, v, s, r: first(p, ep, q, v, s, r), params,
-                          (episodes, qpos, qvel, sensordata, resets))
+        ctrl, episodes = _per_agent(first, params, (episodes, qpos, qvel, sensordata, resets))
         zeros = jnp.zeros(len(rules.EVENTS))
         out = jax.vmap(jax.vmap(lambda r, ep, c: self._pack_out(r, ep, zeros, c)))(resets, episodes, ctrl)
         packed = jax.vmap(jax.vmap(lambda ep: ravel_pytree(ep)[0]))(episodes)

@@ -33,14 +33,21 @@ def control_step(config: rules.RulesConfig, consts: rules.Consts, policy: Policy
     view = rules.make_view(consts, qpos, qvel, sensordata)
     episode, reset, events = rules.advance(config, consts, table, episode, view, pool)
     obs = rules.observe(config, consts, episode, rules.with_reset(view, reset, consts))
-    ctrl = jnp.where(episode.alive, policy(params, obs), 0.0)
+    ctrl = policy(params, obs)
+    # A non-finite command is a blow-up too. (C MuJoCo would zero it, MJX would spread it:
+    # deciding here keeps both backends to one rule.) The next step's view reports it.
+    bad = ~jnp.isfinite(ctrl).all()
+    ctrl = jnp.where(episode.alive & ~bad, ctrl, 0.0)
+    episode = episode.replace(command_ok=~bad)
     return episode, reset, events, ctrl
 
 
 def first_command(config, consts, policy, params, episode, qpos, qvel, sensordata, reset):
     """The policy's command for the first step of an episode."""
     view = rules.with_reset(rules.make_view(consts, qpos, qvel, sensordata), reset, consts)
-    return policy(params, rules.observe(config, consts, episode, view))
+    ctrl = policy(params, rules.observe(config, consts, episode, view))
+    bad = ~jnp.isfinite(ctrl).all()
+    return jnp.where(bad, 0.0, ctrl), episode.replace(command_ok=~bad)
 
 
 def still_policy(params, obs):

@@ -58,8 +58,8 @@ class MjxBackend:
         config, consts, model = self.config, self.consts, self.model
         substeps = self.scene.physics.substeps
         episode, pool, reset, data, geom_pos = start
-        ctrl = episode_lib.first_command(config, consts, policy, params, episode,
-                                         data.qpos, data.qvel, data.sensordata, reset)
+        ctrl, episode = episode_lib.first_command(config, consts, policy, params, episode,
+                                                  data.qpos, data.qvel, data.sensordata, reset)
 
         def body(carry, _):
             data, geom_pos, episode, ctrl = carry

@@ -1,0 +1,538 @@
+"""Training: one generation, the loop around it, checkpoints and metrics.
+
+A run directory holds
+  config.json                 every setting (RunConfig), so a run can be resumed or replayed
+  metrics.csv                 one row per generation
+  checkpoints/latest.{npz,json}          after every generation (a killed run loses at most one)
+  checkpoints/gen_NNNNN.{npz,json}       every `checkpoint_every` generations
+  checkpoints/switch_NNNNN.{npz,json}    the whole population at each milestone switch
+  champion.{npz,json}         the best agent of the last generation, with what replays it
+  scores.png                  best and mean score per generation, milestones shaded
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from shaper import policy as policy_lib
+from shaper import rules
+from shaper import scene as scene_lib
+from shaper.evolve import curriculum as curriculum_lib
+from shaper.evolve import ga as ga_lib
+from shaper.evolve import strategies as strategies_lib
+
+BACKENDS = ("auto", "mjx", "cpu")
+CURRICULA = curriculum_lib.MODES
+
+
+class UsageError(ValueError):
+    """Bad settings or a bad run directory: the message names the value and what is valid."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Every setting of a training run. Defaults: the paper's GA at its size."""
+
+    population: int = 16
+    parents: int = 6
+    generations: int = 700
+    episode_steps: int = 7200
+    episodes_per_agent: int = 1
+    crossover: str = "uniform"
+    strategy: str = "ga"
+    curriculum: str = "plateau"            # plateau | schedule | single
+    schedule: tuple = (300, 300, 100)      # generations per milestone, schedule mode
+    single_table: str = "all"              # the table of single mode
+    window: int = 100                      # the plateau rule's window (milestones and mutation)
+    seed: int = 0
+    backend: str = "auto"
+    threads: int = 0                       # cpu backend; 0: all cores
+    substeps: int = scene_lib.Physics.substeps
+    gravity: float = scene_lib.Physics.gravity
+    max_joint_rate: float = scene_lib.Physics.max_joint_rate
+    obs_scaling: str = rules.RulesConfig.obs_scaling
+    count_per_step: bool = False
+    hidden: tuple = (100,)
+    activation: str = "linear"
+    biases: bool = False
+    sigma: float = 0.1                     # openes / cmaes
+    learning_rate: float = 0.05            # openes
+    checkpoint_every: int = 25
+
+    def __post_init__(self):
+        def need(ok, name, valid):
+            if not ok:
+                raise UsageError(f"{name.replace('_', '-')}={getattr(self, name)!r}: {valid}")
+        need(isinstance(self.population, int) and self.population >= 2, "population", "must be an integer >= 2")
+        need(isinstance(self.parents, int) and 1 <= self.parents < self.population, "parents",
+             f"must be an integer with 1 <= parents < population ({self.population})")
+        need(isinstance(self.generations, int) and self.generations > 0, "generations", "must be an integer > 0")
+        need(isinstance(self.episode_steps, int) and self.episode_steps > 0, "episode_steps", "must be an integer > 0")
+        need(isinstance(self.episodes_per_agent, int) and self.episodes_per_agent > 0,
+             "episodes_per_agent", "must be an integer > 0")
+        need(self.crossover in ga_lib.CROSSOVERS, "crossover", f"choose one of {tuple(ga_lib.CROSSOVERS)}")
+        need(self.strategy in strategies_lib.STRATEGIES, "strategy", f"choose one of {strategies_lib.STRATEGIES}")
+        need(self.curriculum in CURRICULA, "curriculum", f"choose one of {CURRICULA}")
+        need(self.backend in BACKENDS, "backend", f"choose one of {BACKENDS}")
+        need(self.single_table in rules.TABLES, "single_table", f"choose one of {tuple(rules.TABLES)}")
+        need(isinstance(self.window, int) and self.window >= 1, "window", "must be an integer >= 1")
+        need(isinstance(self.threads, int) and self.threads >= 0, "threads", "must be an integer >= 0 (0: all cores)")
+        need(isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1, "checkpoint_every",
+             "must be an integer >= 1")
+        need(self.strategy != "openes" or self.population % 2 == 0, "population",
+             "openes samples antithetic pairs: use an even population")
+        need(self.activation in policy_lib.ACTIVATIONS, "activation", f"choose one of {tuple(policy_lib.ACTIVATIONS)}")
+        need(self.obs_scaling in ("program", "metric"), "obs_scaling", "choose 'program' or 'metric'")
+        try:
+            self.physics(), self.curriculum_config(), self.policy_config()
+        except UsageError:
+            raise
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+
+    # ------------------------------------------------------------------ derived settings
+    def physics(self) -> scene_lib.Physics:
+        return scene_lib.Physics(substeps=self.substeps, gravity=self.gravity,
+                                 max_joint_rate=self.max_joint_rate)
+
+    def rules_config(self) -> rules.RulesConfig:
+        return rules.RulesConfig(obs_scaling=self.obs_scaling, count_per_step=self.count_per_step)
+
+    def policy_config(self) -> policy_lib.PolicyConfig:
+        return policy_lib.PolicyConfig(hidden=tuple(self.hidden), activation=self.activation,
+                                       biases=self.biases, output_scale=self.max_joint_rate,
+                                       max_rate=self.max_joint_rate)
+
+    def curriculum_config(self) -> curriculum_lib.CurriculumConfig:
+        return curriculum_lib.CurriculumConfig(mode=self.curriculum, window=self.window,
+                                               schedule=tuple(self.schedule),
+                                               single_table=self.single_table)
+
+    def to_json(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_json(cls, d: dict) -> "RunConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise UsageError(f"config.json has unknown settings {sorted(unknown)}")
+        d = dict(d)
+        for name in ("schedule", "hidden"):
+            if name in d:
+                d[name] = tuple(d[name])
+        return cls(**d)
+
+
+PRESETS = {
+    # The paper: 16 agents, 6 parents, 700 generations of 7,200-step episodes, milestones in
+    # the windows of its Figures 5-7.
+    "paper": dict(population=16, parents=6, generations=700, episode_steps=7200,
+                  episodes_per_agent=1, curriculum="schedule", schedule=(300, 300, 100)),
+    # A bare run on a small CPU: shorter episodes, a larger population, done in minutes.
+    "cpu": dict(population=32, parents=8, generations=120, episode_steps=1800,
+                episodes_per_agent=2, curriculum="schedule", schedule=(50, 40, 30), window=20),
+    # One GPU: many agents and episodes per generation.
+    "gpu": dict(population=1024, parents=64, generations=200, episode_steps=7200,
+                episodes_per_agent=4, curriculum="schedule", schedule=(80, 80, 40), window=20),
+}
+
+
+def gpu_available() -> bool:
+    try:
+        return any(d.platform == "gpu" for d in jax.devices())
+    except RuntimeError:
+        return False
+
+
+def resolve_backend(name: str) -> str:
+    if name == "auto":
+        return "mjx" if gpu_available() else "cpu"
+    return name
+
+
+# ---------------------------------------------------------------------------------- trainer
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class TrainState:
+    """Everything a run carries between generations (a pytree)."""
+
+    strategy: object
+    curriculum: curriculum_lib.CurriculumState
+    generation: jax.Array      # int32, generations completed
+
+
+class Trainer:
+    """Builds the scene, backend, policy and strategy of a RunConfig and runs generations."""
+
+    def __init__(self, config: RunConfig, backend=None):
+        self.config = config
+        self.scene = scene_lib.load(config.physics())
+        self.rules_config = config.rules_config()
+        self.policy_config = config.policy_config()
+        self.policy = policy_lib.make_policy(self.policy_config)
+        self.backend_name = resolve_backend(config.backend)
+        if backend is not None:
+            self.backend = backend
+        elif self.backend_name == "mjx":
+            from shaper.sim.mjx import MjxBackend
+            self.backend = MjxBackend(self.scene, self.rules_config)
+        else:
+            from shaper.sim.cpu import CpuBackend
+            self.backend = CpuBackend(self.scene, self.rules_config, threads=config.threads or None)
+        n_genes = self.policy_config.n_genes
+        if config.strategy == "ga":
+            strategy_config = ga_lib.GAConfig(population=config.population, parents=config.parents,
+                                              crossover=config.crossover,
+                                              plateau_window=config.window)
+        else:
+            strategy_config = strategies_lib.ESConfig(population=config.population, sigma=config.sigma,
+                                                      learning_rate=config.learning_rate)
+        self.strategy = strategies_lib.make_strategy(config.strategy, strategy_config, n_genes)
+        self.curriculum_config = config.curriculum_config()
+        self.table_names = curriculum_lib.tables(self.curriculum_config)
+        self.tables = jnp.stack([jnp.asarray(rules.table_weights(t)) for t in self.table_names])
+        self.key = jax.random.key(config.seed)
+
+    def init(self) -> TrainState:
+        k_init, k_strategy = jax.random.split(jax.random.fold_in(self.key, -1 % 2**31))
+        population = policy_lib.init_population(self.policy_config, k_init, self.config.population)
+        return TrainState(strategy=self.strategy.init(k_strategy, population),
+                          curriculum=curriculum_lib.init(self.curriculum_config),
+                          generation=jnp.int32(0))
+
+    def generation_keys(self, generation: int):
+        """Keys of generation g: its breeding, and its E episodes (shared by all agents)."""
+        k = jax.random.fold_in(self.key, generation)
+        k_ask, k_episodes = jax.random.split(k)
+        return k_ask, jax.random.split(k_episodes, self.config.episodes_per_agent)
+
+    def _finish(self, state: TrainState, population, score, counts):
+        """Tell the strategy, update the curriculum. score: (P, E), counts: (P, E, n_events)."""
+        fitness = score.mean(axis=1)
+        finite = jnp.isfinite(fitness) & (fitness > rules.NAN_SCORE / 2)
+        mean = jnp.sum(jnp.where(finite, fitness, 0.0)) / jnp.maximum(finite.sum(), 1)
+        strategy_state = self.strategy.tell(population, jnp.where(finite, fitness, -jnp.inf),
+                                            state.strategy)
+        curriculum, switched = curriculum_lib.update(self.curriculum_config, state.curriculum, mean)
+        if hasattr(strategy_state, "history_count"):
+            # A new table puts scores on a new scale: the mutation-doubling window restarts too.
+            strategy_state = strategy_state.replace(
+                history_count=jnp.where(switched, 0, strategy_state.history_count))
+        stats = {"fitness": fitness, "finite": finite, "mean": mean, "switched": switched,
+                 "counts": counts.sum(axis=(0, 1)), "population": population}
+        return TrainState(strategy_state, curriculum, state.generation + 1), stats
+
+    def step(self, state: TrainState):
+        """One generation: ask, P x E episodes under the current milestone's table, tell.
+
+        Returns (state, stats). On the mjx backend the whole generation is one jitted call."""
+        generation = int(state.generation)
+        k_ask, keys = self.generation_keys(generation)
+        if self.backend_name == "mjx":
+            return self._step_jit(state, k_ask, keys)
+        population, strategy_state = self.strategy.ask(k_ask, state.strategy)
+        state = dataclasses.replace(state, strategy=strategy_state)
+        table = self.tables[state.curriculum.milestone]
+        result = self.backend.run(self.policy, population, keys, table, self.config.episode_steps)
+        return self._finish_jit(state, population, result.score, result.counts)
+
+    @property
+    def _finish_jit(self):
+        if not hasattr(self, "_finish_compiled"):
+            self._finish_compiled = jax.jit(self._finish)
+        return self._finish_compiled
+
+    @property
+    def _step_jit(self):
+        if not hasattr(self, "_step_compiled"):
+            def generation(state, k_ask, keys):
+                population, strategy_state = self.strategy.ask(k_ask, state.strategy)
+                state = dataclasses.replace(state, strategy=strategy_state)
+                table = self.tables[state.curriculum.milestone]
+                episode, _, _ = self.backend._run(self.policy, self.config.episode_steps, False,
+                                                  population, keys, table)
+                return self._finish(state, population, episode.score, episode.counts)
+            self._step_compiled = jax.jit(generation)
+        return self._step_compiled
+
+    @property
+    def steps_per_generation(self) -> int:
+        c = self.config
+        return c.population * c.episodes_per_agent * c.episode_steps
+
+
+# ---------------------------------------------------------------------------- saving state
+
+def _flatten(tree):
+    """A pytree -> {path: numpy array}, PRNG keys as their key data."""
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        name = jax.tree_util.keystr(path)
+        if jnp.issubdtype(getattr(leaf, "dtype", np.float32), jax.dtypes.prng_key):
+            out["key:" + name] = np.asarray(jax.random.key_data(leaf))
+        else:
+            out[name] = np.asarray(leaf)
+    return out
+
+
+def _unflatten(template, arrays):
+    """Inverse of _flatten into the structure of `template`."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+    values = []
+    for path, leaf in leaves:
+        name = jax.tree_util.keystr(path)
+        if "key:" + name in arrays:
+            values.append(jax.random.wrap_key_data(jnp.asarray(arrays["key:" + name])))
+        elif name in arrays:
+            value = jnp.asarray(arrays[name])
+            if value.shape != np.shape(leaf):
+                raise UsageError(f"checkpoint field {name} has shape {value.shape}, "
+                                 f"this run needs {np.shape(leaf)}")
+            values.append(value.astype(leaf.dtype))
+        else:
+            raise UsageError(f"checkpoint lacks field {name}")
+    return jax.tree_util.tree_unflatten(treedef, values)
+
+
+def _atomic_write(path: pathlib.Path, data: bytes):
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _npz_bytes(arrays: dict) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def save_checkpoint(path: pathlib.Path, trainer: Trainer, state: TrainState, info: dict):
+    """Write `path`.npz (every array of the state) and `path`.json (what it is), atomically:
+    the .json is written last and names the .npz, so a reader never sees half a checkpoint."""
+    arrays = {"state/" + k: v for k, v in _flatten(state).items()}
+    population = getattr(state.strategy, "population", None)
+    if population is not None:
+        arrays["population"] = np.asarray(population)
+        arrays["scores"] = np.asarray(state.strategy.fitness)
+    arrays["rng_key"] = np.asarray(jax.random.key_data(trainer.key))
+    _atomic_write(path.with_suffix(".npz"), _npz_bytes(arrays))
+    meta = {"generation": int(state.generation),
+            "milestone": trainer.table_names[int(state.curriculum.milestone)],
+            "npz": path.with_suffix(".npz").name, **info}
+    _atomic_write(path.with_suffix(".json"), json.dumps(meta, indent=1).encode())
+
+
+def load_checkpoint(path: pathlib.Path, trainer: Trainer) -> TrainState:
+    with np.load(path.with_suffix(".npz")) as z:
+        arrays = {k[len("state/"):]: z[k] for k in z.files if k.startswith("state/")}
+    return _unflatten(trainer.init(), arrays)
+
+
+def save_champion(run_dir: pathlib.Path, trainer: Trainer, genome, score: float, generation: int,
+                  table: str):
+    """champion.npz (the genome) and champion.json (everything that replays it). `score` is
+    its mean episode score in the last generation, under `table`."""
+    meta = {"score": float(score), "generation": int(generation), "table": table,
+            "run": trainer.config.to_json(), "n_genes": int(np.size(genome))}
+    _atomic_write(run_dir / "champion.npz", _npz_bytes({"genome": np.asarray(genome, np.float32)}))
+    _atomic_write(run_dir / "champion.json", json.dumps(meta, indent=1).encode())
+
+
+@dataclasses.dataclass(frozen=True)
+class Champion:
+    """A trained agent and the settings it was trained under."""
+
+    genome: np.ndarray
+    config: RunConfig
+    score: float
+    generation: int
+
+    def policy(self):
+        return policy_lib.make_policy(self.config.policy_config())
+
+
+def load_champion(path) -> Champion:
+    """Load a champion from a run directory, its champion.{npz,json}, or any checkpoint
+    (the best agent of that checkpoint's population)."""
+    path = pathlib.Path(path)
+    if path.is_dir():
+        path = path / "champion.json"
+    path = path.with_suffix(".json")
+    if not path.exists():
+        raise UsageError(f"checkpoint {str(path)!r} does not exist: give a run directory, its "
+                         "champion.json or a checkpoint .json")
+    meta = json.loads(path.read_text())
+    run_dir = path.parent if path.name == "champion.json" else path.parent.parent
+    if "run" in meta:
+        config = RunConfig.from_json(meta["run"])
+    else:
+        config = RunConfig.from_json(json.loads((run_dir / "config.json").read_text()))
+    with np.load(path.with_suffix(".npz")) as z:
+        if "genome" in z.files:
+            genome = z["genome"]
+        elif "population" in z.files:
+            best = int(np.argmax(np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)))
+            genome = z["population"][best]
+        else:
+            raise UsageError(f"{str(path)!r} holds no genome or population")
+    return Champion(genome=np.asarray(genome, np.float32), config=config,
+                    score=float(meta.get("score", math.nan)), generation=int(meta.get("generation", -1)))
+
+
+# ---------------------------------------------------------------------------------- metrics
+
+def metric_names(trainer: Trainer) -> list:
+    rates = list(trainer.strategy.rates(trainer.init().strategy))
+    return (["generation", "milestone", "best", "mean", "median", *rates,
+             *[f"n_{e}" for e in rules.EVENTS], "switched", "wall_seconds",
+             "steps_per_second", "physics_steps_per_second"])
+
+
+def metric_row(trainer: Trainer, state_before: TrainState, state: TrainState, stats, seconds) -> dict:
+    fitness = np.asarray(stats["fitness"])
+    finite = np.asarray(stats["finite"])
+    ok = fitness[finite] if finite.any() else np.array([np.nan])
+    counts = np.asarray(stats["counts"])
+    steps = trainer.steps_per_generation
+    row = {"generation": int(state.generation), 
+           "milestone": trainer.table_names[int(state_before.curriculum.milestone)],
+           "best": float(ok.max()), "mean": float(ok.mean()), "median": float(np.median(ok))}
+    row.update({k: float(v) for k, v in trainer.strategy.rates(state.strategy).items()})
+    row.update({f"n_{e}": int(c) for e, c in zip(rules.EVENTS, counts)})
+    row.update({"switched": int(bool(stats["switched"])), "wall_seconds": round(seconds, 4),
+                "steps_per_second": round(steps / seconds, 1),
+                "physics_steps_per_second": round(steps * trainer.scene.physics.substeps / seconds, 1)})
+    return row
+
+
+def read_metrics(path) -> list:
+    path = pathlib.Path(path)
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ------------------------------------------------------------------------------ run directory
+
+def prepare_run_dir(out: pathlib.Path, config: RunConfig, resume: bool):
+    """Check `out` before anything is written. Returns the config to use."""
+    cfg_path = out / "config.json"
+    if resume:
+        if not cfg_path.exists():
+            raise UsageError(f"--resume {str(out)!r}: no config.json there, so it is not a run")
+        stored = RunConfig.from_json(json.loads(cfg_path.read_text()))
+        if config is not None:
+            diff = {k: (v, getattr(config, k)) for k, v in dataclasses.asdict(stored).items()
+                    if getattr(config, k) != v}
+            if diff:
+                k, (was, now) = next(iter(diff.items()))
+                raise UsageError(f"--resume {str(out)!r}: its config has {k}={was!r} but this "
+                                 f"run asks for {now!r}; resume with the run's own settings")
+        if not (out / "checkpoints" / "latest.json").exists():
+            raise UsageError(f"--resume {str(out)!r}: no checkpoint yet (checkpoints/latest.json)")
+        return stored
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if cfg_path.exists():
+            raise UsageError(f"--out {str(out)!r} already holds a run: pass --resume {str(out)!r} "
+                             "to continue it, or choose a new --out")
+        raise UsageError(f"--out {str(out)!r} exists and is not a run directory: choose a new or "
+                         "empty directory")
+    return config
+
+
+def train(config: RunConfig, out, resume: bool = False, progress: bool = True,
+          stop_after: int | None = None, backend=None):
+    """Run (or resume) a training run into directory `out`. Returns (trainer, state).
+
+    stop_after: end after this many generations of this call (tests use it to fake a kill)."""
+    out = pathlib.Path(out)
+    config = prepare_run_dir(out, config, resume)
+    trainer = Trainer(config, backend=backend)
+    ckpt_dir = out / "checkpoints"
+    names = metric_names(trainer)
+    if resume:
+        state = load_checkpoint(ckpt_dir / "latest", trainer)
+        done = int(state.generation)
+        rows = [r for r in read_metrics(out / "metrics.csv") if int(r["generation"]) <= done]
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=names)
+        w.writeheader()
+        w.writerows(rows)
+        _atomic_write(out / "metrics.csv", buf.getvalue().encode())
+    else:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        _atomic_write(out / "config.json", json.dumps(
+            {**config.to_json()}, indent=1).encode())
+        with open(out / "metrics.csv", "w", newline="") as f:
+            csv.DictWriter(f, fieldnames=names).writeheader()
+        state = trainer.init()
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=config.generations, initial=int(state.generation), unit="gen",
+                   dynamic_ncols=True)
+    ran = 0
+    try:
+        with open(out / "metrics.csv", "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=names)
+            while int(state.generation) < config.generations:
+                before = state
+                t0 = time.perf_counter()
+                state, stats = trainer.step(state)
+                jax.block_until_ready(state)
+                seconds = time.perf_counter() - t0
+                row = metric_row(trainer, before, state, stats, seconds)
+                writer.writerow(row)
+                f.flush()
+                os.fsync(f.fileno())
+                g = int(state.generation)
+                info = {"best": row["best"], "mean": row["mean"]}
+                save_checkpoint(ckpt_dir / "latest", trainer, state, info)
+                if row["switched"]:
+                    save_checkpoint(ckpt_dir / f"switch_{g:05d}", trainer, state, info)
+                if g % config.checkpoint_every == 0 or row["switched"] or g == config.generations:
+                    if g % config.checkpoint_every == 0:
+                        save_checkpoint(ckpt_dir / f"gen_{g:05d}", trainer, state, info)
+                    _refresh_plot(out)
+                if bar is not None:
+                    rate = ", ".join(f"{k}={row[k]:.3g}" for k in trainer.strategy.rates(state.strategy)
+                                     if k in ("eta", "gamma", "std"))
+                    bar.set_postfix_str(f"{row['milestone']} best={row['best']:.0f} "
+                                        f"mean={row['mean']:.0f} {rate} "
+                                        f"{row['steps_per_second'] / 1e3:.0f}k steps/s")
+                    bar.update(1)
+                ran += 1
+                if stop_after is not None and ran >= stop_after:
+                    break
+    finally:
+        if bar is not None:
+            bar.close()
+    if ran and int(state.generation) >= config.generations:
+        fitness = np.where(np.asarray(stats["finite"]), np.asarray(stats["fitness"]), -np.inf)
+        best = int(np.argmax(fitness))
+        save_champion(out, trainer, np.asarray(stats["population"])[best], fitness[best],
+                      int(state.generation), row["milestone"])
+    return trainer, state
+
+
+def _refresh_plot(out: pathlib.Path):
+    from shaper import plots
+    plots.scores_png(out, out / "scores.png")

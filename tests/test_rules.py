@@ -1,0 +1,224 @@
+"""Episode rules on the cpu backend: scripted scenarios give exactly the expected events."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from shaper import policy as policy_lib
+from shaper import rules, scene
+from shaper.sim import cpu, episode
+
+from helpers import FASTEST, aimed, outcomes, polygon_xz, spin_policy
+
+CONTACT = rules.table_weights("contact")
+ARROW = scene.load(shapes=("arrow",))
+
+
+def run(config, policy=episode.still_policy, params=None, episodes=1, steps=600, scn=ARROW,
+        seed=0, record=True):
+    backend = cpu.CpuBackend(scn, config)
+    params = jnp.zeros((1, 1)) if params is None else params
+    keys = jax.random.split(jax.random.key(seed), episodes)
+    return backend.run(policy, params, keys, CONTACT, steps, record=record)
+
+
+def flights_ended(counts):
+    return sum(counts[o] for o in rules.OUTCOMES)
+
+
+def test_clear_shot_hits_target_once_per_flight():
+    # Over the hanging arm (which fills z < 0 at x = 0) and under the goal box.
+    result, trace = run(aimed(5.0, FASTEST, 0.5))
+    c = outcomes(result)
+    assert c["target_wall"] >= 4
+    assert c["target_wall"] == flights_ended(c)
+    assert c["launches"] == c["target_wall"] + 1   # the last flight is still in the air
+    assert c["arm_contact"] == 0
+    # One target event per flight: every event step is a distinct flight end.
+    ev = trace["events"][0, 0, :, rules.EVENTS.index("target_wall")]
+    assert ev.max() == 1
+    assert float(result.score[0, 0]) == -250.0 * c["target_wall"]
+
+
+def test_shot_into_goal_box():
+    result, _ = run(aimed(30.0, 9.5, 0.0, aim_at_target=False), steps=300)
+    c = outcomes(result)
+    assert c["goal_box"] >= 1 and c["goal_box"] == flights_ended(c)
+
+
+def test_goal_box_mirrors_with_the_cannon():
+    result, trace = run(aimed(30.0, 9.5, 0.0, side="right", aim_at_target=False), steps=300)
+    assert outcomes(result)["goal_box"] >= 1
+    np.testing.assert_allclose(trace["placement"].goal_pos[0], [-4.5, 0.0, 2.5])
+
+
+def test_shot_into_the_arm_counts_once_per_contact():
+    once, trace = run(aimed(0.0, FASTEST, -0.8), steps=100)
+    per_step, _ = run(aimed(0.0, FASTEST, -0.8, count_per_step=True), steps=100)
+    arm = outcomes(once)["arm_contact"]
+    assert arm >= 1
+    # Each count is the start of a contact: never two in consecutive steps.
+    ev = trace["events"][0, 0, :, rules.EVENTS.index("arm_contact")]
+    assert not np.any(ev[1:] & ev[:-1])
+    assert outcomes(per_step)["arm_contact"] >= arm
+    assert float(once.score[0, 0]) == 10.0 * arm - 250.0 * outcomes(once)["target_wall"]
+
+
+def test_return_shot_into_the_cannon():
+    # Straight up out of the muzzle and back down onto the cannon.
+    config = aimed(90.0, rules.RulesConfig().speed[0], -1.25, aim_at_target=False)
+    result, _ = run(config, steps=400)
+    c = outcomes(result)
+    assert c["cannon"] >= 1 and c["cannon"] == flights_ended(c)
+    assert float(result.score[0, 0]) == 250.0 * c["cannon"]
+
+
+def test_timeout_ends_a_stuck_flight():
+    config = aimed(90.0, rules.RulesConfig().speed[0], -1.25, aim_at_target=False,
+                   flight_timeout=0.5)
+    c = outcomes(run(config, steps=300)[0])
+    assert c["timeout"] >= 4 and c["cannon"] == 0
+
+
+def test_fastest_launches_never_leave_the_arena():
+    # >= 1,000 launches at top speed, from the full raw angle ranges, both sides, every shape,
+    # with the arm spinning every joint at the limit.
+    full = scene.load()
+    config = rules.RulesConfig(speed=(FASTEST, FASTEST), aim_at_target=False)
+    result, trace = run(config, spin_policy(4.0), jnp.zeros((4, 1)), episodes=8, steps=4800, scn=full)
+    assert outcomes(result)["launches"] >= 1000
+    xz = polygon_xz(full, trace["qpos"])
+    g = full.geometry
+    assert np.all(xz[..., 0] > g.wall_left - 0.1) and np.all(xz[..., 0] < g.wall_right + 0.1)
+    assert np.all(xz[..., 1] > g.wall_floor - 0.1) and np.all(xz[..., 1] < g.wall_ceiling + 0.1)
+    assert outcomes(result)["nan"] == 0
+
+
+def _side_of_links(scn, qpos):
+    """Signed distance of the polygon's centre to each link's line and where it projects
+    along the link, (..., 3) each."""
+    consts = rules.make_consts(scn)
+    angle = qpos[..., scn.ids.arm_qpos]
+    _, _, starts, ends = jax.vmap(lambda a: rules.link_geometry(consts, a, a))(
+        jnp.asarray(angle.reshape(-1, 3)))
+    starts, ends = np.asarray(starts), np.asarray(ends)
+    p = polygon_xz(scn, qpos).reshape(-1, 1, 2)
+    d = ends - starts
+    rel = p - starts
+    length = np.linalg.norm(d, axis=-1)
+    cross = (d[..., 0] * rel[..., 1] - d[..., 1] * rel[..., 0]) / length
+    along = (rel * d).sum(-1) / length**2
+    shape = qpos.shape[:-1] + (3,)
+    return cross.reshape(shape), along.reshape(shape)
+
+
+def test_no_pass_through_arm_links():
+    # The fastest links against the fastest launches, every shape: the straight arm swung at
+    # the limit (its tip at 14 m/s) both ways, and the wrist alone. Folding joints are left
+    # out: links pass through each other, and a polygon caught between two of them has no
+    # way out but through one.
+    full = scene.load()
+    config = rules.RulesConfig(speed=(FASTEST, FASTEST))
+    policies = jnp.array([[4.0, 0, 0], [-4.0, 0, 0], [0, 0, 4.0], [0, 0, -4.0]])
+    spin = lambda p, obs: p.astype(obs.dtype)
+    result, trace = run(config, spin, policies, episodes=4, steps=1200, scn=full)
+    assert outcomes(result)["arm_contact"] >= 20
+    cross, along = _side_of_links(full, trace["qpos"])
+    relaunch = trace["events"][..., rules.EVENTS.index("launches")] > 0
+    near = np.abs(cross) < 0.35                      # within reach of the link's surface
+    inside = (along > 0.05) & (along < 0.95)         # alongside the link, not round its tip
+    flip = np.sign(cross[..., 1:, :]) != np.sign(cross[..., :-1, :])
+    crossing = flip & near[..., 1:, :] & near[..., :-1, :] & inside[..., 1:, :] & inside[..., :-1, :]
+    crossing &= ~relaunch[..., 1:, None] & ~relaunch[..., :-1, None]
+    assert crossing.sum() == 0
+
+
+def test_actuators_track_under_load():
+    result, trace = run(aimed(5.0, FASTEST, 0.5), spin_policy(4.0), steps=12)
+    q = trace["qpos"][0, 0][:, ARROW.ids.arm_qpos]
+    rate = np.diff(q, axis=0) / scene.CONTROL_DT
+    # Joint rates relative to the parent link; 90 % of the command within 3 control steps.
+    assert np.all(rate[2:] > 0.9 * 4.0), rate
+
+
+def test_same_key_same_events():
+    config = rules.RulesConfig()
+    pc = policy_lib.PolicyConfig()
+    params = policy_lib.init_population(pc, jax.random.key(1), 2)
+    a = run(config, policy_lib.make_policy(pc), params, episodes=2, steps=300, seed=4)
+    b = run(config, policy_lib.make_policy(pc), params, episodes=2, steps=300, seed=4)
+    np.testing.assert_array_equal(a[1]["events"], b[1]["events"])
+    np.testing.assert_array_equal(a[1]["qpos"], b[1]["qpos"])
+    np.testing.assert_array_equal(np.asarray(a[0].score), np.asarray(b[0].score))
+
+
+def test_agents_meet_the_same_launches():
+    # Common random numbers: agents that fly the same way see the same flights.
+    result, trace = run(rules.RulesConfig(), episode.still_policy, jnp.zeros((3, 1)), episodes=2,
+                        steps=400, seed=2)
+    np.testing.assert_array_equal(trace["qpos"][0], trace["qpos"][2])
+    assert not np.array_equal(trace["qpos"][0, 0], trace["qpos"][0, 1])
+
+
+def test_nan_in_one_simulation_stays_there():
+    pc = policy_lib.PolicyConfig()
+    params = policy_lib.init_population(pc, jax.random.key(1), 3)
+    poisoned = params.at[1].set(jnp.nan)
+    pol = policy_lib.make_policy(pc)
+    clean, _ = run(rules.RulesConfig(), pol, params, episodes=2, steps=200, seed=3)
+    dirty, _ = run(rules.RulesConfig(), pol, poisoned, episodes=2, steps=200, seed=3)
+    assert np.all(np.asarray(dirty.score[1]) == rules.NAN_SCORE)
+    assert np.all(np.asarray(dirty.count("nan")[1]) == 1)
+    for agent in (0, 2):
+        np.testing.assert_array_equal(np.asarray(dirty.score[agent]), np.asarray(clean.score[agent]))
+        assert np.all(np.asarray(dirty.count("nan")[agent]) == 0)
+
+
+def test_observation_shape_and_scaling():
+    scn = scene.load()
+    consts = rules.make_consts(scn)
+    for scaling in ("program", "metric"):
+        config = rules.RulesConfig(obs_scaling=scaling)
+        ep, _, reset, _ = rules.reset_episode(config, consts, jax.random.key(0))
+        view = rules.View(polygon_pos=jnp.zeros(2), polygon_angle=jnp.float32(0.0),
+                          polygon_vel=jnp.array([25.0, 0.0]), polygon_angvel=jnp.float32(0.0),
+                          joint_angle=jnp.zeros(3), joint_vel=jnp.zeros(3),
+                          touching=jnp.zeros(len(scene.OBJECTS), bool), finite=jnp.bool_(True))
+        obs = np.asarray(rules.observe(config, consts, ep, view))
+        assert obs.shape == (28,)
+        if scaling == "program":
+            # The arena's centre is pixel (750, 425) of a 1500 x 850 window; 25 m/s = 2500 px/s.
+            np.testing.assert_allclose(obs[:2], [0.05, 0.05], atol=1e-6)
+            np.testing.assert_allclose(obs[4], 0.1, atol=1e-6)
+            assert np.all(np.abs(obs) <= 0.1 + 1e-6)
+            # The hanging arm's first link ends 1.75 m below the base.
+            np.testing.assert_allclose(obs[11], (425 + 175) / 850 / 10, atol=1e-6)
+        else:
+            np.testing.assert_allclose(obs[:2], [0.0, 0.0], atol=1e-6)
+        # Launch power in [0, 1] is the last input.
+        assert 0.0 <= obs[-1] <= 1.0
+
+
+def test_aimed_launches_reach_the_target_wall():
+    scn = scene.load()
+    consts = rules.make_consts(scn)
+    config = rules.RulesConfig()
+    _, pool, _, _ = jax.vmap(lambda k: rules.reset_episode(config, consts, k))(
+        jax.random.split(jax.random.key(0), 64))
+    ep, _, _, _ = jax.vmap(lambda k: rules.reset_episode(config, consts, k))(
+        jax.random.split(jax.random.key(0), 64))
+    radius = consts.shape_radius[pool.shape]
+    ok = jax.vmap(jax.vmap(lambda fr, gc, s, v, r: rules.free_flight_hits_target(consts, fr, gc, s, v, r),
+                           in_axes=(None, None, 0, 0, 0)))(ep.fires_right, ep.goal_centre,
+                                                          pool.position, pool.velocity, radius)
+    assert float(ok.mean()) > 0.999
+
+
+def test_bad_rules_config_named():
+    with pytest.raises(ValueError, match="obs_scaling='pixels'"):
+        rules.RulesConfig(obs_scaling="pixels")
+    with pytest.raises(ValueError, match="middle"):
+        rules.RulesConfig(cannon_side="middle")
+    with pytest.raises(ValueError, match="no_such_table"):
+        rules.table_weights("no_such_table")
