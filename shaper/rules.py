@@ -19,7 +19,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
+from shaper import pytree
 
 from shaper import scene as scene_lib
 
@@ -88,7 +88,7 @@ class RulesConfig:
         return int(round(self.flight_timeout * scene_lib.CONTROL_HZ))
 
 
-@struct.dataclass
+@pytree.dataclass
 class Consts:
     """The scene's numbers the rules need, as arrays (a pytree, so it can enter jit)."""
 
@@ -128,7 +128,7 @@ _O = {name: i for i, name in enumerate(scene_lib.OBJECTS)}
 _E = {name: i for i, name in enumerate(EVENTS)}
 
 
-@struct.dataclass
+@pytree.dataclass
 class Launch:
     """One polygon launch."""
 
@@ -140,7 +140,7 @@ class Launch:
     velocity: jax.Array     # (2,)
 
 
-@struct.dataclass
+@pytree.dataclass
 class Episode:
     """Everything about one episode that changes; physics state lives with the backend."""
 
@@ -158,7 +158,7 @@ class Episode:
     command_ok: jax.Array   # bool: the last command was finite (a non-finite one is a blow-up)
 
 
-@struct.dataclass
+@pytree.dataclass
 class View:
     """What the rules read of one simulation after a control step."""
 
@@ -172,7 +172,7 @@ class View:
     finite: jax.Array          # bool: the state is finite
 
 
-@struct.dataclass
+@pytree.dataclass
 class Reset:
     """What a backend writes into its physics state after `advance`."""
 
@@ -184,7 +184,7 @@ class Reset:
     revive: jax.Array          # bool: also zero the arm (after a blow-up)
 
 
-@struct.dataclass
+@pytree.dataclass
 class Placement:
     """Per-episode placement of the mocap bodies."""
 

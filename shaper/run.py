@@ -50,6 +50,13 @@ class RunConfig:
     episode_steps: int = 7200
     episodes_per_agent: int = 1
     crossover: str = "uniform"
+    mutation: str = ga_lib.GAConfig.mutation
+    eta0: float = ga_lib.GAConfig.eta0
+    eta_decay: float = ga_lib.GAConfig.eta_decay
+    eta_floor: float = ga_lib.GAConfig.eta_floor
+    gamma0: float = ga_lib.GAConfig.gamma0
+    gamma_decay: float = ga_lib.GAConfig.gamma_decay
+    gamma_floor: float = ga_lib.GAConfig.gamma_floor
     strategy: str = "ga"
     curriculum: str = "plateau"            # plateau | schedule | single
     schedule: tuple = (300, 300, 100)      # generations per milestone, schedule mode
@@ -95,7 +102,7 @@ class RunConfig:
         need(self.activation in policy_lib.ACTIVATIONS, "activation", f"choose one of {tuple(policy_lib.ACTIVATIONS)}")
         need(self.obs_scaling in ("program", "metric"), "obs_scaling", "choose 'program' or 'metric'")
         try:
-            self.physics(), self.curriculum_config(), self.policy_config()
+            self.physics(), self.curriculum_config(), self.policy_config(), self.ga_config()
         except UsageError:
             raise
         except ValueError as e:
@@ -113,6 +120,13 @@ class RunConfig:
         return policy_lib.PolicyConfig(hidden=tuple(self.hidden), activation=self.activation,
                                        biases=self.biases, output_scale=self.max_joint_rate,
                                        max_rate=self.max_joint_rate)
+
+    def ga_config(self) -> ga_lib.GAConfig:
+        return ga_lib.GAConfig(population=self.population, parents=self.parents,
+                               crossover=self.crossover, mutation=self.mutation,
+                               eta0=self.eta0, eta_decay=self.eta_decay, eta_floor=self.eta_floor,
+                               gamma0=self.gamma0, gamma_decay=self.gamma_decay,
+                               gamma_floor=self.gamma_floor, plateau_window=self.window)
 
     def curriculum_config(self) -> curriculum_lib.CurriculumConfig:
         return curriculum_lib.CurriculumConfig(mode=self.curriculum, window=self.window,
@@ -135,17 +149,25 @@ class RunConfig:
         return cls(**d)
 
 
+# Mutation gentler than the original's: its swap mutation shuffles 50-90 % of a child's genes,
+# which makes every child a random network; a 1-5 % swap plus uniform noise of 0.02-0.1
+# lets children inherit. Measured on the cpu preset: see README.
+GENTLE_MUTATION = dict(eta0=0.05, eta_decay=0.95, eta_floor=0.01, gamma0=0.1, gamma_decay=0.99,
+                       gamma_floor=0.02)
+
 PRESETS = {
     # The paper: 16 agents, 6 parents, 700 generations of 7,200-step episodes, milestones in
     # the windows of its Figures 5-7.
     "paper": dict(population=16, parents=6, generations=700, episode_steps=7200,
                   episodes_per_agent=1, curriculum="schedule", schedule=(300, 300, 100)),
     # A bare run on a small CPU: shorter episodes, a larger population, done in minutes.
-    "cpu": dict(population=32, parents=8, generations=120, episode_steps=1800,
-                episodes_per_agent=2, curriculum="schedule", schedule=(50, 40, 30), window=20),
+    "cpu": dict(population=32, parents=8, generations=300, episode_steps=1200,
+                episodes_per_agent=2, curriculum="schedule", schedule=(120, 120, 60), window=30,
+                **GENTLE_MUTATION),
     # One GPU: many agents and episodes per generation.
     "gpu": dict(population=1024, parents=64, generations=200, episode_steps=7200,
-                episodes_per_agent=4, curriculum="schedule", schedule=(80, 80, 40), window=20),
+                episodes_per_agent=4, curriculum="schedule", schedule=(80, 80, 40), window=20,
+                **GENTLE_MUTATION),
 }
 
 
@@ -194,9 +216,7 @@ class Trainer:
             self.backend = CpuBackend(self.scene, self.rules_config, threads=config.threads or None)
         n_genes = self.policy_config.n_genes
         if config.strategy == "ga":
-            strategy_config = ga_lib.GAConfig(population=config.population, parents=config.parents,
-                                              crossover=config.crossover,
-                                              plateau_window=config.window)
+            strategy_config = config.ga_config()
         else:
             strategy_config = strategies_lib.ESConfig(population=config.population, sigma=config.sigma,
                                                       learning_rate=config.learning_rate)

@@ -26,7 +26,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-from flax import struct
+from shaper import pytree
 
 # Score tables, in the order the paper trains them (names of shaper.rules' tables).
 MILESTONES: tuple[str, ...] = ("contact", "safe_wall", "goal_box")
@@ -172,7 +172,7 @@ class CurriculumConfig:
             raise ValueError(f"single_table must be a table name, got {self.single_table!r}")
 
 
-@struct.dataclass
+@pytree.dataclass
 class CurriculumState:
     """Where the run is in the curriculum (a pytree).
 

@@ -34,7 +34,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from flax import struct
+from shaper import pytree
 
 from shaper.policy import uniform_genomes
 
@@ -254,7 +254,7 @@ class GAConfig:
             raise ValueError(f"plateau_window must be an integer >= 1, got {self.plateau_window!r}")
 
 
-@struct.dataclass
+@pytree.dataclass
 class GAState:
     """Everything that changes during a GA run (a pytree).
 

@@ -31,9 +31,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
-import optax
-from evosax import algorithms as evosax_algorithms
-from flax import struct
+from shaper import pytree
 
 from shaper.evolve.ga import GA, GAConfig
 
@@ -95,7 +93,7 @@ class ESConfig:
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate!r}")
 
 
-@struct.dataclass
+@pytree.dataclass
 class ESState:
     """An evosax state plus the key its next tell uses (our tell takes no key)."""
 
@@ -171,6 +169,10 @@ def make_strategy(name: str, config: Any = None, n_genes: int = 3100) -> Strateg
         if not isinstance(config, GAConfig):
             raise TypeError(f"strategy 'ga' needs a GAConfig, got {type(config).__name__}")
         return GA(config, n_genes)
+
+    # evosax (and its flax and optax) only when an evosax strategy is asked for.
+    import optax
+    from evosax import algorithms as evosax_algorithms
 
     config = ESConfig() if config is None else config
     if not isinstance(config, ESConfig):

@@ -6,7 +6,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
-from flax import struct
+from shaper import pytree
 
 from shaper import rules
 
@@ -14,7 +14,7 @@ from shaper import rules
 Policy = Callable[[object, jax.Array], jax.Array]
 
 
-@struct.dataclass
+@pytree.dataclass
 class Result:
     """What E episodes of P agents did: scores (P, E) and counts (P, E, len(rules.EVENTS))."""
 

@@ -1,0 +1,53 @@
+"""scripts/bench.py: the cpu part at tiny sizes writes the documented JSON with positive rates."""
+
+import importlib.util
+import json
+import pathlib
+
+import pytest
+
+BENCH = pathlib.Path(__file__).resolve().parent.parent / "scripts" / "bench.py"
+
+
+def _load_bench():
+    spec = importlib.util.spec_from_file_location("bench", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cpu_bench_writes_documented_json(tmp_path, capsys):
+    bench = _load_bench()
+    out = tmp_path / "bench.json"
+    assert bench.main(["--backend", "cpu", "--steps", "60", "--populations", "4", "--repeats", "1",
+                       "--threads", "1", "--studies", "none", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "steps/s" in printed and "ceiling" in printed
+
+    report = json.loads(out.read_text())
+    assert set(report) >= {"machine", "settings", "results"}
+    machine = report["machine"]
+    for key in ("cpu_count", "platform", "jax_devices", "versions"):
+        assert key in machine
+    assert set(machine["versions"]) >= {"mujoco", "mujoco-mjx", "jax"}
+    assert report["settings"]["steps"] == 60 and report["settings"]["populations"] == [4]
+
+    (record,) = report["results"]
+    assert record["backend"] == "cpu"
+    assert record["population"] == 4 and record["threads"] == 1 and record["substeps"] == 2
+    for key in ("steps_per_second", "physics_steps_per_second", "ceiling_steps_per_second",
+                "ratio", "seconds"):
+        assert record[key] > 0, key
+    assert record["physics_steps_per_second"] == pytest.approx(2 * record["steps_per_second"])
+    assert record["ceiling_path"] in bench.CEILING_PATHS
+    assert set(record["ceiling_by_path"]) == set(bench.CEILING_PATHS)
+    assert record["ceiling_steps_per_second"] == max(record["ceiling_by_path"].values())
+    assert "ceiling_sims_not_at_end" not in record
+    assert record["launches"] >= 4  # every episode launched at least once: the sims ran
+
+
+def test_bad_arguments_exit_with_usage_error():
+    bench = _load_bench()
+    with pytest.raises(SystemExit) as e:
+        bench.parse_args(["--populations", "0"])
+    assert e.value.code == 2

@@ -1,0 +1,146 @@
+"""The training loop: determinism, resume, bad input, and that it learns."""
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from shaper import run
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+TINY = dict(population=6, parents=2, generations=4, episode_steps=120, curriculum="schedule",
+            schedule=(2, 1, 1), window=2, checkpoint_every=2)
+
+
+def rows(path):
+    """metrics.csv rows without the wall-clock columns."""
+    skip = {"wall_seconds", "steps_per_second", "physics_steps_per_second"}
+    return [{k: v for k, v in r.items() if k not in skip} for r in run.read_metrics(path / "metrics.csv")]
+
+
+def final(path):
+    with np.load(path / "checkpoints" / "latest.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_same_seed_same_run(tmp_path):
+    config = run.RunConfig(**TINY)
+    run.train(config, tmp_path / "a", progress=False)
+    run.train(config, tmp_path / "b", progress=False)
+    assert rows(tmp_path / "a") == rows(tmp_path / "b")
+    a, b = final(tmp_path / "a"), final(tmp_path / "b")
+    np.testing.assert_array_equal(a["population"], b["population"])
+    champion = json.loads((tmp_path / "a" / "champion.json").read_text())
+    assert champion["generation"] == 4 and champion["run"]["population"] == 6
+    # A milestone switch saved the whole population.
+    assert (tmp_path / "a" / "checkpoints" / "switch_00002.npz").exists()
+    assert (tmp_path / "a" / "scores.png").stat().st_size > 1000
+    other = run.RunConfig(**{**TINY, "seed": 1})
+    run.train(other, tmp_path / "c", progress=False)
+    assert not np.array_equal(final(tmp_path / "c")["population"], a["population"])
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    config = run.RunConfig(**TINY)
+    run.train(config, tmp_path / "whole", progress=False)
+    run.train(config, tmp_path / "cut", progress=False, stop_after=3)
+    # A kill between the metrics row and the checkpoint: the row of generation 3 is there
+    # but the checkpoint is of generation 2. The resume drops the row and redoes it.
+    ckpt = tmp_path / "cut" / "checkpoints"
+    for ext in ("npz", "json"):
+        (ckpt / f"gen_00002.{ext}").replace(ckpt / f"latest.{ext}")
+    assert len(rows(tmp_path / "cut")) == 3
+    run.train(config, tmp_path / "cut", resume=True, progress=False)
+    assert rows(tmp_path / "cut") == rows(tmp_path / "whole")
+    np.testing.assert_array_equal(final(tmp_path / "cut")["population"],
+                                  final(tmp_path / "whole")["population"])
+
+
+def _evolve(*args, **kw):
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "evolve.py"), *args],
+                          capture_output=True, text=True, cwd=ROOT, **kw)
+
+
+def test_kill_9_then_resume(tmp_path):
+    flags = ["--population", "6", "--parents", "2", "--generations", "6", "--episode-steps", "120",
+             "--schedule", "2,2,2", "--window", "2", "--no-progress", "--backend", "cpu"]
+    whole = tmp_path / "whole"
+    assert _evolve(*flags, "--out", str(whole)).returncode == 0
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "evolve.py"), *flags, "--out", str(cut)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        meta = cut / "checkpoints" / "latest.json"
+        if meta.exists() and json.loads(meta.read_text())["generation"] >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = json.loads((cut / "checkpoints" / "latest.json").read_text())["generation"]
+    assert 2 <= done <= 6
+    result = _evolve("--resume", str(cut), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    assert rows(cut) == rows(whole)
+    np.testing.assert_array_equal(final(cut)["population"], final(whole)["population"])
+
+
+@pytest.mark.parametrize("flags, named", [
+    (["--population", "1"], "population=1"),
+    (["--population", "8", "--parents", "8"], "parents=8"),
+    (["--generations", "0"], "generations=0"),
+    (["--crossover", "twopoint"], "crossover='twopoint'"),
+    (["--strategy", "pso"], "strategy='pso'"),
+    (["--schedule", "300,x"], "300,x"),
+    (["--backend", "tpu"], "backend='tpu'"),
+])
+def test_bad_input_one_line_exit_2(tmp_path, flags, named):
+    out = tmp_path / "run"
+    result = _evolve(*flags, "--out", str(out))
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and named in lines[0], result.stderr
+    assert not out.exists()
+
+
+def test_bad_resume_and_out_leave_files_alone(tmp_path):
+    config = run.RunConfig(**TINY)
+    run.train(config, tmp_path / "a", progress=False)
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "a").rglob("*")}
+    result = _evolve("--resume", str(tmp_path / "a"), "--population", "8")
+    assert result.returncode == 2 and "population=6" in result.stderr
+    result = _evolve("--out", str(tmp_path / "a"))
+    assert result.returncode == 2 and "--resume" in result.stderr
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "a").rglob("*")} == before
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "todo.txt").write_text("mine")
+    result = _evolve("--out", str(tmp_path / "notes"))
+    assert result.returncode == 2 and "not a run" in result.stderr
+    assert (tmp_path / "notes" / "todo.txt").read_text() == "mine"
+    result = _evolve("--resume", str(tmp_path / "notes"))
+    assert result.returncode == 2 and "not a run" in result.stderr
+
+
+def test_learns_under_the_contact_table(tmp_path):
+    # A few generations on short episodes, then the champion and the random first population
+    # meet the same held-out launches: the champion scores well above the random agents.
+    import jax
+    config = run.RunConfig(population=16, parents=4, generations=20, episode_steps=600,
+                           episodes_per_agent=2, curriculum="single", single_table="contact",
+                           window=50, **run.GENTLE_MUTATION)
+    trainer, _ = run.train(config, tmp_path / "learn", progress=False)
+    champion = run.load_champion(tmp_path / "learn")
+    random_population = trainer.init().strategy.population
+    keys = jax.random.split(jax.random.key(12345), 6)
+    table = trainer.tables[0]
+    held_out = lambda genomes: np.asarray(trainer.backend.run(
+        trainer.policy, genomes, keys, table, 600).score).mean(axis=1)
+    champion_score = held_out(champion.genome[None])[0]
+    random_scores = held_out(random_population)
+    assert champion_score > np.mean(random_scores) + 100, (champion_score, random_scores)
