@@ -90,8 +90,18 @@ def test_fastest_launches_never_leave_the_arena():
     assert outcomes(result)["launches"] >= 1000
     xz = polygon_xz(full, trace["qpos"])
     g = full.geometry
-    assert np.all(xz[..., 0] > g.wall_left - 0.1) and np.all(xz[..., 0] < g.wall_right + 0.1)
-    assert np.all(xz[..., 1] > g.wall_floor - 0.1) and np.all(xz[..., 1] < g.wall_ceiling + 0.1)
+    # Never outside the walls' outer faces (the 15 m x 8.5 m window)...
+    assert np.all(np.abs(xz[..., 0]) < 7.5) and np.all(np.abs(xz[..., 1]) < 4.25)
+    # ...and a polygon whose centre got past a wall's inner face ended its flight there, in that
+    # control step or the next (contact sensors read the contacts at the start of the last
+    # physics step). Swatted polygons reach 60-70 m/s, 0.3 m a physics step: they stop inside
+    # the 0.5 m wall.
+    past = ((xz[..., 0] < g.wall_left) | (xz[..., 0] > g.wall_right)
+            | (xz[..., 1] < g.wall_floor) | (xz[..., 1] > g.wall_ceiling))
+    walls = [rules.EVENTS.index(e) for e in ("target_wall", "safe_wall", "neutral_wall")]
+    ended = trace["events"][..., walls].sum(-1) > 0
+    ended[..., :-1] |= ended[..., 1:]
+    assert past.sum() > 0 and np.all(ended[past])
     assert outcomes(result)["nan"] == 0
 
 

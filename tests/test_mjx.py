@@ -1,0 +1,101 @@
+"""The mjx backend: the same episodes as the cpu backend, from the same rules.
+
+MJX compiles the scene's episode in about a minute on a 2-core CPU: two compiled programs
+serve every test here (the one-shape scene halves the compile)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from shaper import policy as policy_lib
+from shaper import rules, scene
+from shaper.sim import cpu
+from shaper.sim import mjx as sim_mjx
+
+from helpers import aimed, outcomes
+from shaper.sim.episode import still_policy as still
+
+ARROW = scene.load(shapes=("arrow",))
+CONTACT = rules.table_weights("contact")
+STEPS = 240
+
+
+_MJX = {}
+
+
+def mjx_backend(config):
+    """One backend per rules config, so its compiled episodes are reused."""
+    if config not in _MJX:
+        _MJX[config] = sim_mjx.MjxBackend(ARROW, config)
+    return _MJX[config]
+
+
+def both(config, policy, params, keys, steps=STEPS):
+    c = cpu.CpuBackend(ARROW, config).run(policy, params, keys, CONTACT, steps, record=True)
+    m = mjx_backend(config).run(policy, params, keys, CONTACT, steps, record=True)
+    return c, m
+
+
+@pytest.fixture(scope="module")
+def mixed():
+    """Agents: a still arm, a random network and a poisoned (NaN) network; 2 episodes each."""
+    pc = policy_lib.PolicyConfig()
+    genomes = policy_lib.init_population(pc, jax.random.key(2), 3)
+    genomes = genomes.at[0].set(0.0).at[2].set(jnp.nan)
+    keys = jax.random.split(jax.random.key(9), 2)
+    return both(rules.RulesConfig(), policy_lib.make_policy(pc), genomes, keys)
+
+
+def first_contact(events):
+    arm = events[:, rules.EVENTS.index("arm_contact")]
+    return int(np.argmax(arm)) if arm.any() else len(arm)
+
+
+def test_trajectories_agree_until_first_contact(mixed):
+    (_, tc), (_, tm) = mixed
+    for agent in (0, 1):
+        for ep in range(2):
+            t = min(first_contact(tc["events"][agent, ep]), first_contact(tm["events"][agent, ep]))
+            assert t > 5
+            diff = np.abs(tc["qpos"][agent, ep, :t - 1] - tm["qpos"][agent, ep, :t - 1]).max()
+            assert diff < 1e-3, (agent, ep, t, diff)
+
+
+def test_contact_free_events_identical(mixed):
+    (rc, tc), (rm, tm) = mixed
+    # The still arm's episodes: whatever they hold, both backends agree step by step while
+    # the arm is untouched.
+    for ep in range(2):
+        t = min(first_contact(tc["events"][0, ep]), first_contact(tm["events"][0, ep]))
+        np.testing.assert_array_equal(tc["events"][0, ep, :t], tm["events"][0, ep, :t])
+
+
+def test_nan_isolated_on_both(mixed):
+    (rc, _), (rm, _) = mixed
+    for r in (rc, rm):
+        assert np.all(np.asarray(r.score[2]) == rules.NAN_SCORE)
+        assert np.all(np.asarray(r.count("nan")[2]) == 1)
+        assert np.all(np.asarray(r.count("nan")[:2]) == 0)
+        assert np.all(np.isfinite(np.asarray(r.score[:2])))
+
+
+def test_scripted_goal_shot_same_events_on_both():
+    config = aimed(30.0, 9.5, 0.0, aim_at_target=False)
+    keys = jax.random.split(jax.random.key(0), 1)
+    (rc, tc), (rm, tm) = both(config, still, jnp.zeros((1, 1)), keys)
+    assert outcomes(rc)["goal_box"] >= 1
+    np.testing.assert_array_equal(tc["events"], tm["events"])
+    assert outcomes(rc) == outcomes(rm)
+
+
+def test_mjx_deterministic(mixed):
+    (_, _), (rm, tm) = mixed
+    pc = policy_lib.PolicyConfig()
+    genomes = policy_lib.init_population(pc, jax.random.key(2), 3)
+    genomes = genomes.at[0].set(0.0).at[2].set(jnp.nan)
+    keys = jax.random.split(jax.random.key(9), 2)
+    again = mjx_backend(rules.RulesConfig()).run(
+        policy_lib.make_policy(pc), genomes, keys, CONTACT, STEPS, record=True)
+    np.testing.assert_array_equal(again[1]["events"], tm["events"])
+    np.testing.assert_array_equal(np.asarray(again[0].score), np.asarray(rm.score))

@@ -1,0 +1,110 @@
+"""scripts/plot.py and shaper.plots: score curves of runs, and curriculum against single table."""
+
+import csv
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from shaper import plots, rules
+from shaper.run import RunConfig
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
+import plot as plot_script  # noqa: E402
+
+
+def fake_run(path, seed, curriculum=True, generations=30, population=8):
+    """A run directory with config.json and metrics.csv as the training loop writes them."""
+    rng = np.random.default_rng(seed)
+    path.mkdir(parents=True)
+    if curriculum:
+        config = RunConfig(population=population, parents=2, generations=generations,
+                           curriculum="schedule", schedule=(10, 10, 10), seed=seed)
+        milestones = ["contact"] * 10 + ["safe_wall"] * 10 + ["goal_box"] * 10
+    else:
+        config = RunConfig(population=population, parents=2, generations=generations,
+                           curriculum="single", seed=seed)
+        milestones = ["all"] * generations
+    (path / "config.json").write_text(json.dumps(config.to_json()))
+    names = (["generation", "milestone", "best", "mean"] + [f"n_{e}" for e in rules.EVENTS]
+             + ["switched"])
+    with open(path / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=names)
+        w.writeheader()
+        for g in range(1, generations + 1):
+            counts = {f"n_{e}": int(rng.integers(0, 40)) for e in rules.EVENTS}
+            mean = float(rng.normal(10 * g, 5))
+            w.writerow({"generation": g, "milestone": milestones[g - 1], "best": mean + 50,
+                        "mean": mean, **counts,
+                        "switched": int(g > 1 and milestones[g - 1] != milestones[g - 2])})
+    return path
+
+
+def png_size(path):
+    with Image.open(path) as im:
+        im.verify()
+    with Image.open(path) as im:
+        return im.size
+
+
+def test_one_and_several_runs(tmp_path):
+    a = fake_run(tmp_path / "a", 0)
+    b = fake_run(tmp_path / "b", 1, curriculum=False)
+    assert plot_script.main([str(a), "--out", str(tmp_path / "one.png")]) == 0
+    assert png_size(tmp_path / "one.png") == (800, 400)
+    assert plot_script.main([str(a), str(b), "--out", str(tmp_path / "docs" / "two.png")]) == 0
+    w, h = png_size(tmp_path / "docs" / "two.png")
+    assert w == 800 and h > 600  # stacked panels
+
+
+def test_compare_groups(tmp_path):
+    cur = [fake_run(tmp_path / f"c{s}", s) for s in range(3)]
+    single = [fake_run(tmp_path / f"s{s}", 10 + s, curriculum=False) for s in range(2)]
+    spec = lambda label, runs: f"{label}:" + ",".join(map(str, runs))
+    for band in ("minmax", "std"):
+        out = tmp_path / f"fig8_{band}.png"
+        assert plot_script.main(["--compare", spec("curriculum", cur), spec("single", single),
+                                 "--band", band, "--out", str(out)]) == 0
+        assert png_size(out)[0] > 0
+    assert plot_script.main(["--compare", spec("curriculum", cur), "--metric", "best",
+                             "--out", str(tmp_path / "best.png")]) == 0
+
+
+def test_table_metric_recomputes_scores_from_counts(tmp_path):
+    run = fake_run(tmp_path / "r", 3, population=8)
+    g, v = plots.metric_curve(run, "all")
+    with open(run / "metrics.csv") as f:
+        row = next(csv.DictReader(f))
+    points = sum(float(row[f"n_{e}"]) * rules.TABLES["all"].get(e, 0.0) for e in rules.EVENTS)
+    assert g[0] == 1 and v[0] == pytest.approx(points / 8)
+    # Runs of different lengths compare over the generations they share.
+    short = fake_run(tmp_path / "short", 4, generations=20)
+    generation, values = plots.group_curves([run, short], "mean")
+    assert values.shape == (2, 20) and generation[-1] == 20
+
+
+def test_bad_arguments_exit_2(tmp_path, capsys):
+    a = fake_run(tmp_path / "a", 0)
+    assert plot_script.main(["--compare", "nolabel", "--out", str(tmp_path / "x.png")]) == 2
+    assert plot_script.main([str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
+    assert plot_script.main([str(a), "--out", str(tmp_path / "x.svg")]) == 2
+    assert plot_script.main(["--compare", f"a:{a}", "--metric", "nope",
+                             "--out", str(tmp_path / "x.png")]) == 2
+    assert "nope" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_plots_a_real_run(tmp_path):
+    from shaper import run
+    config = RunConfig(population=4, parents=2, generations=3, episode_steps=120,
+                       curriculum="schedule", schedule=(1, 1, 1), backend="cpu")
+    run.train(config, tmp_path / "run", progress=False)
+    assert plot_script.main([str(tmp_path / "run"), "--out", str(tmp_path / "scores.png")]) == 0
+    assert png_size(tmp_path / "scores.png") == (800, 400)
+    assert plot_script.main(["--compare", f"curriculum:{tmp_path / 'run'}",
+                             "--out", str(tmp_path / "fig8.png")]) == 0
+    generation, values = plots.metric_curve(tmp_path / "run", "contact")
+    assert list(generation) == [1, 2, 3] and np.isfinite(values).all()
