@@ -7,6 +7,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import mjx
 
 from shaper import rules
@@ -14,13 +15,26 @@ from shaper import scene as scene_lib
 from shaper.sim import episode as episode_lib
 
 
+def population_mesh(devices=None) -> Mesh:
+    """A 1-D mesh named 'population' over `devices` (default: every device of every process;
+    after jax.distributed.initialize that spans all hosts)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.array(devices), ("population",))
+
+
 class MjxBackend:
-    """Runs episodes of a scene on whatever device JAX uses (a GPU where there is one)."""
+    """Runs episodes of a scene on whatever devices JAX uses (GPUs where there are).
+
+    The agents' axis is sharded over `mesh` (default: all devices); episodes of an agent stay
+    on its device. With one device the sharding is a no-op, and results do not depend on the
+    number of devices."""
 
     name = "mjx"
 
-    def __init__(self, scene: scene_lib.Scene, config: rules.RulesConfig = rules.RulesConfig()):
+    def __init__(self, scene: scene_lib.Scene, config: rules.RulesConfig = rules.RulesConfig(),
+                 mesh: Mesh | None = None):
         self.scene, self.config = scene, config
+        self.mesh = population_mesh() if mesh is None else mesh
         self.consts = rules.make_consts(scene)
         self.model = mjx.put_model(scene.model)
         self.ids = scene.ids
@@ -83,6 +97,10 @@ class MjxBackend:
     # ------------------------------------------------------------------ batched
     @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
     def _run(self, policy, steps, record, params, keys, table):
+        n_agents = jax.tree.leaves(params)[0].shape[0]
+        if n_agents % self.mesh.size == 0:
+            shard = NamedSharding(self.mesh, PartitionSpec("population"))
+            params = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, shard), params)
         starts, placement = jax.vmap(self._start)(keys)
         one = functools.partial(self._episode, policy, steps, record)
         per_agent = jax.vmap(one, in_axes=(None, 0, None))          # episodes share the agent
