@@ -3,6 +3,8 @@
 import importlib.util
 import json
 import pathlib
+import subprocess
+import sys
 
 import pytest
 
@@ -16,16 +18,19 @@ def _load_bench():
     return module
 
 
-def test_cpu_bench_writes_documented_json(tmp_path, capsys):
+def test_cpu_bench_writes_documented_json(tmp_path):
     bench = _load_bench()
     out = tmp_path / "bench.json"
-    assert bench.main(["--backend", "cpu", "--steps", "60", "--populations", "4", "--repeats", "1",
-                       "--threads", "1", "--studies", "none", "--json", str(out)]) == 0
-    printed = capsys.readouterr().out
-    assert "steps/s" in printed and "ceiling" in printed
+    # A subprocess: bench.py sets JAX's global compilation-cache options.
+    run = subprocess.run([sys.executable, str(BENCH), "--backend", "cpu", "--steps", "60",
+                          "--populations", "4", "--repeats", "1", "--threads", "1",
+                          "--studies", "none", "--json", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "steps/s" in run.stdout and "ceiling" in run.stdout
 
     report = json.loads(out.read_text())
-    assert set(report) >= {"machine", "settings", "results"}
+    assert set(report) >= {"machine", "settings", "results"} and report["complete"]
     machine = report["machine"]
     for key in ("cpu_count", "platform", "jax_devices", "versions"):
         assert key in machine

@@ -125,7 +125,15 @@ class CpuBackend:
             arrays["geom_pos"][np.ix_(sims, ids.shape_geoms)] = self._shape_offsets[shape]
 
     def run(self, policy, params, keys, table, steps: int, record: bool = False):
-        """Same contract as MjxBackend.run: E episodes (keys (E,)) for each of P agents."""
+        """Same contract as MjxBackend.run: E episodes (keys (E,)) for each of P agents.
+
+        The per-step rules run on the host CPU even where JAX has a GPU: each step's call is
+        small, and a device round trip per step would cost more than it computes."""
+        with jax.default_device(jax.devices("cpu")[0]):
+            params = jax.device_put(params, jax.devices("cpu")[0])
+            return self._run(policy, params, keys, table, steps, record)
+
+    def _run(self, policy, params, keys, table, steps, record):
         n_agents = jax.tree.leaves(params)[0].shape[0]
         n_eps = keys.shape[0]
         nsim = n_agents * n_eps

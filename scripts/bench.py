@@ -1,0 +1,582 @@
+#!/usr/bin/env python3
+"""Measure simulation throughput: the cpu backend against its open-loop ceiling, and MJX.
+
+    python scripts/bench.py --json bench-cpu.json            # cpu backend (default without a GPU)
+    python scripts/bench.py --backend mjx --json bench-gpu.json
+    python scripts/bench.py --steps 60 --populations 4 --repeats 1 --studies none   # smoke test
+
+A "step" is one control step (1/120 s) of one simulation; each is `substeps` physics steps
+(mj_step calls). Throughputs are summed over every simulation running at once:
+steps_per_second = simulations x control steps / wall seconds.
+
+cpu records: CpuBackend.run with the paper's 28-100-3 linear network (random genomes) and the
+rules, E=1 episode per agent, timed after a warm-up call; beside each, the open-loop ceiling
+for the same model, simulations and threads: C MuJoCo stepping with fixed ctrl and no rules,
+by the fastest of Batch.step in a loop (one call per control step, as the backend does),
+Batch.rollout and mujoco.rollout.Rollout (both in chunks of --rollout-chunk control steps).
+
+mjx records: "bare" is jit(scan(vmap(mjx.step))) over N copies of the scene's data, no rules;
+"episode" is MjxBackend.run (policy and rules) for N = P agents x E episodes. compile_seconds
+is the first call minus the steady-state median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.metadata
+import json
+import os
+import pathlib
+import platform
+import statistics
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+
+CPU_POPULATIONS = (16, 64, 256)
+MJX_SIZES_CPU = (16, 64, 256)
+MJX_SIZES_GPU = (1024, 4096, 16384, 65536)
+CEILING_PATHS = ("batch.step", "batch.rollout", "rollout")
+STUDIES = ("shapes", "substeps")
+STUDY_SUBSTEPS = (1, 2, 4)
+STUDY_SHAPES = ("arrow",)
+SCORE_TABLE = "all"
+
+
+def log(msg: str):
+    print(f"bench: {msg}", flush=True)
+
+
+def int_list(text: str) -> tuple:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated integers, e.g. 16,64") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: give one or more integers >= 1")
+    return values
+
+
+def name_list(choices):
+    def parse(text: str) -> tuple:
+        names = tuple(v.strip() for v in text.split(",") if v.strip())
+        if names == ("none",):
+            return ()
+        bad = [n for n in names if n not in choices]
+        if bad or not names:
+            raise argparse.ArgumentTypeError(f"{text!r}: choose from {', '.join(choices)} (or none)")
+        return names
+    return parse
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--backend", choices=("auto", "cpu", "mjx", "all"), default="auto",
+                   help="auto: cpu on a CPU-only machine, all where JAX sees a GPU")
+    p.add_argument("--json", help="write the results to this file")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (median)")
+    p.add_argument("--seed", type=int, default=0)
+    cpu = p.add_argument_group("cpu backend")
+    cpu.add_argument("--steps", type=int, default=2400, help="control steps per timed run")
+    cpu.add_argument("--populations", type=int_list, default=CPU_POPULATIONS,
+                     help="agents (one episode each)")
+    cpu.add_argument("--threads", type=int_list, default=None,
+                     help="thread counts, e.g. 1,2 (default: the cores this process may use)")
+    cpu.add_argument("--studies", type=name_list(STUDIES), default=STUDIES,
+                     help="extra runs at the largest population: shapes (arrow only against all "
+                          "five), substeps (1, 2, 4); 'none' for neither")
+    cpu.add_argument("--ceiling-paths", type=name_list(CEILING_PATHS), default=CEILING_PATHS,
+                     help="open-loop paths to time; the ceiling is the fastest")
+    cpu.add_argument("--rollout-chunk", type=int, default=120,
+                     help="control steps per rollout call (bounds the recorded trajectory's memory)")
+    mjx_ = p.add_argument_group("mjx backend")
+    mjx_.add_argument("--sizes", type=int_list, default=None,
+                      help=f"simulations per call (default: {','.join(map(str, MJX_SIZES_CPU))} on "
+                           f"CPU, {','.join(map(str, MJX_SIZES_GPU))} on GPU)")
+    mjx_.add_argument("--mjx-steps", type=int, default=200, help="control steps per MJX call")
+    mjx_.add_argument("--mjx-episodes", type=int, default=1,
+                      help="episodes per agent in MJX episode runs (agents = size / episodes)")
+    mjx_.add_argument("--mjx-kinds", type=name_list(("bare", "episode")), default=("bare", "episode"))
+    cache = p.add_argument_group("compilation cache")
+    cache.add_argument("--cache-dir", default=None,
+                       help="JAX persistent cache (default: $JAX_COMPILATION_CACHE_DIR or "
+                            "~/.cache/shaper/jax)")
+    cache.add_argument("--no-cache", action="store_true",
+                       help="no persistent compilation cache: measure cold compiles")
+    args = p.parse_args(argv)
+    for name in ("repeats", "steps", "mjx_steps", "mjx_episodes", "rollout_chunk"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')}={getattr(args, name)}: must be >= 1")
+    if not args.ceiling_paths:
+        p.error("--ceiling-paths: give at least one path")
+    return args
+
+
+# ----------------------------------------------------------------------------- setup
+
+def configure_cache(args) -> str | None:
+    """Turn JAX's persistent compilation cache on (every compile is stored) or off."""
+    import jax
+    if args.no_cache:
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    path = args.cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR") or "~/.cache/shaper/jax"
+    path = str(pathlib.Path(path).expanduser())
+    jax.config.update("jax_enable_compilation_cache", True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def _cpu_model() -> str | None:
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
+def machine_info() -> dict:
+    import jax
+    import mujoco
+    from shaper.sim.cpu import default_threads
+    devices = jax.devices()
+    return {
+        "cpu_count": os.cpu_count(),
+        "usable_cores": default_threads(),
+        "cpu_model": _cpu_model(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "jax_backend": jax.default_backend(),
+        "jax_devices": [str(d) for d in devices],
+        "device_kind": devices[0].device_kind,
+        "versions": {"mujoco": mujoco.__version__, "mujoco-mjx": _version("mujoco-mjx"),
+                     "jax": jax.__version__, "jaxlib": _version("jaxlib"),
+                     "numpy": _version("numpy")},
+    }
+
+
+def has_gpu() -> bool:
+    import jax
+    return jax.default_backend() != "cpu"
+
+
+def make_agents(population: int, episodes: int, seed: int):
+    """The paper's network, `population` random genomes (P, G) and `episodes` keys (E,)."""
+    import jax
+    from shaper import policy as policy_lib
+    config = policy_lib.PolicyConfig()
+    k_pop, k_eps = jax.random.split(jax.random.key(seed))
+    params = policy_lib.init_population(config, k_pop, population)
+    keys = jax.random.split(k_eps, episodes)
+    return policy_lib.make_policy(config), jax.block_until_ready(params), keys
+
+
+def timed(fn, repeats: int):
+    """Call fn() `repeats` times, blocking on what it returns. Returns (seconds, last return)."""
+    import jax
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return times, out
+
+
+# ----------------------------------------------------------------------------- cpu backend
+
+def ceiling_batch_step(b, arrays, model, substeps: int, steps: int, repeats: int):
+    """The backend's own Batch from the model's default state, ctrl 0, one Batch.step(nstep=
+    substeps) per control step in a Python loop: the backend's stepping without its rules."""
+    def run():
+        b.reset()
+        arrays["geom_pos"][:] = model.geom_pos
+        arrays["ctrl"][:] = 0.0
+        for _ in range(steps):
+            b.step(nstep=substeps)
+        return arrays["time"].copy()
+    return timed(run, repeats)
+
+
+def ceiling_batch_rollout(b, arrays, model, substeps: int, steps: int, chunk: int, repeats: int):
+    """The same Batch through Batch.rollout, `chunk` control steps per call, recording qpos."""
+    import numpy as np
+    nsim = arrays["qpos"].shape[0]
+    sizes = [chunk] * (steps // chunk) + ([steps % chunk] if steps % chunk else [])
+    buffers = {n * substeps: {"qpos": np.empty((nsim, n * substeps, model.nq))} for n in set(sizes)}
+
+    def run():
+        b.reset()
+        arrays["geom_pos"][:] = model.geom_pos
+        arrays["ctrl"][:] = 0.0
+        for n in sizes:
+            b.rollout(nstep=n * substeps, record=("qpos",), out=buffers[n * substeps])
+        return arrays["time"].copy()
+    return timed(run, repeats)
+
+
+def ceiling_rollout(model, nsim: int, threads: int, substeps: int, steps: int, chunk: int,
+                    repeats: int):
+    """mujoco.rollout.Rollout(nthread=threads): nsim copies of the default state, ctrl 0,
+    `chunk` control steps per call, each chunk starting from the last one's final state."""
+    import mujoco
+    import numpy as np
+    from mujoco import rollout as mj_rollout
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    datas = [mujoco.MjData(model) for _ in range(max(threads, 1))]
+    mujoco.mj_resetData(model, datas[0])
+    start = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, datas[0], start, spec)
+    start = np.tile(start, (nsim, 1))
+    sizes = [chunk] * (steps // chunk) + ([steps % chunk] if steps % chunk else [])
+    buffers = {n * substeps: (np.zeros((nsim, n * substeps, model.nu)),
+                              np.empty((nsim, n * substeps, start.shape[1])),
+                              np.empty((nsim, n * substeps, model.nsensordata))) for n in set(sizes)}
+    models = [model] * nsim  # skip_checks wants one model per rollout
+    with mj_rollout.Rollout(nthread=threads) as pool:
+        def run():
+            state0 = start.copy()
+            for n in sizes:
+                control, state, sensordata = buffers[n * substeps]
+                pool.rollout(models, datas, state0, control, nstep=n * substeps, state=state,
+                             sensordata=sensordata, skip_checks=True)
+                state0 = state[:, -1].copy()
+            return state0[:, 0]  # mjSTATE_FULLPHYSICS starts with the time
+        return timed(run, repeats)
+
+
+def measure_cpu(scene, threads: int, population: int, args) -> dict:
+    """One cpu-backend record: real episodes and, beside them, the open-loop ceiling."""
+    import jax
+    import numpy as np
+    from shaper import rules
+    from shaper.scene import CONTROL_DT
+    from shaper.sim.cpu import CpuBackend
+    cpu = jax.devices("cpu")[0]
+    substeps = scene.physics.substeps
+    record = {"backend": "cpu", "kind": "episode", "population": population, "episodes": 1,
+              "sims": population, "threads": threads, "shapes": list(scene.shapes),
+              "substeps": substeps, "steps": args.steps}
+    # The rules' jitted call runs on the host CPU even where JAX's default device is a GPU.
+    with jax.default_device(cpu):
+        policy, params, keys = make_agents(population, 1, args.seed)
+        params, keys = jax.device_put((params, keys), cpu)
+        t0 = time.perf_counter()
+        backend = CpuBackend(scene, rules.RulesConfig(), threads=threads)
+        table = rules.table_weights(SCORE_TABLE)
+        jax.block_until_ready(backend.run(policy, params, keys, table, min(args.steps, 10)))
+        record["warmup_seconds"] = time.perf_counter() - t0
+        times, result = timed(lambda: backend.run(policy, params, keys, table, args.steps),
+                              args.repeats)
+    seconds = statistics.median(times)
+    sims_steps = population * args.steps
+    record.update(seconds=seconds, times=times, steps_per_second=sims_steps / seconds,
+                  physics_steps_per_second=sims_steps * substeps / seconds, **_evidence(result))
+
+    b, arrays = backend._batch(population)
+    paths, short = {}, {}
+    for path in args.ceiling_paths:
+        if path == "batch.step":
+            t, clocks = ceiling_batch_step(b, arrays, scene.model, substeps, args.steps,
+                                           args.repeats)
+        elif path == "batch.rollout":
+            t, clocks = ceiling_batch_rollout(b, arrays, scene.model, substeps, args.steps,
+                                              args.rollout_chunk, args.repeats)
+        else:
+            t, clocks = ceiling_rollout(scene.model, population, threads, substeps, args.steps,
+                                        args.rollout_chunk, args.repeats)
+        paths[path] = sims_steps / statistics.median(t)
+        # A simulation that stopped stepping (a warning, a reset) would flatter the ceiling.
+        behind = int(np.sum(np.abs(clocks - args.steps * CONTROL_DT) > 0.5 * CONTROL_DT / substeps))
+        if behind:
+            short[path] = behind
+    best = max(paths, key=paths.get)
+    record.update(ceiling_steps_per_second=paths[best], ceiling_path=best,
+                  ceiling_physics_steps_per_second=paths[best] * substeps,
+                  ceiling_by_path=paths, ratio=record["steps_per_second"] / paths[best])
+    if short:
+        record["ceiling_sims_not_at_end"] = short
+    return record
+
+
+def _evidence(result) -> dict:
+    """What the timed episodes did, to show they ran: launches and blown-up episodes."""
+    import numpy as np
+    from shaper import rules
+    counts = np.asarray(result.counts)
+    return {"launches": int(counts[..., rules.EVENTS.index("launches")].sum()),
+            "nan_episodes": int((counts[..., rules.EVENTS.index("nan")] > 0).sum())}
+
+
+def cpu_plan(args):
+    """(population, shapes, substeps) of every cpu record, each measured once."""
+    from shaper import scene as scene_lib
+    default = scene_lib.Physics().substeps
+    plan = [(p, scene_lib.SHAPES, default) for p in args.populations]
+    top = max(args.populations)
+    if "shapes" in args.studies:
+        plan += [(top, STUDY_SHAPES, default), (top, scene_lib.SHAPES, default)]
+    if "substeps" in args.studies:
+        plan += [(top, scene_lib.SHAPES, s) for s in STUDY_SUBSTEPS]
+    seen, unique = set(), []
+    for item in plan:
+        if item not in seen:
+            seen.add(item)
+            unique.append(item)
+    return unique
+
+
+def run_cpu(args, report) -> None:
+    """Append cpu records to report["results"]."""
+    from shaper import scene as scene_lib
+    from shaper.sim.cpu import default_threads
+    threads = args.threads or (default_threads(),)
+    scenes = {}
+    for population, shapes, substeps in cpu_plan(args):
+        key = (shapes, substeps)
+        if key not in scenes:
+            scenes[key] = scene_lib.load(dataclasses.replace(scene_lib.Physics(), substeps=substeps),
+                                         shapes=shapes)
+        for t in threads:
+            log(f"cpu: population {population}, {t} threads, {len(shapes)} shapes, "
+                f"{substeps} substeps, {args.steps} steps x {args.repeats} ...")
+            r = measure_cpu(scenes[key], t, population, args)
+            log(f"cpu: {r['steps_per_second']:,.0f} steps/s ({r['physics_steps_per_second']:,.0f} "
+                f"physics), ceiling {r['ceiling_steps_per_second']:,.0f} by {r['ceiling_path']} "
+                f"({r['ratio']:.0%}); warm-up {r['warmup_seconds']:.1f} s")
+            report["results"].append(r)
+            write_report(report, args)
+
+
+# ----------------------------------------------------------------------------- mjx
+
+def _memory(device) -> dict:
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    if not stats or "peak_bytes_in_use" not in stats:
+        return {}
+    return {"peak_bytes_in_use": int(stats["peak_bytes_in_use"])}
+
+
+def _is_oom(error: Exception) -> bool:
+    text = str(error).lower()
+    return "resource_exhausted" in text or "out of memory" in text or isinstance(error, MemoryError)
+
+
+def mjx_bare(scene, sims: int, args) -> dict:
+    """jit(scan of K = mjx_steps x substeps steps of vmap(mjx.step)) over `sims` datas."""
+    import jax
+    import numpy as np
+    from mujoco import mjx
+    substeps = scene.physics.substeps
+    nstep = args.mjx_steps * substeps
+    model = mjx.put_model(scene.model)
+    data0 = mjx.make_data(scene.model)
+    rates = jax.random.uniform(jax.random.key(args.seed), (sims, scene.model.nu), minval=-1.0,
+                               maxval=1.0) * scene.physics.max_joint_rate
+    # Fixed random joint-rate commands: the arms move, the polygon falls from its XML place.
+    datas = jax.vmap(lambda ctrl: data0.replace(ctrl=ctrl))(rates)
+    datas = jax.block_until_ready(datas)
+    step = jax.vmap(mjx.step, in_axes=(None, 0))
+
+    def run(m, d):
+        d, _ = jax.lax.scan(lambda d, _: (step(m, d), None), d, None, length=nstep)
+        return d.qpos
+
+    compiled = {}
+
+    def call():
+        # The first call traces and compiles (ahead of time, to read the executable's memory
+        # needs); later calls reuse it, as jax.jit's own cache would.
+        if "run" not in compiled:
+            compiled["run"] = jax.jit(run).lower(model, datas).compile()
+        return compiled["run"](model, datas)
+
+    record = _time_first_and_steady(call, sims * args.mjx_steps, substeps, args.repeats)
+    qpos = np.asarray(record.pop("last"))
+    record["nan_sims"] = int((~np.isfinite(qpos).all(axis=-1)).sum())
+    record.update(_executable_memory(compiled["run"], sims))
+    return record
+
+
+def _executable_memory(compiled, sims: int) -> dict:
+    """Device bytes one call of a compiled executable needs: arguments, outputs and scratch."""
+    try:
+        m = compiled.memory_analysis()
+        total = (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+                 - m.alias_size_in_bytes)
+    except Exception:  # not every backend reports it
+        return {}
+    return {"executable_bytes": int(total), "executable_bytes_per_sim": total / sims}
+
+
+def mjx_episode(scene, sims: int, args) -> dict:
+    """MjxBackend.run for sims = P agents x E episodes of --mjx-steps control steps."""
+    import jax
+    from shaper import rules
+    from shaper.sim.mjx import MjxBackend
+    episodes = args.mjx_episodes
+    if sims % episodes:
+        raise ValueError(f"size {sims} is not a multiple of --mjx-episodes={episodes}")
+    policy, params, keys = make_agents(sims // episodes, episodes, args.seed)
+    backend = MjxBackend(scene, rules.RulesConfig())
+    table = jax.numpy.asarray(rules.table_weights(SCORE_TABLE))
+    record = _time_first_and_steady(
+        lambda: backend.run(policy, params, keys, table, args.mjx_steps),
+        sims * args.mjx_steps, scene.physics.substeps, args.repeats)
+    record.update(population=sims // episodes, episodes=episodes, **_evidence(record.pop("last")))
+    return record
+
+
+def _time_first_and_steady(call, sim_steps: int, substeps: int, repeats: int) -> dict:
+    """First call (compile + run) and the median of `repeats` more; rates from the median."""
+    first = timed(call, 1)[0][0]
+    times, out = timed(call, repeats)
+    seconds = statistics.median(times)
+    return {"first_call_seconds": first, "compile_seconds": max(first - seconds, 0.0),
+            "seconds": seconds, "times": times, "steps_per_second": sim_steps / seconds,
+            "physics_steps_per_second": sim_steps * substeps / seconds, "last": out}
+
+
+def run_mjx(args, cache_dir, report) -> None:
+    """Append mjx records to report["results"], size by size (bare, then episode, per size)."""
+    import jax
+    from shaper import scene as scene_lib
+    device = jax.devices()[0]
+    sizes = args.sizes or (MJX_SIZES_GPU if has_gpu() else MJX_SIZES_CPU)
+    scene = scene_lib.load()
+    peak = _memory(device).get("peak_bytes_in_use", 0)
+    for sims in sorted(sizes):
+        for kind in args.mjx_kinds:
+            log(f"mjx {kind}: {sims} sims, {args.mjx_steps} control steps x "
+                f"{scene.physics.substeps} substeps, {args.repeats} repeats ...")
+            # bare runs on the default device; episodes shard agents over all of them.
+            record = {"backend": "mjx", "kind": kind, "sims": sims, "device": device.device_kind,
+                      "devices": 1 if kind == "bare" else len(jax.devices()),
+                      "substeps": scene.physics.substeps, "steps": args.mjx_steps,
+                      "shapes": list(scene.shapes), "compilation_cache": cache_dir is not None}
+            try:
+                measure = mjx_bare if kind == "bare" else mjx_episode
+                record.update(measure(scene, sims, args))
+                log(f"mjx {kind}: {record['steps_per_second']:,.0f} steps/s "
+                    f"({record['physics_steps_per_second']:,.0f} physics), compile "
+                    f"{record['compile_seconds']:.1f} s")
+            except Exception as e:  # an out-of-memory size (or any failure) is recorded, not fatal
+                record["error"] = f"{type(e).__name__}: {str(e)[:2000]}"
+                record["out_of_memory"] = _is_oom(e)
+                log(f"mjx {kind}: {sims} sims failed: {record['error'][:300]}")
+            memory = _memory(device)
+            if memory:
+                # JAX's peak is the process's since it started and cannot be reset: it measures
+                # this record only where this record raised it.
+                record.update(memory)
+                record["peak_set_here"] = memory["peak_bytes_in_use"] > peak
+                if record["peak_set_here"] and "error" not in record:
+                    record["peak_bytes_per_sim"] = memory["peak_bytes_in_use"] / sims
+                peak = max(peak, memory["peak_bytes_in_use"])
+            report["results"].append(record)
+            write_report(report, args)
+            jax.clear_caches()  # drop this size's executables before the next, larger one
+
+
+# ----------------------------------------------------------------------------- report
+
+def summary(results) -> dict:
+    """Relative costs of the cpu studies: shapes and substeps, at the same population."""
+    out = {}
+    cpu = [r for r in results if r["backend"] == "cpu"]
+    by = {(r["population"], tuple(r["shapes"]), r["substeps"], r["threads"]): r for r in cpu}
+    from shaper import scene as scene_lib
+    default = scene_lib.Physics().substeps
+    for (p, shapes, sub, t), r in by.items():
+        full = by.get((p, scene_lib.SHAPES, default, t))
+        if full is None or r is full:
+            continue
+        if shapes == STUDY_SHAPES and sub == default:
+            out[f"five_shapes_time_factor_p{p}_t{t}"] = (
+                r["steps_per_second"] / full["steps_per_second"])
+        if shapes == scene_lib.SHAPES and sub != default:
+            out[f"substeps_{sub}_over_{default}_steps_per_second_p{p}_t{t}"] = (
+                r["steps_per_second"] / full["steps_per_second"])
+    return out
+
+
+def print_table(results):
+    head = (f"{'backend':<7} {'kind':<7} {'sims':>6} {'thr':>3} {'shp':>3} {'sub':>3} "
+            f"{'steps/s':>12} {'physics/s':>12} {'ceiling/s':>12} {'ratio':>6} {'path':<13} "
+            f"{'compile s':>9} {'B/sim':>9}")
+    print(head)
+    print("-" * len(head))
+    for r in results:
+        if "error" in r:
+            print(f"{r['backend']:<7} {r['kind']:<7} {r['sims']:>6}  error: {r['error'][:80]}")
+            continue
+        num = lambda k, f="{:,.0f}": f.format(r[k]) if r.get(k) is not None else "-"
+        r = {**r, "bytes_per_sim": r.get("peak_bytes_per_sim", r.get("executable_bytes_per_sim"))}
+        print(f"{r['backend']:<7} {r['kind']:<7} {r['sims']:>6} {r.get('threads', '-'):>3} "
+              f"{len(r['shapes']):>3} {r['substeps']:>3} {num('steps_per_second'):>12} "
+              f"{num('physics_steps_per_second'):>12} {num('ceiling_steps_per_second'):>12} "
+              f"{num('ratio', '{:.0%}'):>6} {r.get('ceiling_path', '-'):<13} "
+              f"{num('compile_seconds', '{:.1f}'):>9} {num('bytes_per_sim'):>9}")
+    print("steps: control steps (1/120 s) of one simulation, summed over simulations; "
+          "physics = steps x substeps; B/sim: device memory per simulation (peak where JAX "
+          "reports one, else the executable's needs)", flush=True)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    cache_dir = configure_cache(args)
+    backend = args.backend
+    if backend == "auto":
+        backend = "all" if has_gpu() else "cpu"
+    machine = machine_info()
+    settings = {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()},
+                "backend": backend, "compilation_cache_dir": cache_dir,
+                "score_table": SCORE_TABLE, "policy": "28-100-3 linear, genomes uniform in [-1, 1]",
+                "ceiling_state": "model defaults, ctrl 0 (no rules, no relaunches)",
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    log(f"{machine['cpu_count']} cpus ({machine['usable_cores']} usable), jax on "
+        f"{machine['device_kind']}, load average {machine['load_average']}; backend {backend}")
+    report = {"machine": machine, "settings": settings, "results": [], "summary": {}}
+    if backend in ("cpu", "all"):
+        run_cpu(args, report)
+    if backend in ("mjx", "all"):
+        run_mjx(args, cache_dir, report)
+    machine["load_average_after"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    report["summary"] = summary(report["results"])
+    print_table(report["results"])
+    for k, v in report["summary"].items():
+        print(f"{k}: {v:.3f}")
+    write_report(report, args, final=True)
+    return 0
+
+
+def write_report(report, args, final: bool = False):
+    """Write the JSON (after every record too, so a run cut short keeps what it measured)."""
+    if not args.json:
+        return
+    path = pathlib.Path(args.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    report["complete"] = final
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2) + "\n")
+    tmp.replace(path)
+    if final:
+        log(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
