@@ -89,6 +89,8 @@ def build_config(args):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    from shaper.cache import enable_compilation_cache
+    enable_compilation_cache()
     from shaper import run
     try:
         preset, config = build_config(args)

@@ -176,10 +176,22 @@ class Evaluation:
         return {"agents": len(rows), "outcomes": shares,
                 "arm_contacts_per_flight": float(contacts.sum() / flights), "mean_score": scores}
 
+    def launch_of_flight(self):
+        """(shape, aim), each (E, K): the launch of each flight, read from an agent that flew it;
+        raises RuntimeError unless every agent that flew a counted flight met that launch."""
+        flown = self.end != ENDS.index("nan")
+        who = np.argmax(flown, axis=0)                      # (E, K) the first agent that flew it
+        pick = lambda x: np.take_along_axis(x, who[None], axis=0)[0]
+        shape, aim = pick(self.shape), pick(self.aim)
+        same = (self.shape == shape) & np.isclose(self.aim, aim)
+        if not (same | ~flown)[:, self.counted].all():
+            raise RuntimeError("agents met different launches in the same held-out flight")
+        return shape, aim
+
     def launches(self) -> dict:
         """What the counted flights were: sides, shapes, angle and height ranges."""
-        shape = self.shape[0][self.counted]
-        aim = np.rad2deg(self.aim[0][self.counted])
+        shape, aim = self.launch_of_flight()
+        shape, aim = shape[self.counted], np.rad2deg(aim[self.counted])
         right = np.broadcast_to(self.fires_right[:, None], self.counted.shape)[self.counted]
         # Elevation above horizontal, whichever way the cannon fires.
         elevation = np.where(right, aim, 180.0 - aim)
@@ -270,19 +282,8 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
     result = Evaluation(config=config, agents=agents, counted=counted, fires_right=fires_right,
                         cannon_height=height, physics=physics, shapes=backend.scene.shapes,
                         checkpoint=checkpoint, **out)
-    _check_same_launches(result)
+    result.launch_of_flight()  # every policy faced the same flights
     return result
-
-
-def _check_same_launches(result: Evaluation):
-    """Every agent met the same launch in each counted flight (that it flew: not after a blow-up)."""
-    flown = result.end != ENDS.index("nan")
-    for name in ("shape", "aim"):
-        x = getattr(result, name)
-        ref = x[np.argmax(flown, axis=0), np.arange(x.shape[1])[:, None], np.arange(x.shape[2])]
-        same = np.isclose(x, ref[None]) | ~flown
-        if not same[:, result.counted].all():
-            raise RuntimeError(f"agents met different launches ({name}) in the same flight")
 
 
 def format_table(report: dict) -> str:
@@ -322,3 +323,20 @@ def missing_coverage(report: dict) -> list:
     gaps += [f"no {s} flights" for s, n in l["shapes"].items() if n == 0]
     return gaps
 
+
+
+def evaluate_checkpoint(checkpoint, config: EvalConfig = EvalConfig(), substeps: int | None = None,
+                        log=None) -> Evaluation:
+    """Evaluate a checkpoint's champion (None: only the baselines) under its own RunConfig's
+    physics, rules and network; `substeps` overrides the physics step (a finer re-check)."""
+    from shaper.run import RunConfig, load_champion
+    champion, run_config = None, RunConfig()
+    if checkpoint is not None:
+        loaded = load_champion(checkpoint)
+        champion, run_config = loaded.genome, loaded.config
+    physics = run_config.physics()
+    if substeps is not None:
+        physics = dataclasses.replace(physics, substeps=int(substeps))
+    return evaluate(config, champion, physics=physics, rules_config=run_config.rules_config(),
+                    policy_config=run_config.policy_config(),
+                    checkpoint=None if checkpoint is None else str(checkpoint), log=log)

@@ -1,7 +1,9 @@
-"""Plots of runs: score curves with milestone windows (the paper's Figures 5-8)."""
+"""Plots of runs: score curves with milestone windows (the paper's Figures 5-7), and
+curriculum against single-table runs over several seeds (Figure 8)."""
 
 from __future__ import annotations
 
+import json
 import pathlib
 
 import numpy as np
@@ -26,7 +28,7 @@ def load_curves(run_dir) -> dict:
     return out
 
 
-def shade_milestones(ax, generation, milestone):
+def shade_milestones(ax, generation, milestone, alpha: float = 1.0):
     """Shade each milestone's window of generations and label it."""
     if len(generation) == 0:
         return
@@ -34,27 +36,134 @@ def shade_milestones(ax, generation, milestone):
     for i in range(1, len(milestone) + 1):
         if i == len(milestone) or milestone[i] != milestone[start]:
             lo, hi = generation[start] - 0.5, generation[i - 1] + 0.5
-            ax.axvspan(lo, hi, color=MILESTONE_COLOURS.get(milestone[start], "#eeeeee"), zorder=0)
+            ax.axvspan(lo, hi, color=MILESTONE_COLOURS.get(milestone[start], "#eeeeee"), zorder=0,
+                       alpha=alpha)
             ax.text((lo + hi) / 2, 1.0, milestone[start].replace("_", " "), ha="center", va="bottom",
                     transform=ax.get_xaxis_transform(), fontsize=8)
             start = i
 
 
-def scores_png(run_dir, path, title: str | None = None):
-    """Best and mean score per generation of one run, milestone windows shaded."""
-    plt = _pyplot()
-    c = load_curves(run_dir)
-    fig, ax = plt.subplots(figsize=(8, 4), dpi=100)
-    shade_milestones(ax, c["generation"], c["milestone"])
-    ax.plot(c["generation"], c["best"], label="best", color="#c0392b", lw=1.2)
-    ax.plot(c["generation"], c["mean"], label="mean", color="#2c3e50", lw=1.2)
+def _draw_scores(ax, curves: dict, title: str):
+    shade_milestones(ax, curves["generation"], curves["milestone"])
+    ax.plot(curves["generation"], curves["best"], label="best", color="#c0392b", lw=1.2)
+    ax.plot(curves["generation"], curves["mean"], label="mean", color="#2c3e50", lw=1.2)
     ax.set_xlabel("generation")
     ax.set_ylabel("episode score (active table)")
-    ax.set_title(title or pathlib.Path(run_dir).name, pad=14)
+    ax.set_title(title, pad=14)
     ax.legend(loc="lower right")
     ax.grid(alpha=0.3)
+
+
+def _save(fig, path):
+    """Write atomically: the training loop refreshes a run's plot while others may read it."""
+    plt = _pyplot()
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    tmp = pathlib.Path(path).with_suffix(".tmp.png")
+    tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp)
     plt.close(fig)
     tmp.replace(path)
+
+
+def scores_png(run_dir, path, title: str | None = None):
+    """Best and mean score per generation of one run, milestone windows shaded."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4), dpi=100)
+    _draw_scores(ax, load_curves(run_dir), title or pathlib.Path(run_dir).name)
+    _save(fig, path)
+
+
+def runs_png(run_dirs, path, titles=None):
+    """scores_png of several runs, one panel each, stacked (the paper's Figures 5-7)."""
+    run_dirs = [pathlib.Path(r) for r in run_dirs]
+    if len(run_dirs) == 1:
+        return scores_png(run_dirs[0], path, None if titles is None else titles[0])
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(run_dirs), 1, figsize=(8, 3.2 * len(run_dirs)), dpi=100,
+                             sharex=True, squeeze=False)
+    for i, (ax, run_dir) in enumerate(zip(axes[:, 0], run_dirs)):
+        _draw_scores(ax, load_curves(run_dir), titles[i] if titles else run_dir.name)
+        if i < len(run_dirs) - 1:
+            ax.set_xlabel("")
+    _save(fig, path)
+
+
+# ------------------------------------------------------------------ curriculum against single table
+
+METRICS = ("best", "mean")  # and any score table's name: see metric_curve
+
+
+def metric_curve(run_dir, metric: str):
+    """(generation, value) arrays of one run.
+
+    metric: "best" or "mean", the logged episode scores under the table active at the time
+    (not comparable across runs with different curricula); or a score table's name, e.g.
+    "all": the population's mean episode score under that table, recomputed from the logged
+    event counts, so that runs trained under different tables compare on one scale."""
+    from shaper import rules
+    c = load_curves(run_dir)
+    if metric in METRICS:
+        return c["generation"], c[metric]
+    if metric not in rules.TABLES:
+        raise ValueError(f"metric={metric!r}: choose one of {METRICS + tuple(rules.TABLES)}")
+    from shaper.run import read_metrics
+    run_dir = pathlib.Path(run_dir)
+    rows = read_metrics(run_dir / "metrics.csv")
+    config = json.loads((run_dir / "config.json").read_text())
+    episodes = int(config.get("population", 1)) * int(config.get("episodes_per_agent", 1))
+    counts = np.array([[float(r[f"n_{e}"]) for e in rules.EVENTS] for r in rows]).reshape(-1, len(rules.EVENTS))
+    return c["generation"], counts @ rules.table_weights(metric) / episodes
+
+
+def group_curves(run_dirs, metric: str):
+    """(generation (G,), values (runs, G)) over the generations every run of the group has."""
+    curves = [metric_curve(r, metric) for r in run_dirs]
+    common = curves[0][0]
+    for g, _ in curves[1:]:
+        common = np.intersect1d(common, g)
+    values = np.stack([v[np.isin(g, common)] for g, v in curves])
+    return common, values
+
+
+def compare_png(groups: dict, path, metric: str = "all", band: str = "minmax",
+                title: str | None = None):
+    """Mean over each group's runs (e.g. seeds) per generation, with a band of their spread
+    (band "minmax" or "std"): curriculum against single-table runs (the paper's Figure 8).
+
+    groups: {label: [run_dir, ...]}. Milestone windows are shaded where every run of the first
+    group with a curriculum switched at the same generations."""
+    if band not in ("minmax", "std"):
+        raise ValueError(f"band={band!r}: choose 'minmax' or 'std'")
+    if not groups or any(len(runs) == 0 for runs in groups.values()):
+        raise ValueError("give at least one run directory per group")
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.2), dpi=100)
+    for runs in groups.values():
+        milestones = [load_curves(r) for r in runs]
+        if len(set(milestones[0]["milestone"])) > 1 and all(
+                np.array_equal(m["milestone"], milestones[0]["milestone"]) for m in milestones):
+            shade_milestones(ax, milestones[0]["generation"], milestones[0]["milestone"], alpha=0.45)
+            break
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (label, runs) in enumerate(groups.items()):
+        generation, values = group_curves(runs, metric)
+        mean = values.mean(axis=0)
+        if band == "std":
+            lo, hi = mean - values.std(axis=0), mean + values.std(axis=0)
+        else:
+            lo, hi = values.min(axis=0), values.max(axis=0)
+        colour = colours[i % len(colours)]
+        ax.plot(generation, mean, color=colour, lw=1.4, label=f"{label} (mean of {len(runs)})")
+        ax.fill_between(generation, lo, hi, color=colour, alpha=0.2, lw=0,
+                        label=f"{label}: {'min-max' if band == 'minmax' else '+-1 std'}")
+    if metric in METRICS:
+        ylabel = f"{metric} episode score (active table)"
+    else:
+        ylabel = f"population mean score, '{metric}' table"
+    ax.set_xlabel("generation")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title or " vs ".join(groups), pad=14)
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+    _save(fig, path)

@@ -59,8 +59,10 @@ def choose_gl(order=GL_BACKENDS, probe=probe_gl, env=None, log=None) -> str:
     loaded. Raises GLUnavailable, naming what is missing, when no platform works."""
     env = os.environ if env is None else env
     log = log or (lambda line: print(line, file=sys.stderr))
-    if "mujoco" in sys.modules or env.get("MUJOCO_GL"):
-        return env.get("MUJOCO_GL", "glfw")
+    if env.get("MUJOCO_GL"):
+        return env["MUJOCO_GL"]
+    if env is os.environ and "mujoco" in sys.modules:
+        return "glfw"  # too late to choose: mujoco loaded its default
     failed = {}
     for platform in order:
         why = probe(platform)
@@ -73,7 +75,7 @@ def choose_gl(order=GL_BACKENDS, probe=probe_gl, env=None, log=None) -> str:
         failed[platform] = why
     raise GLUnavailable("no headless OpenGL for MuJoCo: "
                         + "; ".join(f"MUJOCO_GL={p}: {w}" for p, w in failed.items())
-                        + ". Install one of those packages, or set MUJOCO_GL yourself.")
+                        + ". Install what is missing, or set MUJOCO_GL to a platform that works.")
 
 
 # ----------------------------------------------------------------------------- settings
@@ -221,17 +223,30 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
                    rules_config=config.rules_config(), table=table)
 
 
-def fly(subject: Subject, steps: int, threads: int | None = None) -> dict:
-    """Fly the subject's episodes on the CPU backend; the per-step trace (see CpuBackend.run)."""
+def fly(subject: Subject, steps: int, threads: int | None = None):
+    """Fly the subject's episodes on the CPU backend. Returns (trace, scene): the per-step
+    trace of CpuBackend.run(record=True) and the scene it flew in."""
     from shaper import rules
     from shaper.evaluate import cached_backend
     backend = cached_backend("cpu", subject.physics, subject.rules_config, threads)
     _, trace = backend.run(subject.policy, subject.params, subject.keys,
                            rules.table_weights(subject.table), steps, record=True)
-    return trace
+    return trace, backend.scene
 
 
 # ----------------------------------------------------------------------------- drawing
+
+def check_camera(name: str, model=None) -> str:
+    """`name` if the model (default: models/shaper.xml) has such a camera, else ValueError."""
+    import mujoco
+    if model is None:
+        from shaper import scene as scene_lib
+        model = mujoco.MjModel.from_xml_path(str(scene_lib.MODEL_PATH))
+    names = [model.camera(i).name for i in range(model.ncam)]
+    if name not in names:
+        raise ValueError(f"camera={name!r}: the model has {names}")
+    return name
+
 
 class Replayer:
     """Draws the scene at any recorded control step. Owns a copy of the model, since the shapes'
@@ -245,12 +260,7 @@ class Replayer:
         width, height = (int(v) for v in size)
         glob = self.model.vis.global_
         glob.offwidth, glob.offheight = max(glob.offwidth, width), max(glob.offheight, height)
-        try:
-            self.model.camera(camera)
-        except KeyError:
-            names = [self.model.camera(i).name for i in range(self.model.ncam)]
-            raise ValueError(f"camera={camera!r}: the model has {names}") from None
-        self.camera = camera
+        self.camera = check_camera(camera, self.model)
         self.data = mujoco.MjData(self.model)
         self.renderer = mujoco.Renderer(self.model, height, width)
         n = len(scene.shapes)
@@ -339,19 +349,18 @@ def panel_lines(label: str, table: str, info: dict, p: int, e: int, t: int) -> l
             f"last event: {event}"]
 
 
-def frames(subject: Subject, trace: dict, video: VideoConfig, replayer: Replayer | None = None,
-           scene=None) -> np.ndarray:
-    """(frames, rows * height, cols * width, 3) uint8: the panels of `subject`, side by side."""
-    if replayer is None:
-        from shaper import scene as scene_lib
-        replayer = Replayer(scene or scene_lib.load(subject.physics), video.size, video.camera)
+def frames(subject: Subject, trace: dict, scene, video: VideoConfig,
+           last_only: bool = False) -> np.ndarray:
+    """(frames, rows * height, cols * width, 3) uint8: the panels of `subject` side by side,
+    from the trace `fly` returned (with its scene). last_only: just the last frame."""
+    replayer = Replayer(scene, video.size, video.camera)
     width, height = (int(v) for v in video.size)
     n = len(subject.panels)
     cols = math.ceil(math.sqrt(n))
     rows = math.ceil(n / cols)
     place = trace["placement"]
     info = overlay_text(trace, subject.table)
-    steps = video.frame_steps
+    steps = video.frame_steps[-1:] if last_only else video.frame_steps
     out = np.full((len(steps), rows * height, cols * width, 3), 24, np.uint8)
     for i, t in enumerate(steps):
         # The shape and aim recorded at step t are those after any relaunch at t, while qpos
@@ -365,7 +374,17 @@ def frames(subject: Subject, trace: dict, video: VideoConfig, replayer: Replayer
                 image = annotate(image, panel_lines(label, subject.table, info, p, e, int(t)))
             r, c = divmod(k, cols)
             out[i, r * height:(r + 1) * height, c * width:(c + 1) * width] = image
+    replayer.close()
     return out
+
+
+def check_out(path, width: int, height: int):
+    """Raise ValueError unless `path` names a format we write, at a frame size it takes."""
+    suffix = pathlib.Path(path).suffix.lower()
+    if suffix not in FORMATS:
+        raise ValueError(f"out={str(path)!r}: end it in one of {FORMATS}")
+    if suffix == ".mp4" and (width % 2 or height % 2):
+        raise ValueError(f"H.264 needs even frame sizes, got {width}x{height}: choose an even --size")
 
 
 def write(path, images: np.ndarray, fps: float):
@@ -375,14 +394,10 @@ def write(path, images: np.ndarray, fps: float):
     import mediapy
     path = pathlib.Path(path)
     suffix = path.suffix.lower()
-    if suffix not in FORMATS:
-        raise ValueError(f"out={str(path)!r}: end it in one of {FORMATS}")
+    check_out(path, images.shape[2], images.shape[1])
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".png":
         mediapy.write_image(path, images[-1])
         return
-    if suffix == ".mp4" and (images.shape[1] % 2 or images.shape[2] % 2):
-        raise ValueError(f"H.264 needs even frame sizes, got {images.shape[2]}x{images.shape[1]}: "
-                         "choose an even --size")
     mediapy.set_ffmpeg(imageio_ffmpeg.get_ffmpeg_exe())
     mediapy.write_video(path, images, fps=fps, codec="gif" if suffix == ".gif" else "h264")

@@ -382,6 +382,7 @@ class Champion:
     config: RunConfig
     score: float
     generation: int
+    table: str          # the score table of its last generation
 
     def policy(self):
         return policy_lib.make_policy(self.config.policy_config())
@@ -412,7 +413,8 @@ def load_champion(path) -> Champion:
         else:
             raise UsageError(f"{str(path)!r} holds no genome or population")
     return Champion(genome=np.asarray(genome, np.float32), config=config,
-                    score=float(meta.get("score", math.nan)), generation=int(meta.get("generation", -1)))
+                    score=float(meta.get("score", math.nan)), generation=int(meta.get("generation", -1)),
+                    table=meta.get("table") or meta.get("milestone") or "all")
 
 
 # ---------------------------------------------------------------------------------- metrics

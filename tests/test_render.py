@@ -97,7 +97,8 @@ def test_script_writes_mp4_gif_and_png(tmp_path, capsys):
     assert render_script.main(common + ["--out", str(tmp_path / "a.mp4")]) == 0
     video = mp4_frames(tmp_path / "a.mp4")
     assert video.shape == (5, 90, 320, 3)                       # 0.5 s at 10 fps, 2 panels
-    assert np.abs(video[-1].astype(int) - video[0].astype(int)).mean() > 1  # the arms move
+    moved = np.abs(video[-1].astype(int) - video[0].astype(int)).sum(-1) > 60
+    assert moved.sum() > 50                                     # the random arms move
     assert render_script.main(common + ["--out", str(tmp_path / "a.gif")]) == 0
     with Image.open(tmp_path / "a.gif") as gif:
         assert gif.n_frames == 5 and gif.size == (320, 90)

@@ -1,0 +1,82 @@
+#!/usr/bin/env python3
+"""Evaluate a champion against random weights and a still arm on held-out flights.
+
+    python scripts/evaluate.py --checkpoint runs/x                   # 1,000 flights each
+    python scripts/evaluate.py --checkpoint runs/x --substeps 8 --json eval.json   # finer physics
+    python scripts/evaluate.py --flights 200                         # the baselines alone
+
+Every policy flies the same flights: held-out episodes (never training's keys) whose launches
+the rules draw up front, the first K flights of each counted. Prints per policy the share of
+flights ending at each outcome, arm contacts per flight and the mean score per flight under
+every score table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+
+
+def parse_args(argv=None):
+    from shaper.evaluate import BACKENDS, EvalConfig
+    d = EvalConfig()
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--checkpoint", help="run directory, champion.json or a checkpoint .json "
+                   "(default: none, the baselines alone)")
+    p.add_argument("--flights", type=int, default=d.flights, help="flights per agent")
+    p.add_argument("--flights-per-episode", type=int, default=d.flights_per_episode,
+                   help="the first K flights of each held-out episode are counted")
+    p.add_argument("--random-genomes", type=int, default=d.random_genomes,
+                   help="random-weight agents averaged into the random baseline")
+    p.add_argument("--seed", type=int, default=d.seed, help="picks the held-out flights")
+    p.add_argument("--substeps", type=int, help="physics steps per control step "
+                   "(default: the checkpoint's)")
+    p.add_argument("--backend", choices=BACKENDS, default=d.backend)
+    p.add_argument("--episodes-per-run", type=int, default=d.episodes_per_run,
+                   help="episodes per backend call (bounds the per-step trace's memory)")
+    p.add_argument("--threads", type=int, help="cpu backend threads (default: all cores)")
+    p.add_argument("--json", help="also write the report to this file")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from shaper.cache import enable_compilation_cache
+    enable_compilation_cache()
+    from shaper import evaluate
+    from shaper.run import UsageError
+    try:
+        config = evaluate.EvalConfig(
+            flights=args.flights, seed=args.seed, flights_per_episode=args.flights_per_episode,
+            random_genomes=args.random_genomes, episodes_per_run=args.episodes_per_run,
+            backend=args.backend, threads=args.threads)
+        if args.substeps is not None and args.substeps < 1:
+            raise ValueError(f"--substeps={args.substeps}: must be >= 1")
+        log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+        t0 = time.perf_counter()
+        result = evaluate.evaluate_checkpoint(args.checkpoint, config, args.substeps, log=log)
+    except (UsageError, ValueError) as e:
+        print(f"evaluate.py: error: {e}", file=sys.stderr)
+        return 2
+    report = result.to_json()
+    report["wall_seconds"] = round(time.perf_counter() - t0, 1)
+    print(evaluate.format_table(report))
+    for gap in evaluate.missing_coverage(report):
+        print(f"note: {gap}: give more --flights")
+    if args.json:
+        path = pathlib.Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=1) + "\n")
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

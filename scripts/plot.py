@@ -1,0 +1,77 @@
+#!/usr/bin/env python3
+"""Plot SHAPER runs as PNG.
+
+    python scripts/plot.py runs/a --out docs/scores.png          # best and mean per generation,
+    python scripts/plot.py runs/a runs/b --out runs.png           # milestones shaded (Figs 5-7)
+    python scripts/plot.py --compare curriculum:runs/c0,runs/c1 single:runs/s0,runs/s1 \\
+        --out fig8.png                                            # mean and spread over seeds (Fig 8)
+
+--compare plots --metric per generation: by default "all", the population's mean episode score
+under the 'all' table recomputed from the logged event counts, which compares runs trained under
+different tables on one scale; "best" and "mean" are the logged scores under the active table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("runs", nargs="*", help="run directories (each holds metrics.csv)")
+    p.add_argument("--compare", nargs="+", metavar="LABEL:RUN,RUN",
+                   help="groups of runs (e.g. seeds) to compare: mean and spread per group")
+    p.add_argument("--metric", default="all",
+                   help="--compare: best, mean, or a score table (contact, safe_wall, goal_box, all)")
+    p.add_argument("--band", choices=("minmax", "std"), default="minmax", help="--compare spread")
+    p.add_argument("--title")
+    p.add_argument("--out", required=True, help="PNG file")
+    return p.parse_args(argv)
+
+
+def parse_groups(specs) -> dict:
+    """['label:run1,run2', ...] -> {label: [run1, run2]}."""
+    groups = {}
+    for spec in specs:
+        label, sep, runs = spec.partition(":")
+        runs = [r for r in runs.split(",") if r]
+        if not sep or not label or not runs:
+            raise ValueError(f"--compare {spec!r}: write LABEL:RUN[,RUN...]")
+        if label in groups:
+            raise ValueError(f"--compare: label {label!r} given twice")
+        groups[label] = runs
+    return groups
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from shaper import plots
+    try:
+        if bool(args.runs) == bool(args.compare):
+            raise ValueError("give run directories, or --compare groups (not both)")
+        if pathlib.Path(args.out).suffix.lower() != ".png":
+            raise ValueError(f"--out {args.out!r}: plots are PNG files")
+        groups = parse_groups(args.compare) if args.compare else {"": args.runs}
+        for run in (r for runs in groups.values() for r in runs):
+            if not (pathlib.Path(run) / "metrics.csv").exists():
+                raise ValueError(f"{run!r} is not a run directory: it has no metrics.csv")
+        if args.compare:
+            plots.compare_png(groups, args.out, metric=args.metric, band=args.band,
+                              title=args.title)
+        else:
+            plots.runs_png(args.runs, args.out, titles=None if args.title is None else
+                           [args.title] * len(args.runs))
+    except ValueError as e:
+        print(f"plot.py: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
