@@ -161,8 +161,8 @@ PRESETS = {
     "paper": dict(population=16, parents=6, generations=700, episode_steps=7200,
                   episodes_per_agent=1, curriculum="schedule", schedule=(300, 300, 100)),
     # A bare run on a small CPU: shorter episodes, a larger population, done in minutes.
-    "cpu": dict(population=32, parents=8, generations=300, episode_steps=1200,
-                episodes_per_agent=2, curriculum="schedule", schedule=(120, 120, 60), window=30,
+    "cpu": dict(population=32, parents=8, generations=600, episode_steps=1200,
+                episodes_per_agent=2, curriculum="schedule", schedule=(250, 250, 100), window=50,
                 **GENTLE_MUTATION),
     # One GPU: many agents and episodes per generation.
     "gpu": dict(population=1024, parents=64, generations=200, episode_steps=7200,

@@ -99,12 +99,13 @@ def test_ga_doubles_rates_exactly_when_the_mean_plateaus():
     assert fired == [window - 1, 2 * window - 1]
     for g, ((eta, gamma), (eta_after, gamma_after), boost) in enumerate(rows):
         if g in fired:
-            assert eta_after == pytest.approx(min(2 * eta, 1.0))
-            assert gamma_after == pytest.approx(2 * gamma)
+            assert eta_after == pytest.approx(min(2 * eta, 0.9))
+            assert gamma_after == pytest.approx(min(2 * gamma, 0.01))
         else:
             assert (eta_after, gamma_after) == (eta, gamma)
-    # Eta is capped at 1: at the first doubling eta was 0.9 * 0.95**4 ~ 0.73 -> 1.0.
-    assert rows[window - 1][1][0] == pytest.approx(1.0)
+    # Capped at the starting rates: eta was 0.9 * 0.95**4 ~ 0.73 -> 0.9; gamma 0.01 * 0.9**4
+    # ~ 0.0066 -> 0.01.
+    assert rows[window - 1][1] == pytest.approx((0.9, 0.01))
 
 
 def test_ga_does_not_double_while_the_mean_rises():

@@ -374,7 +374,8 @@ class GA:
     @partial(jax.jit, static_argnums=0)
     def tell(self, population: jax.Array, fitness: jax.Array, state: GAState) -> GAState:
         """Record the scores (P,) of `population` (P, G) (higher is better) and apply the
-        doubling rule: eta <- min(2 eta, 1), gamma <- 2 gamma when the mean score plateaued."""
+        doubling rule: eta <- min(2 eta, eta0), gamma <- min(2 gamma, gamma0) when the mean score
+        plateaued."""
         self._check_population(population)
         cfg = self.config
         population = jnp.asarray(population, jnp.float32)
@@ -385,8 +386,10 @@ class GA:
 
         history, count = record(state.mean_history, state.history_count, mean)
         double = plateaued(history, count, cfg.plateau_window, cfg.plateau_gain)
-        eta = jnp.where(double, jnp.minimum(2.0 * state.eta, 1.0), state.eta)
-        gamma = jnp.where(double, 2.0 * state.gamma, state.gamma)
+        # Doubling never lifts a rate above where it started: repeated plateaus (common with
+        # noisy, negative scores) would otherwise grow the noise without bound.
+        eta = jnp.where(double, jnp.minimum(2.0 * state.eta, cfg.eta0), state.eta)
+        gamma = jnp.where(double, jnp.minimum(2.0 * state.gamma, cfg.gamma0), state.gamma)
 
         top = jnp.argmax(ranked)
         improved = ranked[top] > state.best_fitness
