@@ -60,21 +60,33 @@ def unflatten(config: PolicyConfig, genome):
     return layers
 
 
-def forward(config: PolicyConfig, genome, obs):
-    """Network outputs (3,) for one genome (G,) and observation (28,)."""
-    act = ACTIVATIONS[config.activation]
-    x = obs
-    for w, b in unflatten(config, genome):
-        x = act(x @ w + (0.0 if b is None else b))
-    return x
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """policy(genome, obs) -> joint-rate commands (3,) in the control range.
+
+    `prepare(genome) -> layers` and `apply(layers, obs)` split the call, so a backend that
+    steps in Python can unflatten the genomes once per episode rather than every step."""
+
+    config: PolicyConfig
+
+    def prepare(self, genome):
+        return unflatten(self.config, genome)
+
+    def apply(self, layers, obs):
+        act = ACTIVATIONS[self.config.activation]
+        x = obs
+        for w, b in layers:
+            x = act(x @ w + (0.0 if b is None else b))
+        out = x * self.config.output_scale
+        return jnp.clip(out, -self.config.max_rate, self.config.max_rate)
+
+    def __call__(self, genome, obs):
+        return self.apply(self.prepare(genome), obs)
 
 
-def make_policy(config: PolicyConfig):
+def make_policy(config: PolicyConfig) -> Policy:
     """policy(genome, obs) -> joint-rate commands in the control range."""
-    def policy(genome, obs):
-        out = forward(config, genome, obs) * config.output_scale
-        return jnp.clip(out, -config.max_rate, config.max_rate)
-    return policy
+    return Policy(config)
 
 
 def uniform_genomes(key, size: int, n_genes: int):

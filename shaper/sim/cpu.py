@@ -9,6 +9,7 @@ another: on a small CPU the cost of a jitted call grows with the number of array
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 
@@ -51,7 +52,6 @@ class CpuBackend:
         self._batches = {}
         episode, pool, _, _ = rules.reset_episode(config, self.consts, jax.random.key(0))
         _, self._unravel_episode = ravel_pytree(episode)
-        _, self._unravel_launch = ravel_pytree(jax.tree.map(lambda x: x[0], pool))
         n = len(scene.shapes)
         home = scene.geometry.shape_home
         # geom_pos of every shape geom when shape s is in play: (S, S, 3).
@@ -88,14 +88,14 @@ class CpuBackend:
         zeros = jnp.zeros(len(rules.EVENTS))
         out = jax.vmap(jax.vmap(lambda r, ep, c: self._pack_out(r, ep, zeros, c)))(resets, episodes, ctrl)
         packed = jax.vmap(jax.vmap(lambda ep: ravel_pytree(ep)[0]))(episodes)
-        pool = jax.vmap(jax.vmap(lambda l: ravel_pytree(l)[0]))(pool)
         return packed, pool, out, placement
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
     def _step(self, policy, params, table, packed, pool, qpos, qvel, sensordata):
-        def one(p, flat, q, v, s, pool_flat):
+        # The pool stays a Launch of (E, L) leaves: each simulation gathers its one launch,
+        # rather than unpacking the whole pool every step.
+        def one(p, flat, q, v, s, launches):
             episode = self._unravel_episode(flat)
-            launches = jax.vmap(self._unravel_launch)(pool_flat)
             episode, reset, events, ctrl = episode_lib.control_step(
                 self.config, self.consts, policy, p, table, episode, launches, q, v, s)
             return ravel_pytree(episode)[0], self._pack_out(reset, episode, events, ctrl)
@@ -131,6 +131,10 @@ class CpuBackend:
         small, and a device round trip per step would cost more than it computes."""
         with jax.default_device(jax.devices("cpu")[0]):
             params = jax.device_put(params, jax.devices("cpu")[0])
+            if hasattr(policy, "prepare"):
+                # Unflatten the genomes once, not at every control step.
+                params = jax.jit(jax.vmap(policy.prepare))(params)
+                policy = _Prepared(policy)
             return self._run(policy, params, keys, table, steps, record)
 
     def _run(self, policy, params, keys, table, steps, record):
@@ -187,6 +191,16 @@ class CpuBackend:
                  for k, v in trace.items()}
         trace["placement"] = jax.tree.map(np.asarray, placement)
         return result, trace
+
+
+@dataclasses.dataclass(frozen=True)
+class _Prepared:
+    """A policy called with prepared (unflattened) parameters."""
+
+    policy: object
+
+    def __call__(self, layers, obs):
+        return self.policy.apply(layers, obs)
 
 
 def _per_agent(f, params, per_sim):
