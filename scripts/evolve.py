@@ -12,7 +12,6 @@ change no file.
 from __future__ import annotations
 
 import argparse
-import os
 import pathlib
 import sys
 import time

@@ -457,7 +457,3 @@ def advance(config: RulesConfig, consts: Consts, table, episode: Episode, view: 
     reset = launch_reset(consts, new_launch, relaunch, revive=~alive)
     return episode, reset, events
 
-
-def action(consts: Consts, outputs, max_rate):
-    """Joint-rate commands (3,) from the network's outputs, clipped to the control range."""
-    return jnp.clip(outputs, -max_rate, max_rate)
