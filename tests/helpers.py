@@ -1,6 +1,5 @@
 """Scripted policies and launches for tests."""
 
-import dataclasses
 
 import jax.numpy as jnp
 import numpy as np

@@ -1,7 +1,6 @@
 """The training loop: determinism, resume, bad input, and that it learns."""
 
 import json
-import os
 import pathlib
 import signal
 import subprocess
