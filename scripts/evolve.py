@@ -78,8 +78,9 @@ def build_config(args):
         given["curriculum"] = "single"
     if args.resume is not None:
         return None, given
-    backend = run.resolve_backend(given.get("backend", "auto")) if given.get("backend", "auto") in run.BACKENDS else None
-    preset = args.preset or ("gpu" if backend == "mjx" else "cpu")
+    backend = given.get("backend", "auto")  # an unknown one is named by RunConfig below
+    preset = args.preset or ("gpu" if backend in run.BACKENDS and run.resolve_backend(backend) == "mjx"
+                             else "cpu")
     if preset not in run.PRESETS:
         raise run.UsageError(f"--preset={preset!r}: choose one of {tuple(run.PRESETS)}")
     settings = {**run.PRESETS[preset], **given}

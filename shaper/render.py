@@ -11,7 +11,6 @@ from __future__ import annotations
 import copy
 import ctypes.util
 import dataclasses
-import json
 import math
 import os
 import pathlib
@@ -143,15 +142,6 @@ class Subject:
     table: str
 
 
-def _checkpoint_meta(path) -> tuple[pathlib.Path, dict]:
-    """The JSON of a checkpoint, resolved as shaper.run.load_champion resolves it."""
-    path = pathlib.Path(path)
-    if path.is_dir():
-        path = path / "champion.json"
-    path = path.with_suffix(".json")
-    return path, (json.loads(path.read_text()) if path.exists() else {})
-
-
 def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: str = "episodes",
             seed: int = 0, table: str | None = None) -> Subject:
     """Choose what to fly. policy: champion (needs `checkpoint`), random or still; default:
@@ -185,8 +175,7 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
     if checkpoint is not None:
         champion = load_champion(checkpoint)
         config = champion.config
-        path, meta = _checkpoint_meta(checkpoint)
-        last_table = meta.get("table") or meta.get("milestone")
+        path, last_table = champion.path, champion.table
     if policy == "still":
         if agents > 1:
             raise UsageError("still arms are all alike: use --grid-of episodes")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -269,24 +270,20 @@ class Trainer:
         result = self.backend.run(self.policy, population, keys, table, self.config.episode_steps)
         return self._finish_jit(state, population, result.score, result.counts)
 
-    @property
+    @functools.cached_property
     def _finish_jit(self):
-        if not hasattr(self, "_finish_compiled"):
-            self._finish_compiled = jax.jit(self._finish)
-        return self._finish_compiled
+        return jax.jit(self._finish)
 
-    @property
+    @functools.cached_property
     def _step_jit(self):
-        if not hasattr(self, "_step_compiled"):
-            def generation(state, k_ask, keys):
-                population, strategy_state = self.strategy.ask(k_ask, state.strategy)
-                state = dataclasses.replace(state, strategy=strategy_state)
-                table = self.tables[state.curriculum.milestone]
-                episode, _, _ = self.backend._run(self.policy, self.config.episode_steps, False,
-                                                  population, keys, table)
-                return self._finish(state, population, episode.score, episode.counts)
-            self._step_compiled = jax.jit(generation)
-        return self._step_compiled
+        def generation(state, k_ask, keys):
+            population, strategy_state = self.strategy.ask(k_ask, state.strategy)
+            state = dataclasses.replace(state, strategy=strategy_state)
+            table = self.tables[state.curriculum.milestone]
+            episode, _, _ = self.backend._run(self.policy, self.config.episode_steps, False,
+                                              population, keys, table)
+            return self._finish(state, population, episode.score, episode.counts)
+        return jax.jit(generation)
 
     @property
     def steps_per_generation(self) -> int:
@@ -383,6 +380,7 @@ class Champion:
     score: float
     generation: int
     table: str          # the score table of its last generation
+    path: pathlib.Path  # the .json it was loaded from (its .npz lies beside it)
 
     def policy(self):
         return policy_lib.make_policy(self.config.policy_config())
@@ -414,7 +412,7 @@ def load_champion(path) -> Champion:
             raise UsageError(f"{str(path)!r} holds no genome or population")
     return Champion(genome=np.asarray(genome, np.float32), config=config,
                     score=float(meta.get("score", math.nan)), generation=int(meta.get("generation", -1)),
-                    table=meta.get("table") or meta.get("milestone") or "all")
+                    table=meta.get("table") or meta.get("milestone") or "all", path=path)
 
 
 # ---------------------------------------------------------------------------------- metrics
@@ -500,8 +498,7 @@ def train(config: RunConfig, out, resume: bool = False, progress: bool = True,
         _atomic_write(out / "metrics.csv", buf.getvalue().encode())
     else:
         ckpt_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_write(out / "config.json", json.dumps(
-            {**config.to_json()}, indent=1).encode())
+        _atomic_write(out / "config.json", json.dumps(config.to_json(), indent=1).encode())
         with open(out / "metrics.csv", "w", newline="") as f:
             csv.DictWriter(f, fieldnames=names).writeheader()
         state = trainer.init()

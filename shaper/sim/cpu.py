@@ -133,7 +133,7 @@ class CpuBackend:
             params = jax.device_put(params, jax.devices("cpu")[0])
             if hasattr(policy, "prepare"):
                 # Unflatten the genomes once, not at every control step.
-                params = jax.jit(jax.vmap(policy.prepare))(params)
+                params = _prepare(policy, params)
                 policy = _Prepared(policy)
             return self._run(policy, params, keys, table, steps, record)
 
@@ -191,6 +191,12 @@ class CpuBackend:
                  for k, v in trace.items()}
         trace["placement"] = jax.tree.map(np.asarray, placement)
         return result, trace
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _prepare(policy, genomes):
+    """Every agent's layers from its genome, (P, G) -> per-layer (P, ...); compiled once."""
+    return jax.vmap(policy.prepare)(genomes)
 
 
 @dataclasses.dataclass(frozen=True)
