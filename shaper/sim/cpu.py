@@ -76,13 +76,17 @@ class CpuBackend:
             episode.launch.shape[None].astype(jnp.float32), episode.launch.angle[None],
             events.astype(jnp.float32)])
 
-    @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-    def _start(self, policy, n_agents, params, keys, qpos, qvel, sensordata):
-        """Episode starts (shared by all agents) and every agent's first command."""
-        episode, pool, reset, placement = jax.vmap(
-            lambda k: rules.reset_episode(self.config, self.consts, k))(keys)
-        tile = lambda x: jnp.broadcast_to(x[None], (n_agents,) + x.shape)
-        episodes, resets = jax.tree.map(tile, (episode, reset))
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+    def _start(self, policy, n_agents, shared, params, keys, qpos, qvel, sensordata):
+        """Episode starts and every agent's first command. `shared`: keys (E,) are met by every
+        agent; otherwise keys are (P, E), each agent's own."""
+        reset = lambda k: rules.reset_episode(self.config, self.consts, k)
+        if shared:
+            episode, pool, reset, placement = jax.vmap(reset)(keys)
+            tile = lambda x: jnp.broadcast_to(x[None], (n_agents,) + x.shape)
+            episodes, resets = jax.tree.map(tile, (episode, reset))
+        else:
+            episodes, pool, resets, placement = jax.vmap(jax.vmap(reset))(keys)
         first = functools.partial(episode_lib.first_command, self.config, self.consts, policy)
         ctrl, episodes = _per_agent(first, params, (episodes, qpos, qvel, sensordata, resets))
         zeros = jnp.zeros(len(rules.EVENTS))
@@ -90,18 +94,18 @@ class CpuBackend:
         packed = jax.vmap(jax.vmap(lambda ep: ravel_pytree(ep)[0]))(episodes)
         return packed, pool, out, placement
 
-    @functools.partial(jax.jit, static_argnums=(0, 1))
-    def _step(self, policy, params, table, packed, pool, qpos, qvel, sensordata):
-        # The pool stays a Launch of (E, L) leaves: each simulation gathers its one launch,
-        # rather than unpacking the whole pool every step.
-        def one(p, flat, q, v, s, launches):
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2))
+    def _step(self, policy, shared, params, table, packed, pool, qpos, qvel, sensordata):
+        # The pool stays a Launch of (E, L) leaves ((P, E, L) unless shared): each simulation
+        # gathers its one launch, rather than unpacking the whole pool every step.
+        def one(p, tab, flat, q, v, s, launches):
             episode = self._unravel_episode(flat)
             episode, reset, events, ctrl = episode_lib.control_step(
-                self.config, self.consts, policy, p, table, episode, launches, q, v, s)
+                self.config, self.consts, policy, p, tab, episode, launches, q, v, s)
             return ravel_pytree(episode)[0], self._pack_out(reset, episode, events, ctrl)
-        inner = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0))
-        return jax.vmap(inner, in_axes=(0, 0, 0, 0, 0, None))(params, packed, qpos, qvel,
-                                                               sensordata, pool)
+        inner = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0))
+        return jax.vmap(inner, in_axes=(0, 0, 0, 0, 0, 0, None if shared else 0))(
+            params, table, packed, qpos, qvel, sensordata, pool)
 
     # ------------------------------------------------------------------ writing back
     def _write_back(self, b, arrays, out):
@@ -125,12 +129,15 @@ class CpuBackend:
             arrays["geom_pos"][np.ix_(sims, ids.shape_geoms)] = self._shape_offsets[shape]
 
     def run(self, policy, params, keys, table, steps: int, record: bool = False):
-        """Same contract as MjxBackend.run: E episodes (keys (E,)) for each of P agents.
+        """Same contract as MjxBackend.run: E episodes for each of P agents, under one score
+        table (n_events,) or one per agent (P, n_events); keys (E,) are met by every agent,
+        keys (P, E) are each agent's own (several runs batched into one call).
 
         The per-step rules run on the host CPU even where JAX has a GPU: each step's call is
         small, and a device round trip per step would cost more than it computes."""
-        with jax.default_device(jax.devices("cpu")[0]):
-            params = jax.device_put(params, jax.devices("cpu")[0])
+        cpu_device = jax.devices("cpu")[0]
+        with jax.default_device(cpu_device):
+            params = jax.device_put(params, cpu_device)
             if hasattr(policy, "prepare"):
                 # Unflatten the genomes once, not at every control step.
                 params = _prepare(policy, params)
@@ -139,11 +146,13 @@ class CpuBackend:
 
     def _run(self, policy, params, keys, table, steps, record):
         n_agents = jax.tree.leaves(params)[0].shape[0]
-        n_eps = keys.shape[0]
+        episode_lib.check_keys(keys, n_agents)
+        shared = keys.ndim == 1
+        n_eps = keys.shape[-1]
         nsim = n_agents * n_eps
         b, arrays = self._batch(nsim)
         ids = self.scene.ids
-        table = jnp.asarray(table, jnp.float32)
+        table = episode_lib.per_agent_table(table, n_agents)
         dt = scene_lib.CONTROL_DT
         substeps = self.scene.physics.substeps
         shape = (n_agents, n_eps)
@@ -154,9 +163,12 @@ class CpuBackend:
         arrays["geom_pos"][:] = self.scene.model.geom_pos
         # The first commands need the start state, which _start itself decides: the polygon's
         # part of the observation comes from the reset, the arm's from qpos0.
-        packed, pool, out, placement = self._start(policy, n_agents, params, keys, view("qpos"),
-                                                   view("qvel"), view("sensordata"))
-        place = lambda x: np.tile(np.asarray(x), (n_agents,) + (1,) * (np.ndim(x) - 1))
+        packed, pool, out, placement = self._start(policy, n_agents, shared, params, keys,
+                                                   view("qpos"), view("qvel"), view("sensordata"))
+        if shared:
+            place = lambda x: np.tile(np.asarray(x), (n_agents,) + (1,) * (np.ndim(x) - 1))
+        else:
+            place = lambda x: np.asarray(x).reshape((nsim,) + np.shape(x)[2:])
         arrays["mocap_pos"][:, ids.cannon_mocap] = place(placement.cannon_pos)
         arrays["mocap_pos"][:, ids.goal_mocap] = place(placement.goal_pos)
         arrays["mocap_quat"][:, ids.goal_mocap] = place(placement.goal_quat)
@@ -173,7 +185,7 @@ class CpuBackend:
             if blown.any():
                 qpos = qpos.copy()
                 qpos.reshape(nsim, -1)[blown] = np.nan
-            packed, out = self._step(policy, params, table, packed, pool, qpos,
+            packed, out = self._step(policy, shared, params, table, packed, pool, qpos,
                                      view("qvel"), view("sensordata"))
             out = np.asarray(out).reshape(nsim, -1)
             if record:

@@ -25,6 +25,24 @@ class Result:
         return self.counts[..., rules.EVENTS.index(event)]
 
 
+def check_keys(keys, n_agents: int):
+    """Episode keys are (E,), met by every agent, or (P, E), each agent's own."""
+    if keys.ndim not in (1, 2) or (keys.ndim == 2 and keys.shape[0] != n_agents):
+        raise ValueError(f"episode keys of shape {keys.shape}: give (E,) keys shared by all "
+                         f"agents or (P, E) keys with P = {n_agents} agents")
+
+
+def per_agent_table(table, n_agents: int):
+    """A score table (n_events,) for every agent, or one per agent: -> (P, n_events)."""
+    table = jnp.asarray(table, jnp.float32)
+    if table.ndim == 1:
+        return jnp.broadcast_to(table, (n_agents,) + table.shape)
+    if table.shape != (n_agents, len(rules.EVENTS)):
+        raise ValueError(f"score table of shape {table.shape}: give ({len(rules.EVENTS)},) or "
+                         f"({n_agents}, {len(rules.EVENTS)})")
+    return table
+
+
 def control_step(config: rules.RulesConfig, consts: rules.Consts, policy: Policy,
                  params, table, episode: rules.Episode, pool: rules.Launch, qpos, qvel, sensordata):
     """Rules after the physics of one control step, then the policy's next command.

@@ -101,20 +101,28 @@ class MjxBackend:
         if n_agents % self.mesh.size == 0:
             shard = NamedSharding(self.mesh, PartitionSpec("population"))
             params = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, shard), params)
-        starts, placement = jax.vmap(self._start)(keys)
+        table = episode_lib.per_agent_table(table, n_agents)
         one = functools.partial(self._episode, policy, steps, record)
         per_agent = jax.vmap(one, in_axes=(None, 0, None))          # episodes share the agent
-        episode, trace = jax.vmap(per_agent, in_axes=(0, None, None))(params, starts, table)
+        if keys.ndim == 1:      # every agent meets the same episodes
+            starts, placement = jax.vmap(self._start)(keys)
+            episode, trace = jax.vmap(per_agent, in_axes=(0, None, 0))(params, starts, table)
+        else:                   # (P, E): each agent its own (several runs in one call)
+            starts, placement = jax.vmap(jax.vmap(self._start))(keys)
+            episode, trace = jax.vmap(per_agent)(params, starts, table)
         return episode, trace, placement
 
     def run(self, policy, params, keys, table, steps: int, record: bool = False):
-        """Run len(keys) episodes for each of the P agents in `params` (a pytree with a leading
-        P axis); every agent meets the same launches (`keys`: (E,) PRNG keys).
+        """Run E episodes for each of the P agents in `params` (a pytree with a leading P axis).
+        keys (E,): every agent meets the same launches; keys (P, E): each agent its own (the
+        runs of a sweep batched into one call). table: one score table (n_events,) or one per
+        agent (P, n_events).
 
         Returns a Result with (P, E) scores, and with `record` also a trace, a dict of numpy
         arrays: qpos (P, E, T, nq) after each control step's physics (before any relaunch),
         events (P, E, T, len(EVENTS)), shape and aim (P, E, T) of the flight in play, and
-        placement (rules.Placement of the E episodes)."""
+        placement (rules.Placement of the (E,) or (P, E) episodes)."""
+        episode_lib.check_keys(keys, jax.tree.leaves(params)[0].shape[0])
         episode, trace, placement = self._run(policy, int(steps), bool(record), params, keys,
                                               jnp.asarray(table, jnp.float32))
         result = episode_lib.Result(score=episode.score, counts=episode.counts)
