@@ -3,7 +3,10 @@
 
     python scripts/evolve.py                      # picks the backend and a preset that fits it
     python scripts/evolve.py --preset paper       # 16 agents, 700 generations of 7,200 steps
-    python scripts/evolve.py --resume runs/x      # continue a killed run
+    python scripts/evolve.py --resume runs/x      # continue a killed run (or sweep)
+    python scripts/evolve.py --preset paper --seeds 5 --vary curriculum=schedule,single --out runs/fig8
+                                                  # a sweep: 10 runs stepped together, one
+                                                  # directory each under runs/fig8
 
 Bad settings print one line naming the value and what is valid, exit with status 2 and
 change no file.
@@ -40,6 +43,10 @@ def parse_args(argv=None):
     add("--single-table", help="the table of --single: all, contact, safe_wall or goal_box")
     add("--window", type=int, help="the plateau rule's window in generations")
     add("--seed", type=int)
+    add("--seeds", type=int, help="a sweep over this many seeds, from --seed (default 0) on")
+    p.add_argument("--vary", action="append", default=[], metavar="SETTING=V1,V2",
+                   help="a sweep over these values of a setting (repeatable; every combination "
+                        "runs, times --seeds), e.g. curriculum=schedule,single or eta0=0.05,0.5")
     add("--backend", help="auto, mjx or cpu")
     add("--threads", type=int, help="cpu backend threads (0: all cores)")
     add("--substeps", type=int, help="physics steps per 1/120 s control step")
@@ -96,33 +103,59 @@ def main(argv=None) -> int:
         preset, config = build_config(args)
         if args.resume is not None:
             out = pathlib.Path(args.resume)
-            stored = run.prepare_run_dir(out, None, resume=True)
+            names = run.read_sweep(out)
+            if args.vary or args.seeds is not None:
+                raise run.UsageError(f"--resume {str(out)!r}: --vary and --seeds belong to the "
+                                     "sweep's start; resume it with no settings")
+            outs = [out / n for n in names] if names else [out]
+            configs = [run.prepare_run_dir(o, None, resume=True) for o in outs]
             if config:  # flags given with --resume must match the run
-                mismatch = {k: v for k, v in config.items() if getattr(stored, k) != v}
-                if mismatch:
-                    k, v = next(iter(mismatch.items()))
-                    raise run.UsageError(f"--resume {str(out)!r}: the run has {k}={getattr(stored, k)!r}, "
-                                         f"not {v!r}; resume with the run's own settings")
-            config, resume = stored, True
+                for stored in configs:
+                    mismatch = {k: v for k, v in config.items() if getattr(stored, k) != v}
+                    if mismatch:
+                        k, v = next(iter(mismatch.items()))
+                        raise run.UsageError(f"--resume {str(out)!r}: the run has {k}={getattr(stored, k)!r}, "
+                                             f"not {v!r}; resume with the run's own settings")
+            resume = True
         else:
             out = pathlib.Path(args.out or f"runs/{preset}-{time.strftime('%Y%m%d-%H%M%S')}")
-            run.prepare_run_dir(out, config, resume=False)
+            names = []
+            if args.seeds is not None or args.vary:
+                if args.seeds is not None and args.seeds < 1:
+                    raise run.UsageError(f"--seeds={args.seeds}: must be an integer >= 1")
+                vary = [run.parse_vary(v) for v in args.vary]
+                seeds = range(config.seed, config.seed + (args.seeds or 1))
+                sweep = run.sweep_configs(config, seeds, vary)
+                names, configs = list(sweep), list(sweep.values())
+                if out.exists() and any(out.iterdir()):
+                    raise run.UsageError(f"--out {str(out)!r} exists and is not empty: choose a "
+                                         "new directory for the sweep")
+                outs = [out / n for n in names]
+            else:
+                configs, outs = [config], [out]
             resume = False
+        runs = run.open_runs(configs, outs, resume=resume)   # checks all before writing
+        if names and not resume:
+            run.write_sweep(out, dict(zip(names, configs)), vary)
     except run.UsageError as e:
         print(f"evolve.py: error: {e}", file=sys.stderr)
         return 2
-    backend = run.resolve_backend(config.backend)
-    print(f"shaper: {config.population} agents x {config.episodes_per_agent} episodes x "
-          f"{config.episode_steps} steps, {config.generations} generations, strategy "
-          f"{config.strategy}, curriculum {config.curriculum}, backend {backend}"
+    c = configs[0]
+    backend = run.resolve_backend(c.backend)
+    what = (f"{len(configs)} runs of " if len(configs) > 1 else "")
+    print(f"shaper: {what}{c.population} agents x {c.episodes_per_agent} episodes x "
+          f"{c.episode_steps} steps, {c.generations} generations, strategy "
+          f"{c.strategy}, curriculum {c.curriculum}, backend {backend}"
           f"{' (resuming)' if resume else ''} -> {out}", flush=True)
     t0 = time.perf_counter()
-    trainer, state = run.train(config, out, resume=resume, progress=not args.no_progress)
-    rows = run.read_metrics(out / "metrics.csv")
-    last = rows[-1] if rows else {}
-    print(f"done in {time.perf_counter() - t0:.0f} s: generation {last.get('generation')}, "
-          f"best {float(last.get('best', 'nan')):.1f}, mean {float(last.get('mean', 'nan')):.1f} "
-          f"({last.get('milestone')}); champion: {out / 'champion.json'}; plot: {out / 'scores.png'}")
+    run.train_runs(runs, progress=not args.no_progress)
+    for o in outs:
+        rows = run.read_metrics(o / "metrics.csv")
+        last = rows[-1] if rows else {}
+        print(f"{o}: generation {last.get('generation')}, best {float(last.get('best', 'nan')):.1f}, "
+              f"mean {float(last.get('mean', 'nan')):.1f} ({last.get('milestone')}); "
+              f"champion {o / 'champion.json'}, plot {o / 'scores.png'}")
+    print(f"done in {time.perf_counter() - t0:.0f} s")
     return 0
 
 

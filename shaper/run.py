@@ -260,35 +260,105 @@ class Trainer:
         """One generation: ask, P x E episodes under the current milestone's table, tell.
 
         Returns (state, stats). On the mjx backend the whole generation is one jitted call."""
-        generation = int(state.generation)
-        k_ask, keys = self.generation_keys(generation)
-        if self.backend_name == "mjx":
-            return self._step_jit(state, k_ask, keys)
-        population, strategy_state = self.strategy.ask(k_ask, state.strategy)
-        state = dataclasses.replace(state, strategy=strategy_state)
-        table = self.tables[state.curriculum.milestone]
-        result = self.backend.run(self.policy, population, keys, table, self.config.episode_steps)
-        return self._finish_jit(state, population, result.score, result.counts)
+        states, stats = self._alone.step([state])
+        return states[0], stats[0]
 
     @functools.cached_property
-    def _finish_jit(self):
-        return jax.jit(self._finish)
-
-    @functools.cached_property
-    def _step_jit(self):
-        def generation(state, k_ask, keys):
-            population, strategy_state = self.strategy.ask(k_ask, state.strategy)
-            state = dataclasses.replace(state, strategy=strategy_state)
-            table = self.tables[state.curriculum.milestone]
-            episode, _, _ = self.backend._run(self.policy, self.config.episode_steps, False,
-                                              population, keys, table)
-            return self._finish(state, population, episode.score, episode.counts)
-        return jax.jit(generation)
+    def _alone(self):
+        return Lockstep([self])
 
     @property
     def steps_per_generation(self) -> int:
         c = self.config
         return c.population * c.episodes_per_agent * c.episode_steps
+
+
+# Settings that every run of one Lockstep must share: they fix the model, the policy network
+# and the shape of the batched call.
+SHARED_SETTINGS = ("backend", "threads", "substeps", "gravity", "max_joint_rate", "obs_scaling",
+                   "count_per_step", "hidden", "activation", "biases", "episode_steps",
+                   "episodes_per_agent")
+
+
+class Lockstep:
+    """Several trainers stepped a generation at a time through one batched backend call.
+
+    Each run keeps its own strategy, curriculum, seed and launches: a run's generations are
+    the same alone or in a sweep (tests/test_run.py). Batching them fills the cpu backend's
+    threads (its rate per simulation rises up to about 64 simulations) and the GPU."""
+
+    def __init__(self, trainers):
+        self.trainers = list(trainers)
+        first = self.trainers[0]
+        for t in self.trainers[1:]:
+            for name in SHARED_SETTINGS:
+                if getattr(t.config, name) != getattr(first.config, name):
+                    raise UsageError(f"{name.replace('_', '-')}: runs stepped together must share it, "
+                                     f"but one has {getattr(first.config, name)!r} and another "
+                                     f"{getattr(t.config, name)!r}")
+        self.backend, self.policy = first.backend, first.policy
+        self.sizes = [t.config.population for t in self.trainers]
+
+    @property
+    def steps_per_generation(self) -> int:
+        return sum(t.steps_per_generation for t in self.trainers)
+
+    def _keys(self, states):
+        pairs = [t.generation_keys(int(s.generation)) for t, s in zip(self.trainers, states)]
+        return tuple(k for k, _ in pairs), tuple(e for _, e in pairs)
+
+    def _ask(self, states, k_asks, episode_keys):
+        """Every run's population, milestone table and episode keys, stacked for one call."""
+        populations, asked = [], []
+        for t, s, k in zip(self.trainers, states, k_asks):
+            population, strategy_state = t.strategy.ask(k, s.strategy)
+            populations.append(population)
+            asked.append(dataclasses.replace(s, strategy=strategy_state))
+        if len(self.trainers) == 1:   # one run: every agent meets the same episodes
+            table = self.trainers[0].tables[states[0].curriculum.milestone]
+            return populations, asked, populations[0], table, episode_keys[0]
+        tables = jnp.concatenate([
+            jnp.broadcast_to(t.tables[s.curriculum.milestone], (n, len(rules.EVENTS)))
+            for t, s, n in zip(self.trainers, states, self.sizes)])
+        keys = jnp.concatenate([jnp.broadcast_to(e[None], (n,) + e.shape)
+                                for e, n in zip(episode_keys, self.sizes)])
+        return populations, asked, jnp.concatenate(populations), tables, keys
+
+    def _tell(self, populations, asked, score, counts):
+        out, stats, at = [], [], 0
+        for t, s, population, n in zip(self.trainers, asked, populations, self.sizes):
+            new, st = t._finish(s, population, score[at:at + n], counts[at:at + n])
+            out.append(new)
+            stats.append(st)
+            at += n
+        return out, stats
+
+    def step(self, states):
+        """One generation of every run. Returns (states, stats), a list each."""
+        k_asks, episode_keys = self._keys(states)
+        if self.trainers[0].backend_name == "mjx":
+            return self._generation_jit(list(states), k_asks, episode_keys)
+        populations, asked, params, table, keys = self._ask_jit(list(states), k_asks, episode_keys)
+        steps = self.trainers[0].config.episode_steps
+        result = self.backend.run(self.policy, params, keys, table, steps)
+        return self._tell_jit(populations, asked, result.score, result.counts)
+
+    @functools.cached_property
+    def _ask_jit(self):
+        return jax.jit(self._ask)
+
+    @functools.cached_property
+    def _tell_jit(self):
+        return jax.jit(self._tell)
+
+    @functools.cached_property
+    def _generation_jit(self):
+        def generation(states, k_asks, episode_keys):
+            populations, asked, params, table, keys = self._ask(states, k_asks, episode_keys)
+            steps = self.trainers[0].config.episode_steps
+            episode, _, _ = self.backend._run(self.policy, steps, False, params, keys, table)
+            return self._tell(populations, asked, episode.score, episode.counts)
+        return jax.jit(generation)
 
 
 # ---------------------------------------------------------------------------- saving state
@@ -424,12 +494,15 @@ def metric_names(trainer: Trainer) -> list:
              "steps_per_second", "physics_steps_per_second"])
 
 
-def metric_row(trainer: Trainer, state_before: TrainState, state: TrainState, stats, seconds) -> dict:
+def metric_row(trainer: Trainer, state_before: TrainState, state: TrainState, stats, seconds,
+               steps: int | None = None) -> dict:
+    """One metrics.csv row. `steps`: control steps simulated in `seconds` (default this run's
+    generation; in a sweep, every run's generation, as they were stepped together)."""
     fitness = np.asarray(stats["fitness"])
     finite = np.asarray(stats["finite"])
     ok = fitness[finite] if finite.any() else np.array([np.nan])
     counts = np.asarray(stats["counts"])
-    steps = trainer.steps_per_generation
+    steps = trainer.steps_per_generation if steps is None else steps
     row = {"generation": int(state.generation), 
            "milestone": trainer.table_names[int(state_before.curriculum.milestone)],
            "best": float(ok.max()), "mean": float(ok.mean()), "median": float(np.median(ok))}
@@ -477,79 +550,209 @@ def prepare_run_dir(out: pathlib.Path, config: RunConfig, resume: bool):
     return config
 
 
+class RunDir:
+    """One run's directory: its config, metrics.csv, checkpoints and champion."""
+
+    def __init__(self, out, config: RunConfig | None, resume: bool, backend=None):
+        self.out = pathlib.Path(out)
+        self.config = prepare_run_dir(self.out, config, resume)
+        self.resume = resume
+        self.trainer = Trainer(self.config, backend=backend)
+        self.ckpt_dir = self.out / "checkpoints"
+        self.names = metric_names(self.trainer)
+
+    def open(self) -> TrainState:
+        """The state to go on from: the last checkpoint, or a fresh start (written out)."""
+        if self.resume:
+            state = load_checkpoint(self.ckpt_dir / "latest", self.trainer)
+            done = int(state.generation)
+            # Rows past the checkpoint (a kill between the two writes) are redone.
+            rows = [r for r in read_metrics(self.out / "metrics.csv") if int(r["generation"]) <= done]
+            buf = io.StringIO()
+            w = csv.DictWriter(buf, fieldnames=self.names)
+            w.writeheader()
+            w.writerows(rows)
+            _atomic_write(self.out / "metrics.csv", buf.getvalue().encode())
+            return state
+        self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+        _atomic_write(self.out / "config.json", json.dumps(self.config.to_json(), indent=1).encode())
+        with open(self.out / "metrics.csv", "w", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.names).writeheader()
+        return self.trainer.init()
+
+    def done(self, state: TrainState) -> bool:
+        return int(state.generation) >= self.config.generations
+
+    def record(self, before: TrainState, state: TrainState, stats, seconds: float, steps: int) -> dict:
+        """The metrics row, then the checkpoints of this generation (in that order: a kill
+        between them costs only the redone generation), then the champion after the last."""
+        row = metric_row(self.trainer, before, state, stats, seconds, steps)
+        with open(self.out / "metrics.csv", "a", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.names).writerow(row)
+            f.flush()
+            os.fsync(f.fileno())
+        g, trainer, config = int(state.generation), self.trainer, self.config
+        info = {"best": row["best"], "mean": row["mean"]}
+        save_checkpoint(self.ckpt_dir / "latest", trainer, state, info)
+        if row["switched"]:
+            save_checkpoint(self.ckpt_dir / f"switch_{g:05d}", trainer, state, info)
+        if g % config.checkpoint_every == 0 or row["switched"] or g == config.generations:
+            if g % config.checkpoint_every == 0:
+                save_checkpoint(self.ckpt_dir / f"gen_{g:05d}", trainer, state, info)
+            _refresh_plot(self.out)
+        if g == config.generations:
+            fitness = np.where(np.asarray(stats["finite"]), np.asarray(stats["fitness"]), -np.inf)
+            best = int(np.argmax(fitness))
+            save_champion(self.out, trainer, np.asarray(stats["population"])[best], fitness[best],
+                          g, row["milestone"])
+        return row
+
+
 def train(config: RunConfig, out, resume: bool = False, progress: bool = True,
           stop_after: int | None = None, backend=None):
     """Run (or resume) a training run into directory `out`. Returns (trainer, state).
 
     stop_after: end after this many generations of this call (tests use it to fake a kill)."""
-    out = pathlib.Path(out)
-    config = prepare_run_dir(out, config, resume)
-    trainer = Trainer(config, backend=backend)
-    ckpt_dir = out / "checkpoints"
-    names = metric_names(trainer)
-    if resume:
-        state = load_checkpoint(ckpt_dir / "latest", trainer)
-        done = int(state.generation)
-        rows = [r for r in read_metrics(out / "metrics.csv") if int(r["generation"]) <= done]
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=names)
-        w.writeheader()
-        w.writerows(rows)
-        _atomic_write(out / "metrics.csv", buf.getvalue().encode())
-    else:
-        ckpt_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_write(out / "config.json", json.dumps(config.to_json(), indent=1).encode())
-        with open(out / "metrics.csv", "w", newline="") as f:
-            csv.DictWriter(f, fieldnames=names).writeheader()
-        state = trainer.init()
+    (run_dir, state), = train_many([config], [out], resume, progress, stop_after, backend)
+    return run_dir.trainer, state
 
+
+def open_runs(configs, outs, resume: bool = False, backend=None) -> list:
+    """RunDirs of several runs that will be stepped together, all checked before any is
+    written to; the later runs share the first one's backend."""
+    runs = []
+    for config, out in zip(configs, outs, strict=True):
+        runs.append(RunDir(out, config, resume, backend=backend))
+        backend = runs[0].trainer.backend
+    Lockstep([r.trainer for r in runs])   # raises if they cannot share one call
+    return runs
+
+
+def train_many(configs, outs, resume: bool = False, progress: bool = True,
+               stop_after: int | None = None, backend=None):
+    """Train (or resume) several runs, each in its own directory, their generations stepped
+    together through one batched backend call (see Lockstep). A run that has all its
+    generations drops out. Returns [(RunDir, state)] in the order given."""
+    return train_runs(open_runs(configs, outs, resume, backend), progress, stop_after)
+
+
+def train_runs(runs, progress: bool = True, stop_after: int | None = None):
+    """The loop of train_many over RunDirs from open_runs."""
+    states = [r.open() for r in runs]
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=config.generations, initial=int(state.generation), unit="gen",
+        total = max(r.config.generations for r in runs)
+        bar = tqdm(total=total, initial=min(int(s.generation) for s in states), unit="gen",
                    dynamic_ncols=True)
-    ran = 0
+    ran, lockstep, active_before = 0, None, None
     try:
-        with open(out / "metrics.csv", "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=names)
-            while int(state.generation) < config.generations:
-                before = state
-                t0 = time.perf_counter()
-                state, stats = trainer.step(state)
-                jax.block_until_ready(state)
-                seconds = time.perf_counter() - t0
-                row = metric_row(trainer, before, state, stats, seconds)
-                writer.writerow(row)
-                f.flush()
-                os.fsync(f.fileno())
-                g = int(state.generation)
-                info = {"best": row["best"], "mean": row["mean"]}
-                save_checkpoint(ckpt_dir / "latest", trainer, state, info)
-                if row["switched"]:
-                    save_checkpoint(ckpt_dir / f"switch_{g:05d}", trainer, state, info)
-                if g % config.checkpoint_every == 0 or row["switched"] or g == config.generations:
-                    if g % config.checkpoint_every == 0:
-                        save_checkpoint(ckpt_dir / f"gen_{g:05d}", trainer, state, info)
-                    _refresh_plot(out)
-                if bar is not None:
-                    rate = ", ".join(f"{k}={row[k]:.3g}" for k in trainer.strategy.rates(state.strategy)
-                                     if k in ("eta", "gamma", "std"))
-                    bar.set_postfix_str(f"{row['milestone']} best={row['best']:.0f} "
-                                        f"mean={row['mean']:.0f} {rate} "
-                                        f"{row['steps_per_second'] / 1e3:.0f}k steps/s")
-                    bar.update(1)
-                ran += 1
-                if stop_after is not None and ran >= stop_after:
-                    break
+        while True:
+            active = [i for i, (r, s) in enumerate(zip(runs, states)) if not r.done(s)]
+            if not active:
+                break
+            if active != active_before:
+                lockstep = Lockstep([runs[i].trainer for i in active])
+                if len(active) == 1:
+                    lockstep = runs[active[0]].trainer._alone
+                active_before = active
+            before = [states[i] for i in active]
+            t0 = time.perf_counter()
+            after, stats = lockstep.step(before)
+            jax.block_until_ready(after)
+            seconds = time.perf_counter() - t0
+            rows = []
+            for i, b, a, st in zip(active, before, after, stats):
+                rows.append(runs[i].record(b, a, st, seconds, lockstep.steps_per_generation))
+                states[i] = a
+            if bar is not None:
+                bar.set_postfix_str(_progress_text(runs[active[0]].trainer, after[0], rows, len(active)))
+                bar.update(min(int(s.generation) for s in states) - bar.n)
+            ran += 1
+            if stop_after is not None and ran >= stop_after:
+                break
     finally:
         if bar is not None:
             bar.close()
-    if ran and int(state.generation) >= config.generations:
-        fitness = np.where(np.asarray(stats["finite"]), np.asarray(stats["fitness"]), -np.inf)
-        best = int(np.argmax(fitness))
-        save_champion(out, trainer, np.asarray(stats["population"])[best], fitness[best],
-                      int(state.generation), row["milestone"])
-    return trainer, state
+    return list(zip(runs, states))
+
+
+# ---------------------------------------------------------------------------------- sweeps
+
+def parse_vary(spec: str) -> tuple:
+    """'curriculum=schedule,single' -> ('curriculum', ['schedule', 'single']), each value
+    converted to the RunConfig field's type (tuples split on '/': 'schedule=300/300/100')."""
+    fields = {f.name: f for f in dataclasses.fields(RunConfig)}
+    name, sep, values = spec.partition("=")
+    name = name.strip().replace("-", "_")
+    if not sep or not values:
+        raise UsageError(f"--vary={spec!r}: write SETTING=VALUE[,VALUE...], e.g. curriculum=schedule,single")
+    if name not in fields or name in ("seed",):
+        valid = sorted(set(fields) - {"seed"})
+        raise UsageError(f"--vary={spec!r}: {name!r} is not a setting that can vary; "
+                         f"use --seeds for seeds, or one of {valid}")
+    default = fields[name].default
+    def convert(text):
+        try:
+            if isinstance(default, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                return text.lower() in ("true", "1")
+            if isinstance(default, tuple):
+                return tuple(int(x) for x in text.split("/"))
+            return type(default)(text)
+        except ValueError:
+            raise UsageError(f"--vary={spec!r}: {text!r} is not a valid {name} "
+                             f"(like {default!r})") from None
+    return name, [convert(v.strip()) for v in values.split(",")]
+
+
+def sweep_configs(base: RunConfig, seeds, vary=()) -> dict:
+    """{run name: RunConfig} of every combination of the `vary` settings and the seeds.
+    A run name lists what differs from `base`, e.g. 'curriculum=single-seed=3'."""
+    import itertools
+    names = [n for n, _ in vary]
+    if len(set(names)) != len(names):
+        raise UsageError(f"--vary names a setting twice: {names}")
+    runs = {}
+    for combo in itertools.product(*[values for _, values in vary]):
+        for seed in seeds:
+            settings = dict(zip(names, combo), seed=int(seed))
+            if settings.get("curriculum") == "schedule" and "schedule" in settings:
+                settings.setdefault("generations", sum(settings["schedule"]))
+            try:
+                config = dataclasses.replace(base, **settings)
+            except UsageError as e:
+                raise UsageError(f"run {settings}: {e}") from None
+            label = "-".join(f"{k}={'/'.join(map(str, v)) if isinstance(v, tuple) else v}"
+                             for k, v in settings.items())
+            runs[label] = config
+    return runs
+
+
+def write_sweep(out: pathlib.Path, runs: dict, vary=()):
+    """sweep.json: the run names (subdirectories of `out`) and what varied, for --resume."""
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"runs": list(runs), "vary": {n: list(v) for n, v in vary}}
+    _atomic_write(out / "sweep.json", json.dumps(meta, indent=1, default=list).encode())
+
+
+def read_sweep(out: pathlib.Path) -> list:
+    path = pathlib.Path(out) / "sweep.json"
+    if not path.exists():
+        return []
+    return json.loads(path.read_text())["runs"]
+
+
+def _progress_text(trainer, state, rows, n_runs: int) -> str:
+    row = rows[0]
+    speed = f"{row['steps_per_second'] / 1e3:.0f}k steps/s"
+    if n_runs > 1:
+        best = np.median([r["best"] for r in rows])
+        return f"{n_runs} runs, median best={best:.0f} {speed}"
+    rate = ", ".join(f"{k}={row[k]:.3g}" for k in trainer.strategy.rates(state.strategy)
+                     if k in ("eta", "gamma", "std"))
+    return f"{row['milestone']} best={row['best']:.0f} mean={row['mean']:.0f} {rate} {speed}"
 
 
 def _refresh_plot(out: pathlib.Path):

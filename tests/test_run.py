@@ -143,3 +143,50 @@ def test_learns_under_the_contact_table(tmp_path):
     champion_score = held_out(champion.genome[None])[0]
     random_scores = held_out(random_population)
     assert champion_score > np.mean(random_scores) + 100, (champion_score, random_scores)
+
+
+def test_runs_stepped_together_equal_runs_alone(tmp_path):
+    # Two runs of different seeds, populations and curricula in one batched call: each one's
+    # generations are exactly those it has alone, and a cut sweep resumes to the same end.
+    a = run.RunConfig(**TINY)
+    b = run.RunConfig(**{**TINY, "seed": 1, "population": 4, "curriculum": "single"})
+    run.train_many([a, b], [tmp_path / "sa", tmp_path / "sb"], progress=False)
+    run.train(a, tmp_path / "a", progress=False)
+    run.train(b, tmp_path / "b", progress=False)
+    for x in "ab":
+        assert rows(tmp_path / f"s{x}") == rows(tmp_path / x)
+        np.testing.assert_array_equal(final(tmp_path / f"s{x}")["population"],
+                                      final(tmp_path / x)["population"])
+    assert not np.array_equal(final(tmp_path / "sa")["scores"][:4], final(tmp_path / "sb")["scores"])
+    cut = [tmp_path / "ca", tmp_path / "cb"]
+    run.train_many([a, b], cut, progress=False, stop_after=2)
+    run.train_many([None, None], cut, resume=True, progress=False)
+    assert rows(cut[1]) == rows(tmp_path / "b")
+
+
+def test_runs_that_cannot_share_a_call_are_refused(tmp_path):
+    a = run.RunConfig(**TINY)
+    with pytest.raises(run.UsageError, match="episode-steps"):
+        run.train_many([a, run.RunConfig(**{**TINY, "episode_steps": 60})],
+                       [tmp_path / "a", tmp_path / "b"], progress=False)
+    assert not (tmp_path / "a").exists()
+
+
+def test_sweep_cli_names_runs_and_resumes(tmp_path):
+    out = tmp_path / "sweep"
+    flags = ["--population", "4", "--parents", "2", "--episode-steps", "60",
+             "--schedule", "1,1,1", "--backend", "cpu", "--no-progress"]
+    result = _evolve(*flags, "--seeds", "2", "--vary", "crossover=uniform,average", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    names = json.loads((out / "sweep.json").read_text())["runs"]
+    assert names == ["crossover=uniform-seed=0", "crossover=uniform-seed=1",
+                     "crossover=average-seed=0", "crossover=average-seed=1"]
+    assert all((out / n / "champion.json").exists() for n in names)
+    assert json.loads((out / names[3] / "config.json").read_text())["crossover"] == "average"
+    result = _evolve("--resume", str(out), "--no-progress")   # all done: nothing to redo
+    assert result.returncode == 0, result.stderr
+    for bad, named in ((["--vary", "crossover=twopoint"], "crossover='twopoint'"),
+                       (["--vary", "colour=red"], "'colour'"), (["--seeds", "0"], "--seeds=0")):
+        result = _evolve(*flags, *bad, "--out", str(tmp_path / "bad"))
+        assert result.returncode == 2 and named in result.stderr, result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
