@@ -202,7 +202,7 @@ class Evaluation:
                 "cannon_height": [float(self.cannon_height.min()), float(self.cannon_height.max())]}
 
     def to_json(self) -> dict:
-        names = [p for p in POLICIES if p in self.agents]
+        names = list(dict.fromkeys(self.agents))   # champions first, then the baselines
         c = self.config
         return {"flights": int(self.counted.sum()), "seed": c.seed,
                 "episodes": int(self.counted.shape[0]), "flights_per_episode": c.flights_per_episode,
@@ -215,10 +215,12 @@ class Evaluation:
 def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | None = None,
              rules_config: rules.RulesConfig | None = None,
              policy_config: policy_lib.PolicyConfig | None = None,
-             checkpoint: str | None = None, log=None) -> Evaluation:
+             checkpoint: str | None = None, log=None, champions: dict | None = None) -> Evaluation:
     """Fly the held-out flights with `champion` (a genome (G,), or None), `config.random_genomes`
     random genomes and a still arm, all in the same batches.
 
+    champions: instead of `champion`, several named genomes {name: (G,)} (a sweep's champions,
+    which share one network), each reported under its name.
     physics / rules_config / policy_config: the scene, rules and network (default: RunConfig's
     defaults; pass the champion's own). log: called with progress lines, if given."""
     from shaper.run import RunConfig
@@ -229,11 +231,16 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
     backend = cached_backend(config.backend, physics, rules_config, config.threads)
     policy = mixed_policy(policy_config)
 
-    genomes = [random_genomes(policy_config, config.seed, config.random_genomes)]
-    agents = ["random"] * config.random_genomes
-    if champion is not None:
-        genomes.insert(0, np.asarray(champion, np.float32)[None])
-        agents.insert(0, "champion")
+    if champion is not None and champions:
+        raise ValueError("give champion or champions, not both")
+    champions = dict(champions or ({} if champion is None else {"champion": champion}))
+    clash = set(champions) & {"random", "still"}
+    if clash:
+        raise ValueError(f"champion names {sorted(clash)}: 'random' and 'still' are the baselines")
+    genomes = [np.asarray(g, np.float32)[None] for g in champions.values()]
+    agents = list(champions)
+    genomes.append(random_genomes(policy_config, config.seed, config.random_genomes))
+    agents += ["random"] * config.random_genomes
     genomes.append(np.zeros((1, policy_config.n_genes), np.float32))
     agents.append("still")
     params = {"genome": jnp.asarray(np.concatenate(genomes)),

@@ -1,0 +1,82 @@
+#!/usr/bin/env python3
+"""Held-out results of many runs: every champion at the training physics and a finer step.
+
+    python scripts/results.py runs/fig8 --json results/fig8.json     # a sweep (sweep.json)
+    python scripts/results.py runs/a runs/b --fine-substeps 8        # runs, or several sweeps
+
+All champions, 8 random genomes and a still arm fly the same held-out flights in one batch,
+once with the physics they trained under and once with `--fine-substeps` physics steps per
+control step (default: 4x the training's). Prints markdown tables: per group of seeds, the mean
+and [min-max] share of flights ending at the target wall, a safe wall, a neutral wall, the goal
+box or cannon, or timing out; then one row per run with its training wall-clock seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+
+
+def parse_args(argv=None):
+    from shaper.evaluate import EvalConfig
+    d = EvalConfig()
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("dirs", nargs="+", help="sweep or run directories")
+    p.add_argument("--flights", type=int, default=d.flights, help="held-out flights per agent")
+    p.add_argument("--seed", type=int, default=d.seed, help="picks the held-out flights")
+    p.add_argument("--fine-substeps", type=int,
+                   help="physics steps per control step of the re-check (default: 4x training's; "
+                        "0: no re-check)")
+    p.add_argument("--threads", type=int, help="cpu backend threads (default: all cores)")
+    p.add_argument("--json", help="also write every report to this file")
+    p.add_argument("--quiet", action="store_true")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from shaper.cache import enable_compilation_cache
+    enable_compilation_cache()
+    from shaper import evaluate, report, run
+    log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    try:
+        config = evaluate.EvalConfig(flights=args.flights, seed=args.seed, threads=args.threads)
+        runs = report.run_dirs(args.dirs)
+        missing = [n for n, d in runs.items() if not (d / "champion.json").exists()]
+        if missing:
+            raise run.UsageError(f"runs without a champion yet (unfinished?): {missing}")
+        trained = run.load_champion(next(iter(runs.values()))).config.substeps
+        fine = 4 * trained if args.fine_substeps is None else args.fine_substeps
+        if fine < 0:
+            raise run.UsageError(f"--fine-substeps={fine}: must be >= 1, or 0 for no re-check")
+        reports = {}
+        for substeps in [trained] + ([fine] if fine else []):
+            t0 = time.perf_counter()
+            label = f"{substeps} substeps"
+            if log:
+                log(f"{len(runs)} champions at {label}")
+            reports[label] = report.evaluate_runs(runs, config, substeps, log=log)
+            reports[label]["wall_seconds"] = round(time.perf_counter() - t0, 1)
+    except (run.UsageError, ValueError) as e:
+        print(f"results.py: error: {e}", file=sys.stderr)
+        return 2
+    summary = report.summarise(runs, reports)
+    print(report.markdown(summary, runs, reports))
+    if args.json:
+        path = pathlib.Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        out = {"runs": {n: str(d) for n, d in runs.items()}, "summary": summary, "reports": reports,
+               "training_seconds": {n: report.training_seconds(d) for n, d in runs.items()}}
+        path.write_text(json.dumps(out, indent=1) + "\n")
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

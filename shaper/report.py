@@ -1,0 +1,117 @@
+"""Results over many runs: every champion of a sweep on the same held-out flights, at the
+training physics and at a finer step, summarised per group of seeds.
+
+A run's group is its name without its seed ('curriculum=single-seed=3' -> 'curriculum=single');
+a run outside a sweep is its own group.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import re
+
+import numpy as np
+
+from shaper import evaluate as evaluate_lib
+from shaper import run as run_lib
+
+# The outcome shares a results table shows, and what they sum.
+SHARES = {"target": ("target_wall",), "safe": ("safe_wall",), "neutral": ("neutral_wall",),
+          "goal+cannon": ("goal_box", "cannon"), "timeout": ("timeout",)}
+
+
+def run_dirs(paths) -> dict:
+    """{run name: directory} of the given sweep or run directories, in order."""
+    out = {}
+    for path in map(pathlib.Path, paths):
+        names = run_lib.read_sweep(path)
+        if names:
+            for n in names:
+                out[n if len(paths) == 1 else f"{path.name}/{n}"] = path / n
+        elif (path / "config.json").exists():
+            out[path.name] = path
+        else:
+            raise run_lib.UsageError(f"{str(path)!r} is neither a run nor a sweep directory "
+                                     "(no config.json or sweep.json)")
+    return out
+
+
+def group_of(name: str) -> str:
+    """The run's name without its seed."""
+    group = re.sub(r"(^|-)seed=\d+$", "", name.split("/")[-1])
+    prefix = name.rsplit("/", 1)[0] + "/" if "/" in name else ""
+    return prefix + (group or "seeds")
+
+
+def evaluate_runs(runs: dict, config: evaluate_lib.EvalConfig, substeps: int | None = None,
+                  log=None) -> dict:
+    """Every run's champion, the random genomes and a still arm on the same held-out flights,
+    in one batch; `substeps` overrides the physics step. Returns the evaluation's JSON report
+    with a policy per run name."""
+    champions = {name: run_lib.load_champion(d) for name, d in runs.items()}
+    first = next(iter(champions.values())).config
+    for name, c in champions.items():
+        for setting in run_lib.SHARED_SETTINGS[2:]:   # backend and threads may differ
+            if getattr(c.config, setting) != getattr(first, setting):
+                raise run_lib.UsageError(f"run {name!r} has {setting}={getattr(c.config, setting)!r}, "
+                                         f"others {getattr(first, setting)!r}: evaluate them apart")
+    physics = first.physics()
+    if substeps is not None:
+        physics = dataclasses.replace(physics, substeps=int(substeps))
+    result = evaluate_lib.evaluate(config, physics=physics, rules_config=first.rules_config(),
+                                   policy_config=first.policy_config(), log=log,
+                                   champions={n: c.genome for n, c in champions.items()})
+    return result.to_json()
+
+
+def shares(policy: dict) -> dict:
+    """A policy's outcome shares grouped as in SHARES."""
+    return {k: sum(policy["outcomes"][e] for e in ends) for k, ends in SHARES.items()}
+
+
+def training_seconds(run_dir) -> float:
+    """Wall-clock seconds of a run's generations (in a sweep: of the batch it was stepped in)."""
+    rows = run_lib.read_metrics(pathlib.Path(run_dir) / "metrics.csv")
+    return float(sum(float(r["wall_seconds"]) for r in rows))
+
+
+def summarise(runs: dict, reports: dict) -> dict:
+    """{group: {physics label: {share: [values over seeds]}}} plus the baselines per physics.
+
+    reports: {physics label (e.g. '2 substeps'): evaluate_runs report}."""
+    out = {}
+    for label, report in reports.items():
+        for name in runs:
+            group = out.setdefault(group_of(name), {}).setdefault(label, {})
+            for k, v in shares(report["policies"][name]).items():
+                group.setdefault(k, []).append(v)
+        for base in ("random", "still"):
+            out.setdefault(f"({base})", {})[label] = {k: [v] for k, v in
+                                                       shares(report["policies"][base]).items()}
+    return out
+
+
+def markdown(summary: dict, runs: dict | None = None, reports: dict | None = None) -> str:
+    """Tables: per group, mean over seeds [min-max] of every share at each physics; then, with
+    `runs` and `reports`, one row per run."""
+    labels = list(next(iter(summary.values())))
+    head = "| group | seeds | physics | " + " | ".join(SHARES) + " |"
+    rule = "| --- | ---: | --- |" + " ---: |" * len(SHARES)
+    lines = [head, rule]
+    cell = lambda v: (f"{100 * np.mean(v):.1f} %" if len(v) == 1 else
+                      f"{100 * np.mean(v):.1f} % [{100 * np.min(v):.1f}-{100 * np.max(v):.1f}]")
+    for group, by_label in summary.items():
+        for label in labels:
+            values = by_label[label]
+            n = len(next(iter(values.values())))
+            lines.append(f"| {group} | {n} | {label} | " + " | ".join(cell(values[k]) for k in SHARES) + " |")
+    if runs and reports:
+        lines += ["", "| run | physics | " + " | ".join(SHARES) + " | training s |",
+                  "| --- | --- |" + " ---: |" * (len(SHARES) + 1)]
+        for name, d in runs.items():
+            for label, report in reports.items():
+                s = shares(report["policies"][name])
+                lines.append(f"| {name} | {label} | " + " | ".join(f"{100 * s[k]:.1f} %" for k in SHARES)
+                             + f" | {training_seconds(d):.0f} |")
+    return "\n".join(lines)
