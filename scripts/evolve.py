@@ -35,7 +35,7 @@ def parse_args(argv=None):
     add("--episode-steps", type=int, help="control steps per episode (120 a second)")
     add("--episodes-per-agent", type=int, help="episodes each agent's score averages over")
     add("--crossover", help="uniform, single_point or average")
-    add("--strategy", help="ga, openes or cmaes")
+    add("--strategy", help="ga, openes, cmaes or sep_cmaes")
     add("--schedule", help="generations per milestone, e.g. 300,300,100 (fixed schedule)")
     p.add_argument("--plateau", action="store_true",
                    help="switch milestones when the mean score plateaus (the paper's rule)")

@@ -74,7 +74,7 @@ class RunConfig:
     hidden: tuple = (100,)
     activation: str = "linear"
     biases: bool = False
-    sigma: float = 0.1                     # openes / cmaes
+    sigma: float = 0.1                     # openes / cmaes / sep_cmaes
     learning_rate: float = 0.05            # openes
     checkpoint_every: int = 25
 

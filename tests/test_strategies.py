@@ -36,7 +36,7 @@ def evolve(strategy, generations, seed=0, population=16):
     return jax.lax.scan(generation, state, keys)
 
 
-@pytest.mark.parametrize("name", ["openes", "cmaes"])
+@pytest.mark.parametrize("name", ["openes", "cmaes", "sep_cmaes"])
 def test_evosax_strategies_get_better_at_maximising(name):
     strategy = make_strategy(name, ESConfig(population=16, sigma=0.1), G)
     assert isinstance(strategy, Strategy)
@@ -84,4 +84,4 @@ def test_unknown_strategy_and_wrong_config():
         make_strategy("openes", GAConfig(), G)
     with pytest.raises(ValueError, match="even"):
         make_strategy("openes", ESConfig(population=15), G)
-    assert STRATEGIES == ("ga", "openes", "cmaes")
+    assert STRATEGIES == ("ga", "openes", "cmaes", "sep_cmaes")

@@ -1,4 +1,5 @@
-"""Strategies behind one ask/tell seam: the paper's GA, and evosax's OpenAI-ES and CMA-ES.
+"""Strategies behind one ask/tell seam: the paper's GA, and evosax's OpenAI-ES, CMA-ES and
+separable (diagonal) CMA-ES.
 
 Every strategy offers
     init(key, population_or_mean) -> state
@@ -35,7 +36,7 @@ from shaper import pytree
 
 from shaper.evolve.ga import GA, GAConfig
 
-STRATEGIES = ("ga", "openes", "cmaes")
+STRATEGIES = ("ga", "openes", "cmaes", "sep_cmaes")
 
 # Stand-in score when a whole population failed (all scores non-finite): all equal, so no
 # direction is preferred; large and negative so it reads as "very bad" if logged.
@@ -158,7 +159,7 @@ class EvosaxStrategy:
 def make_strategy(name: str, config: Any = None, n_genes: int = 3100) -> Strategy:
     """Build a strategy by name.
 
-    name: "ga" (config: GAConfig or None for defaults), "openes" or "cmaes" (config: ESConfig
+    name: "ga" (config: GAConfig or None for defaults), "openes", "cmaes" or "sep_cmaes" (config: ESConfig
     or None). n_genes: G, the genome length. Raises ValueError for an unknown name and
     TypeError for a config of the wrong kind.
     """
@@ -190,7 +191,10 @@ def make_strategy(name: str, config: Any = None, n_genes: int = 3100) -> Strateg
             std_schedule=optax.constant_schedule(config.sigma),
         )
         params = algorithm.default_params
-    else:  # cmaes: a full G x G covariance, eigendecomposed every ask (O(G^3))
-        algorithm = evosax_algorithms.CMA_ES(population_size=config.population, solution=solution)
+    else:
+        # cmaes: a full G x G covariance, eigendecomposed every ask (O(G^3): at the paper's
+        # 2,800 genes it costs seconds a generation on a CPU); sep_cmaes: its diagonal, O(G).
+        cls = evosax_algorithms.CMA_ES if name == "cmaes" else evosax_algorithms.Sep_CMA_ES
+        algorithm = cls(population_size=config.population, solution=solution)
         params = algorithm.default_params.replace(std_init=jnp.asarray(config.sigma, jnp.float32))
     return EvosaxStrategy(name, algorithm, params, n_genes)
