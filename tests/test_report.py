@@ -1,0 +1,67 @@
+"""Results over a sweep: every champion on the same held-out flights, coarse and finer."""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from shaper import report, run
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep")
+    base = run.RunConfig(population=4, parents=2, generations=2, episode_steps=60,
+                         curriculum="single", window=2, backend="cpu")
+    vary = [("crossover", ["uniform", "average"])]
+    runs = run.sweep_configs(base, range(2), vary)
+    run.write_sweep(out, runs, vary)
+    run.train_many(list(runs.values()), [out / n for n in runs], progress=False)
+    return out
+
+
+def test_group_is_the_name_without_its_seed():
+    assert report.group_of("curriculum=single-seed=3") == "curriculum=single"
+    assert report.group_of("fig8/strategy=ga-seed=10") == "fig8/strategy=ga"
+    assert report.group_of("seed=0") == "seeds"
+    assert report.group_of("bare") == "bare"
+
+
+def test_results_of_a_sweep(sweep, tmp_path):
+    out = tmp_path / "r.json"
+    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(sweep),
+                             "--flights", "10", "--fine-substeps", "4", "--json", str(out), "--quiet"],
+                            capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    data = json.loads(out.read_text())
+    assert list(data["reports"]) == ["2 substeps", "4 substeps"]
+    assert set(data["summary"]) == {"crossover=uniform", "crossover=average", "(random)", "(still)"}
+    for label, rep in data["reports"].items():
+        assert rep["physics"]["substeps"] == int(label.split()[0])
+        names = [n for n in rep["policies"] if n not in ("random", "still")]
+        assert names == json.loads((sweep / "sweep.json").read_text())["runs"]
+        for name in names:
+            shares = report.shares(rep["policies"][name])
+            assert sum(shares.values()) == pytest.approx(1.0)
+        # The summary's per-group values are the runs' own shares, seed by seed.
+        got = data["summary"]["crossover=average"][label]["target"]
+        want = [rep["policies"][f"crossover=average-seed={s}"]["outcomes"]["target_wall"] for s in (0, 1)]
+        np.testing.assert_allclose(got, want)
+    assert "| crossover=uniform | 2 | 2 substeps |" in result.stdout
+
+
+def test_results_refuse_an_unfinished_run(tmp_path):
+    config = run.RunConfig(population=4, parents=2, generations=3, episode_steps=30,
+                           curriculum="single", window=2, backend="cpu")
+    run.train(config, tmp_path / "cut", progress=False, stop_after=1)
+    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(tmp_path / "cut")],
+                            capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 2 and "'cut'" in result.stderr and "unfinished" in result.stderr
+    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(tmp_path)],
+                            capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 2 and "neither a run nor a sweep" in result.stderr
