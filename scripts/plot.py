@@ -5,6 +5,7 @@
     python scripts/plot.py runs/a runs/b --out runs.png           # milestones shaded (Figs 5-7)
     python scripts/plot.py --compare curriculum:runs/c0,runs/c1 single:runs/s0,runs/s1 \\
         --out fig8.png                                            # mean and spread over seeds (Fig 8)
+    python scripts/plot.py --sweep runs/fig8 --out fig8.png       # the same, grouped by a sweep's runs
 
 --compare plots --metric per generation: by default "all", the population's mean episode score
 under the 'all' table recomputed from the logged event counts, which compares runs trained under
@@ -26,6 +27,7 @@ def parse_args(argv=None):
     p.add_argument("runs", nargs="*", help="run directories (each holds metrics.csv)")
     p.add_argument("--compare", nargs="+", metavar="LABEL:RUN,RUN",
                    help="groups of runs (e.g. seeds) to compare: mean and spread per group")
+    p.add_argument("--sweep", help="a sweep directory: --compare its groups of seeds")
     p.add_argument("--metric", default="all",
                    help="--compare: best, mean, or a score table (contact, safe_wall, goal_box, all)")
     p.add_argument("--band", choices=("minmax", "std"), default="minmax", help="--compare spread")
@@ -52,6 +54,14 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper import plots
     try:
+        if args.sweep:
+            if args.runs or args.compare:
+                raise ValueError("give --sweep alone, without run directories or --compare")
+            from shaper import report
+            groups = {}
+            for name, d in report.run_dirs([args.sweep]).items():
+                groups.setdefault(report.group_of(name), []).append(str(d))
+            args.compare = [f"{g}:{','.join(r)}" for g, r in groups.items()]
         if bool(args.runs) == bool(args.compare):
             raise ValueError("give run directories, or --compare groups (not both)")
         if pathlib.Path(args.out).suffix.lower() != ".png":
@@ -66,7 +76,7 @@ def main(argv=None) -> int:
         else:
             plots.runs_png(args.runs, args.out, titles=None if args.title is None else
                            [args.title] * len(args.runs))
-    except ValueError as e:
+    except ValueError as e:   # UsageError is one
         print(f"plot.py: error: {e}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}")

@@ -65,3 +65,14 @@ def test_results_refuse_an_unfinished_run(tmp_path):
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(tmp_path)],
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2 and "neither a run nor a sweep" in result.stderr
+
+
+def test_plot_groups_a_sweep_by_seeds(sweep, tmp_path):
+    out = tmp_path / "fig8.png"
+    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "plot.py"), "--sweep", str(sweep),
+                             "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    assert out.stat().st_size > 5000
+    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "plot.py"), "--sweep", str(sweep),
+                             str(sweep), "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 2 and "--sweep alone" in result.stderr
