@@ -40,7 +40,7 @@ def parse_args(argv=None):
     p.add_argument("--plateau", action="store_true",
                    help="switch milestones when the mean score plateaus (the paper's rule)")
     p.add_argument("--single", action="store_true", help="one score table for the whole run")
-    add("--single-table", help="the table of --single: all, contact, safe_wall or goal_box")
+    add("--single-table", help="the table of --single: all, contact, safe_wall, goal_box or defend")
     add("--window", type=int, help="the plateau rule's window in generations")
     add("--seed", type=int)
     add("--seeds", type=int, help="a sweep over this many seeds, from --seed (default 0) on")

@@ -37,6 +37,9 @@ TABLES = {
     # The original program's scores, all at once: the single-table baseline.
     "all": {"arm_contact": 10.0, "safe_wall": 50.0, "goal_box": 300.0,
             "target_wall": -250.0, "cannon": 250.0},
+    # Ours, for the held-out goal (few target-wall flights): the target wall costs twice as
+    # much, and arm contacts earn nothing (under 'all', touching a polygon many times pays).
+    "defend": {"safe_wall": 50.0, "goal_box": 300.0, "target_wall": -500.0, "cannon": 250.0},
 }
 MILESTONES = ("contact", "safe_wall", "goal_box")
 NAN_SCORE = -1.0e9  # the score of an episode whose physics blew up: worse than any real one
