@@ -129,6 +129,7 @@ def make_consts(scene: scene_lib.Scene) -> Consts:
 
 _O = {name: i for i, name in enumerate(scene_lib.OBJECTS)}
 _E = {name: i for i, name in enumerate(EVENTS)}
+_LAUNCHES_ONE_HOT = np.eye(len(EVENTS), dtype=np.int32)[EVENTS.index("launches")]
 
 
 @pytree.dataclass
@@ -410,10 +411,10 @@ def detect_events(config: RulesConfig, consts: Consts, episode: Episode, view: V
         arm_event = arm_hit & ~episode.arm_latched
         latched = arm_touch & (episode.arm_latched | arm_event)
 
-    target_obj = jnp.where(episode.fires_right, _O["right_wall"], _O["left_wall"])
-    safe_obj = jnp.where(episode.fires_right, _O["left_wall"], _O["right_wall"])
-    target = hit[target_obj]
-    safe = hit[safe_obj]
+    # Static indices and a select, not a gather by a traced index: XLA fuses these.
+    right, left = hit[_O["right_wall"]], hit[_O["left_wall"]]
+    target = jnp.where(episode.fires_right, right, left)
+    safe = jnp.where(episode.fires_right, left, right)
     neutral = hit[_O["ceiling"]] | hit[_O["floor"]]
     cannon = hit[_O["cannon"]]
     inside = jnp.abs(view.polygon_pos - episode.goal_centre) < consts.goal_half
@@ -425,12 +426,12 @@ def detect_events(config: RulesConfig, consts: Consts, episode: Episode, view: V
     outcome = jnp.stack([nan, goal, cannon, target, safe, neutral, timeout])
     first = jnp.argmax(outcome)
     ended = outcome.any()
-    which = lambda i: ended & (first == i)
-    events = jnp.zeros(len(EVENTS), jnp.int32)
-    for i, name in enumerate(("nan", "goal_box", "cannon", "target_wall", "safe_wall",
-                              "neutral_wall", "timeout")):
-        events = events.at[_E[name]].set(which(i).astype(jnp.int32))
-    events = events.at[_E["arm_contact"]].set((arm_event & ~nan).astype(jnp.int32))
+    fired = {name: ended & (first == i) for i, name in enumerate(
+        ("nan", "goal_box", "cannon", "target_wall", "safe_wall", "neutral_wall", "timeout"))}
+    fired["arm_contact"] = arm_event & ~nan
+    fired["launches"] = jnp.bool_(False)   # advance() counts the relaunch
+    # One stack in EVENTS order (one fused op, where a chain of .at[].set was one op each).
+    events = jnp.stack([fired[e] for e in EVENTS]).astype(jnp.int32)
     return events, latched & ~ended, ended
 
 
@@ -447,7 +448,7 @@ def advance(config: RulesConfig, consts: Consts, table, episode: Episode, view: 
     flight = episode.flight + ended.astype(jnp.int32)
     new_launch = jax.tree.map(lambda x: x[flight % config.launch_pool], pool)
     relaunched = relaunch & alive
-    events = events.at[_E["launches"]].add(relaunched.astype(jnp.int32))
+    events = events + jnp.asarray(_LAUNCHES_ONE_HOT) * relaunched.astype(jnp.int32)
     score = jnp.where(alive, episode.score + jnp.dot(events.astype(jnp.float32), table), NAN_SCORE)
     launch = jax.tree.map(lambda new, old: jnp.where(relaunch, new, old), new_launch, episode.launch)
     episode = episode.replace(
