@@ -33,6 +33,10 @@ def parse_args(argv=None):
     p.add_argument("--fine-substeps", type=int,
                    help="physics steps per control step of the re-check (default: 4x training's; "
                         "0: no re-check)")
+    p.add_argument("--random-genomes", type=int, default=d.random_genomes,
+                   help="random-weight agents of the random baseline (0: none; the baselines "
+                        "fly the same flights for a given --seed and physics, so one report of "
+                        "them serves every sweep)")
     p.add_argument("--threads", type=int, help="cpu backend threads (default: all cores)")
     p.add_argument("--json", help="also write every report to this file")
     p.add_argument("--quiet", action="store_true")
@@ -46,7 +50,8 @@ def main(argv=None) -> int:
     from shaper import evaluate, report, run
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     try:
-        config = evaluate.EvalConfig(flights=args.flights, seed=args.seed, threads=args.threads)
+        config = evaluate.EvalConfig(flights=args.flights, seed=args.seed, threads=args.threads,
+                                     random_genomes=args.random_genomes)
         runs = report.run_dirs(args.dirs)
         missing = [n for n, d in runs.items() if not (d / "champion.json").exists()]
         if missing:

@@ -54,9 +54,12 @@ class EvalConfig:
     threads: int | None = None       # cpu backend; None: all cores
 
     def __post_init__(self):
-        for name in ("flights", "flights_per_episode", "random_genomes", "episodes_per_run"):
+        for name in ("flights", "flights_per_episode", "episodes_per_run"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name}={getattr(self, name)!r}: must be an integer >= 1")
+        if not (isinstance(self.random_genomes, int) and self.random_genomes >= 0):
+            raise ValueError(f"random_genomes={self.random_genomes!r}: must be an integer >= 0 "
+                             "(0: no random baseline)")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend={self.backend!r}: choose one of {BACKENDS}")
 
@@ -239,8 +242,9 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
         raise ValueError(f"champion names {sorted(clash)}: 'random' and 'still' are the baselines")
     genomes = [np.asarray(g, np.float32)[None] for g in champions.values()]
     agents = list(champions)
-    genomes.append(random_genomes(policy_config, config.seed, config.random_genomes))
-    agents += ["random"] * config.random_genomes
+    if config.random_genomes:
+        genomes.append(random_genomes(policy_config, config.seed, config.random_genomes))
+        agents += ["random"] * config.random_genomes
     genomes.append(np.zeros((1, policy_config.n_genes), np.float32))
     agents.append("still")
     params = {"genome": jnp.asarray(np.concatenate(genomes)),

@@ -87,8 +87,9 @@ def summarise(runs: dict, reports: dict) -> dict:
             for k, v in shares(report["policies"][name]).items():
                 group.setdefault(k, []).append(v)
         for base in ("random", "still"):
-            out.setdefault(f"({base})", {})[label] = {k: [v] for k, v in
-                                                       shares(report["policies"][base]).items()}
+            if base in report["policies"]:
+                out.setdefault(f"({base})", {})[label] = {k: [v] for k, v in
+                                                           shares(report["policies"][base]).items()}
     return out
 
 

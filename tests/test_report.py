@@ -35,7 +35,8 @@ def test_group_is_the_name_without_its_seed():
 def test_results_of_a_sweep(sweep, tmp_path):
     out = tmp_path / "r.json"
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(sweep),
-                             "--flights", "10", "--fine-substeps", "4", "--json", str(out), "--quiet"],
+                             "--flights", "10", "--fine-substeps", "4", "--json", str(out), "--quiet",
+                             "--random-genomes", "2"],
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
     data = json.loads(out.read_text())
