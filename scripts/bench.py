@@ -280,30 +280,36 @@ def measure_cpu(scene, threads: int, population: int, args) -> dict:
         table = rules.table_weights(SCORE_TABLE)
         jax.block_until_ready(backend.run(policy, params, keys, table, min(args.steps, 10)))
         record["warmup_seconds"] = time.perf_counter() - t0
-        times, result = timed(lambda: backend.run(policy, params, keys, table, args.steps),
-                              args.repeats)
+    b, arrays = backend._batch(population)
+
+    def ceiling(path):
+        if path == "batch.step":
+            return ceiling_batch_step(b, arrays, scene.model, substeps, args.steps, 1)
+        if path == "batch.rollout":
+            return ceiling_batch_rollout(b, arrays, scene.model, substeps, args.steps,
+                                         args.rollout_chunk, 1)
+        return ceiling_rollout(scene.model, population, threads, substeps, args.steps,
+                               args.rollout_chunk, 1)
+
+    # Episodes and every ceiling path take turns, one timed run each per repeat: this shared
+    # machine's speed drifts by up to 2x within minutes, and the ratio must not measure that.
+    times, ceiling_times, short = [], {path: [] for path in args.ceiling_paths}, {}
+    for _ in range(args.repeats):
+        with jax.default_device(cpu):
+            t, result = timed(lambda: backend.run(policy, params, keys, table, args.steps), 1)
+        times += t
+        for path in args.ceiling_paths:
+            t, clocks = ceiling(path)
+            ceiling_times[path] += t
+            # A simulation that stopped stepping (a warning, a reset) would flatter the ceiling.
+            behind = int(np.sum(np.abs(clocks - args.steps * CONTROL_DT) > 0.5 * CONTROL_DT / substeps))
+            if behind:
+                short[path] = short.get(path, 0) + behind
     seconds = statistics.median(times)
     sims_steps = population * args.steps
     record.update(seconds=seconds, times=times, steps_per_second=sims_steps / seconds,
                   physics_steps_per_second=sims_steps * substeps / seconds, **_evidence(result))
-
-    b, arrays = backend._batch(population)
-    paths, short = {}, {}
-    for path in args.ceiling_paths:
-        if path == "batch.step":
-            t, clocks = ceiling_batch_step(b, arrays, scene.model, substeps, args.steps,
-                                           args.repeats)
-        elif path == "batch.rollout":
-            t, clocks = ceiling_batch_rollout(b, arrays, scene.model, substeps, args.steps,
-                                              args.rollout_chunk, args.repeats)
-        else:
-            t, clocks = ceiling_rollout(scene.model, population, threads, substeps, args.steps,
-                                        args.rollout_chunk, args.repeats)
-        paths[path] = sims_steps / statistics.median(t)
-        # A simulation that stopped stepping (a warning, a reset) would flatter the ceiling.
-        behind = int(np.sum(np.abs(clocks - args.steps * CONTROL_DT) > 0.5 * CONTROL_DT / substeps))
-        if behind:
-            short[path] = behind
+    paths = {path: sims_steps / statistics.median(t) for path, t in ceiling_times.items()}
     best = max(paths, key=paths.get)
     record.update(ceiling_steps_per_second=paths[best], ceiling_path=best,
                   ceiling_physics_steps_per_second=paths[best] * substeps,
