@@ -108,15 +108,7 @@ def main(argv=None) -> int:
                 raise run.UsageError(f"--resume {str(out)!r}: --vary and --seeds belong to the "
                                      "sweep's start; resume it with no settings")
             outs = [out / n for n in names] if names else [out]
-            configs = [run.prepare_run_dir(o, None, resume=True) for o in outs]
-            if config:  # flags given with --resume must match the run
-                for stored in configs:
-                    mismatch = {k: v for k, v in config.items() if getattr(stored, k) != v}
-                    if mismatch:
-                        k, v = next(iter(mismatch.items()))
-                        raise run.UsageError(f"--resume {str(out)!r}: the run has {k}={getattr(stored, k)!r}, "
-                                             f"not {v!r}; resume with the run's own settings")
-            resume = True
+            given, configs, resume = config, [None] * len(outs), True   # each run's own
         else:
             out = pathlib.Path(args.out or f"runs/{preset}-{time.strftime('%Y%m%d-%H%M%S')}")
             names = []
@@ -135,6 +127,14 @@ def main(argv=None) -> int:
                 configs, outs = [config], [out]
             resume = False
         runs = run.open_runs(configs, outs, resume=resume)   # checks all before writing
+        configs = [r.config for r in runs]
+        if resume and given:  # flags given with --resume must match the run
+            for stored in configs:
+                mismatch = {k: v for k, v in given.items() if getattr(stored, k) != v}
+                if mismatch:
+                    k, v = next(iter(mismatch.items()))
+                    raise run.UsageError(f"--resume {str(out)!r}: the run has {k}={getattr(stored, k)!r}, "
+                                         f"not {v!r}; resume with the run's own settings")
         if names and not resume:
             run.write_sweep(out, dict(zip(names, configs)), vary)
     except run.UsageError as e:

@@ -53,10 +53,8 @@ def main(argv=None) -> int:
         config = evaluate.EvalConfig(flights=args.flights, seed=args.seed, threads=args.threads,
                                      random_genomes=args.random_genomes)
         runs = report.run_dirs(args.dirs)
-        missing = [n for n, d in runs.items() if not (d / "champion.json").exists()]
-        if missing:
-            raise run.UsageError(f"runs without a champion yet (unfinished?): {missing}")
-        trained = run.load_champion(next(iter(runs.values()))).config.substeps
+        champions = report.load_champions(runs)
+        trained = next(iter(champions.values())).config.substeps
         fine = 4 * trained if args.fine_substeps is None else args.fine_substeps
         if fine < 0:
             raise run.UsageError(f"--fine-substeps={fine}: must be >= 1, or 0 for no re-check")
@@ -66,17 +64,24 @@ def main(argv=None) -> int:
             label = f"{substeps} substeps"
             if log:
                 log(f"{len(runs)} champions at {label}")
-            reports[label] = report.evaluate_runs(runs, config, substeps, log=log)
+            reports[label] = report.evaluate_runs(champions, config, substeps, log=log)
             reports[label]["wall_seconds"] = round(time.perf_counter() - t0, 1)
     except (run.UsageError, ValueError) as e:
         print(f"results.py: error: {e}", file=sys.stderr)
         return 2
     summary = report.summarise(runs, reports)
     print(report.markdown(summary, runs, reports))
+    shifts = report.largest_shifts(summary, reports) if len(reports) == 2 else None
+    if shifts:
+        g, r = shifts["group_mean"], shifts["single_run"]
+        print(f"\nlargest change from {' to '.join(reports)}: {g['points']:.1f} points in a group's "
+              f"mean ({g['group']}, {g['share']}), {r['points']:.1f} in a single run ({r['run']}, "
+              f"{r['share']})")
     if args.json:
         path = pathlib.Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
         out = {"runs": {n: str(d) for n, d in runs.items()}, "summary": summary, "reports": reports,
+               "largest_shifts": shifts,
                "training_seconds": {n: report.training_seconds(d) for n, d in runs.items()}}
         path.write_text(json.dumps(out, indent=1) + "\n")
         print(f"wrote {path}")

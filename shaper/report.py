@@ -44,18 +44,25 @@ def group_of(name: str) -> str:
     return prefix + (group or "seeds")
 
 
-def evaluate_runs(runs: dict, config: evaluate_lib.EvalConfig, substeps: int | None = None,
-                  log=None) -> dict:
-    """Every run's champion, the random genomes and a still arm on the same held-out flights,
-    in one batch; `substeps` overrides the physics step. Returns the evaluation's JSON report
-    with a policy per run name."""
+def load_champions(runs: dict) -> dict:
+    """{run name: Champion}, refusing runs without one and runs that cannot fly in one batch."""
+    missing = [n for n, d in runs.items() if not (pathlib.Path(d) / "champion.json").exists()]
+    if missing:
+        raise run_lib.UsageError(f"runs without a champion yet (unfinished?): {missing}")
     champions = {name: run_lib.load_champion(d) for name, d in runs.items()}
+    differ = run_lib.first_difference([c.config for c in champions.values()], run_lib.MODEL_SETTINGS)
+    if differ:
+        name, a, b = differ
+        raise run_lib.UsageError(f"the runs differ in {name} ({a!r} and {b!r}): evaluate them apart")
+    return champions
+
+
+def evaluate_runs(champions: dict, config: evaluate_lib.EvalConfig, substeps: int | None = None,
+                  log=None) -> dict:
+    """Every champion ({run name: Champion}, from load_champions), the random genomes and a
+    still arm on the same held-out flights, in one batch; `substeps` overrides the physics
+    step. Returns the evaluation's JSON report with a policy per run name."""
     first = next(iter(champions.values())).config
-    for name, c in champions.items():
-        for setting in run_lib.SHARED_SETTINGS[2:]:   # backend and threads may differ
-            if getattr(c.config, setting) != getattr(first, setting):
-                raise run_lib.UsageError(f"run {name!r} has {setting}={getattr(c.config, setting)!r}, "
-                                         f"others {getattr(first, setting)!r}: evaluate them apart")
     physics = first.physics()
     if substeps is not None:
         physics = dataclasses.replace(physics, substeps=int(substeps))
@@ -91,6 +98,18 @@ def summarise(runs: dict, reports: dict) -> dict:
                 out.setdefault(f"({base})", {})[label] = {k: [v] for k, v in
                                                            shares(report["policies"][base]).items()}
     return out
+
+
+def largest_shifts(summary: dict, reports: dict) -> dict:
+    """How far the finer physics moved the shares: the largest change, in share points, of a
+    group's mean and of a single run, each with where it was. Needs exactly two physics."""
+    coarse, fine = list(reports)
+    group = max((abs(np.mean(by[coarse][k]) - np.mean(by[fine][k])), g, k)
+                for g, by in summary.items() for k in SHARES)
+    a, b = reports[coarse]["policies"], reports[fine]["policies"]
+    single = max((abs(shares(a[n])[k] - shares(b[n])[k]), n, k) for n in a for k in SHARES)
+    return {"group_mean": {"points": 100 * group[0], "group": group[1], "share": group[2]},
+            "single_run": {"points": 100 * single[0], "run": single[1], "share": single[2]}}
 
 
 def markdown(summary: dict, runs: dict | None = None, reports: dict | None = None) -> str:

@@ -273,11 +273,23 @@ class Trainer:
         return c.population * c.episodes_per_agent * c.episode_steps
 
 
-# Settings that every run of one Lockstep must share: they fix the model, the policy network
-# and the shape of the batched call.
-SHARED_SETTINGS = ("backend", "threads", "substeps", "gravity", "max_joint_rate", "obs_scaling",
-                   "count_per_step", "hidden", "activation", "biases", "episode_steps",
-                   "episodes_per_agent")
+# Settings that fix the model, the rules and the policy network: agents that differ in none of
+# them can fly in one batch (a sweep's champions on held-out flights).
+MODEL_SETTINGS = ("substeps", "gravity", "max_joint_rate", "obs_scaling", "count_per_step",
+                  "hidden", "activation", "biases")
+# And every run of one Lockstep must share the backend and the shape of the batched call too.
+SHARED_SETTINGS = ("backend", "threads", *MODEL_SETTINGS, "episode_steps", "episodes_per_agent")
+
+
+def first_difference(configs, settings=SHARED_SETTINGS):
+    """(setting, one value, another) of the first of `settings` the RunConfigs disagree on,
+    or None."""
+    first = configs[0]
+    for c in configs[1:]:
+        for name in settings:
+            if getattr(c, name) != getattr(first, name):
+                return name, getattr(first, name), getattr(c, name)
+    return None
 
 
 class Lockstep:
@@ -290,12 +302,11 @@ class Lockstep:
     def __init__(self, trainers):
         self.trainers = list(trainers)
         first = self.trainers[0]
-        for t in self.trainers[1:]:
-            for name in SHARED_SETTINGS:
-                if getattr(t.config, name) != getattr(first.config, name):
-                    raise UsageError(f"{name.replace('_', '-')}: runs stepped together must share it, "
-                                     f"but one has {getattr(first.config, name)!r} and another "
-                                     f"{getattr(t.config, name)!r}")
+        differ = first_difference([t.config for t in self.trainers])
+        if differ:
+            name, a, b = differ
+            raise UsageError(f"{name.replace('_', '-')}: runs stepped together must share it, "
+                             f"but one has {a!r} and another {b!r}")
         self.backend, self.policy = first.backend, first.policy
         self.sizes = [t.config.population for t in self.trainers]
 
@@ -651,10 +662,8 @@ def train_runs(runs, progress: bool = True, stop_after: int | None = None):
             active = [i for i, (r, s) in enumerate(zip(runs, states)) if not r.done(s)]
             if not active:
                 break
-            if active != active_before:
+            if active != active_before:   # a run that finished drops out
                 lockstep = Lockstep([runs[i].trainer for i in active])
-                if len(active) == 1:
-                    lockstep = runs[active[0]].trainer._alone
                 active_before = active
             before = [states[i] for i in active]
             t0 = time.perf_counter()
@@ -734,7 +743,7 @@ def write_sweep(out: pathlib.Path, runs: dict, vary=()):
     """sweep.json: the run names (subdirectories of `out`) and what varied, for --resume."""
     out.mkdir(parents=True, exist_ok=True)
     meta = {"runs": list(runs), "vary": {n: list(v) for n, v in vary}}
-    _atomic_write(out / "sweep.json", json.dumps(meta, indent=1, default=list).encode())
+    _atomic_write(out / "sweep.json", json.dumps(meta, indent=1).encode())
 
 
 def read_sweep(out: pathlib.Path) -> list:

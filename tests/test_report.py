@@ -54,6 +54,10 @@ def test_results_of_a_sweep(sweep, tmp_path):
         want = [rep["policies"][f"crossover=average-seed={s}"]["outcomes"]["target_wall"] for s in (0, 1)]
         np.testing.assert_allclose(got, want)
     assert "| crossover=uniform | 2 | 2 substeps |" in result.stdout
+    # No group's mean can move further than its furthest-moving run.
+    shifts = data["largest_shifts"]
+    assert shifts["single_run"]["points"] >= shifts["group_mean"]["points"] - 1e-9
+    assert "largest change from 2 substeps to 4 substeps" in result.stdout
 
 
 def test_results_refuse_an_unfinished_run(tmp_path):
