@@ -52,6 +52,10 @@ def parse_args(argv=None):
     add("--substeps", type=int, help="physics steps per 1/120 s control step")
     add("--gravity", type=float, help="m/s^2 (the original 5, the paper 10)")
     add("--max-joint-rate", type=float, help="rad/s")
+    add("--observation", help="the policy's inputs: paper (the original's 28) or intercept "
+                              "(+4: where and when the flight crosses the arm's line, its age)")
+    add("--activation", help="hidden-layer activation: linear (the paper's), tanh or relu")
+    add("--hidden", help="hidden layer sizes, e.g. 100 or 64/64")
     add("--checkpoint-every", type=int)
     add("--out", help="run directory (default runs/<preset>-<time>)")
     add("--resume", help="continue the run in this directory")
@@ -64,10 +68,16 @@ def build_config(args):
     given = {}
     for name in ("population", "parents", "generations", "episode_steps", "episodes_per_agent",
                  "crossover", "strategy", "window", "seed", "backend", "threads", "substeps",
-                 "gravity", "max_joint_rate", "checkpoint_every", "single_table"):
+                 "gravity", "max_joint_rate", "checkpoint_every", "single_table", "observation",
+                 "activation"):
         value = getattr(args, name)
         if value is not None:
             given[name] = value
+    if args.hidden is not None:
+        try:
+            given["hidden"] = tuple(int(h) for h in args.hidden.split("/"))
+        except ValueError:
+            raise run.UsageError(f"--hidden={args.hidden!r}: give layer sizes like 100 or 64/64") from None
     modes = [m for m, on in (("schedule", args.schedule is not None), ("plateau", args.plateau),
                              ("single", args.single)) if on]
     if len(modes) > 1:

@@ -3,7 +3,7 @@
 The rules draw each episode's launches up front from its key (flight n takes launch n of the
 pool), so agents that meet the same episode keys meet the same flights whatever they do. Here
 E held-out episodes are flown by every policy in one batch (champion, R random genomes, a still
-arm), each run long enough that every agent completes its first K flights, and exactly those
+arm and, with the "intercept" observation, a scripted interceptor), each run long enough that every agent completes its first K flights, and exactly those
 K flights are counted (E * K = N; the last episode may count fewer). Each flight's outcome and
 its arm contacts are read off the per-step event trace: a flight ends at the step where one
 outcome event fires, and the arm contacts since the previous end belong to it.
@@ -29,7 +29,10 @@ from shaper.sim import episode as episode_lib
 
 HELD_OUT_TAG = 0x48454C44  # "HELD"
 BACKENDS = ("cpu", "mjx")
-POLICIES = ("champion", "random", "still")
+POLICIES = ("champion", "random", "still", "interceptor")
+# Baselines flown beside the champions: random networks, a still arm and, where the observation
+# has the inputs it needs, the scripted interceptor (policy.Interceptor).
+BASELINES = ("random", "still", "interceptor")
 # A flight ends in one of the rules' outcomes, or "nan" where the physics blew up (that flight
 # and the episode's remaining ones are never flown).
 ENDS = rules.OUTCOMES + ("nan",)
@@ -52,6 +55,7 @@ class EvalConfig:
     episodes_per_run: int = 20       # episodes per backend call: bounds the per-step trace's memory
     backend: str = "cpu"
     threads: int | None = None       # cpu backend; None: all cores
+    scripted: bool = True            # fly the scripted interceptor too, where the inputs allow
 
     def __post_init__(self):
         for name in ("flights", "flights_per_episode", "episodes_per_run"):
@@ -88,16 +92,24 @@ def cached_policy(policy_config: policy_lib.PolicyConfig):
     return policy_lib.make_policy(policy_config)
 
 
-@functools.lru_cache(maxsize=8)
-def mixed_policy(policy_config: policy_lib.PolicyConfig):
-    """policy({"genome": (G,), "still": bool}, obs): the network, or a still arm where `still`.
+def scripted_available(rules_config: rules.RulesConfig) -> bool:
+    """Whether the observation carries what the scripted interceptor reads."""
+    return "crossing_z" in rules.observation_names(rules_config)
 
-    One policy function lets the champion and both baselines share one batch and one compile."""
+
+@functools.lru_cache(maxsize=8)
+def mixed_policy(policy_config: policy_lib.PolicyConfig, rules_config: rules.RulesConfig):
+    """policy({"genome": (G,), "still": bool, "scripted": bool}, obs): the network, a still arm
+    where `still`, the scripted interceptor where `scripted`.
+
+    One policy function lets the champion and the baselines share one batch and one compile."""
     net = cached_policy(policy_config)
+    interceptor = (policy_lib.Interceptor(rules_config, max_rate=policy_config.max_rate)
+                   if scripted_available(rules_config) else episode_lib.still_policy)
 
     def policy(params, obs):
-        return jnp.where(params["still"], episode_lib.still_policy(None, obs),
-                         net(params["genome"], obs))
+        ctrl = jnp.where(params["scripted"], interceptor(None, obs), net(params["genome"], obs))
+        return jnp.where(params["still"], episode_lib.still_policy(None, obs), ctrl)
     return policy
 
 
@@ -232,23 +244,26 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
     rules_config = rules_config or defaults.rules_config()
     policy_config = policy_config or defaults.policy_config()
     backend = cached_backend(config.backend, physics, rules_config, config.threads)
-    policy = mixed_policy(policy_config)
+    policy = mixed_policy(policy_config, rules_config)
 
     if champion is not None and champions:
         raise ValueError("give champion or champions, not both")
     champions = dict(champions or ({} if champion is None else {"champion": champion}))
-    clash = set(champions) & {"random", "still"}
+    clash = set(champions) & set(BASELINES)
     if clash:
-        raise ValueError(f"champion names {sorted(clash)}: 'random' and 'still' are the baselines")
+        raise ValueError(f"champion names {sorted(clash)}: {BASELINES} are the baselines")
     genomes = [np.asarray(g, np.float32)[None] for g in champions.values()]
     agents = list(champions)
     if config.random_genomes:
         genomes.append(random_genomes(policy_config, config.seed, config.random_genomes))
         agents += ["random"] * config.random_genomes
-    genomes.append(np.zeros((1, policy_config.n_genes), np.float32))
-    agents.append("still")
+    scripted = ["interceptor"] if config.scripted and scripted_available(rules_config) else []
+    for name in ["still"] + scripted:
+        genomes.append(np.zeros((1, policy_config.n_genes), np.float32))
+        agents.append(name)
     params = {"genome": jnp.asarray(np.concatenate(genomes)),
-              "still": jnp.asarray(np.array(agents) == "still")}
+              "still": jnp.asarray(np.array(agents) == "still"),
+              "scripted": jnp.asarray(np.array(agents) == "interceptor")}
 
     K, E = config.flights_per_episode, config.episodes
     keys = held_out_keys(config.seed, E)

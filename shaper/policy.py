@@ -1,5 +1,7 @@
 """The controller: a feedforward network 28 -> 100 -> 3, one flat genome per agent.
 
+(28 inputs with the paper's observation; `inputs` follows the rules' observation.)
+
 The paper's network is linear on both layers with no biases: 28*100 + 100*3 = 3,100 genes,
 initialised uniform in [-1, 1]. Its three outputs are joint rates: scaled by `output_scale`
 (the original's earlier version used 2.5 to 4) and clipped to the actuators' range.
@@ -12,12 +14,14 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from shaper import rules
+
 ACTIVATIONS = {
     "linear": lambda x: x,
     "tanh": jnp.tanh,
     "relu": jax.nn.relu,
 }
-N_INPUTS = 28
+N_INPUTS = 28   # the paper's observation; rules.observation_names gives others
 N_OUTPUTS = 3
 
 
@@ -28,16 +32,19 @@ class PolicyConfig:
     biases: bool = False
     output_scale: float = 4.0     # network output 1 -> 4 rad/s before clipping
     max_rate: float = 4.0         # rad/s: the scene's control range
+    inputs: int = N_INPUTS
 
     def __post_init__(self):
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation={self.activation!r}: choose one of {tuple(ACTIVATIONS)}")
         if any(int(h) < 1 for h in self.hidden):
             raise ValueError(f"hidden={self.hidden!r}: every layer needs >= 1 unit")
+        if int(self.inputs) < 1:
+            raise ValueError(f"inputs={self.inputs!r}: the network needs >= 1 input")
 
     @property
     def layer_sizes(self):
-        return (N_INPUTS, *map(int, self.hidden), N_OUTPUTS)
+        return (int(self.inputs), *map(int, self.hidden), N_OUTPUTS)
 
     @property
     def n_genes(self) -> int:
@@ -97,3 +104,37 @@ def uniform_genomes(key, size: int, n_genes: int):
 def init_population(config: PolicyConfig, key, size: int):
     """(size, G) genomes for this network, uniform in [-1, 1]."""
     return uniform_genomes(key, size, config.n_genes)
+
+
+@dataclasses.dataclass(frozen=True)
+class Interceptor:
+    """A scripted baseline, not evolved: what the arm does with the "intercept" inputs and a
+    simple rule. The straight arm stands up while the flight will cross the vertical line
+    through the base above it (`rules.crossing`), and hangs down while it will cross below,
+    so that the arm stands in the way; the elbow and wrist are held straight. Each joint's
+    command is gain x angle error, clipped to the joint-rate limit. `params` is ignored.
+
+    (Turning the arm towards where the flight comes within reach did worse on held-out flights,
+    49-58 % target wall against 25 %: a link that tracks the polygon sweeps along with it and
+    pushes it on towards the target wall.)"""
+
+    rules_config: rules.RulesConfig
+    gain: float = 8.0             # rad/s per rad of error
+    max_rate: float = 4.0
+
+    def __post_init__(self):
+        if "crossing_z" not in rules.observation_names(self.rules_config):
+            raise ValueError(f"observation={self.rules_config.observation!r}: the interceptor "
+                             "needs the 'intercept' observation")
+
+    def __call__(self, params, obs):
+        del params
+        names = rules.observation_names(self.rules_config)
+        world = jnp.stack([rules.input_angle(self.rules_config, obs[names.index(f"link{i}_angle")])
+                           for i in (1, 2, 3)])
+        # crossing_z is the height now when nothing approaches: the arm waits on that side.
+        up = obs[names.index("crossing_z")] > 0
+        wrap = lambda a: jnp.angle(jnp.exp(1j * a))
+        error = jnp.stack([wrap(jnp.where(up, jnp.pi, 0.0) - world[0]),
+                           -wrap(world[1] - world[0]), -wrap(world[2] - world[1])])
+        return jnp.clip(self.gain * error, -self.max_rate, self.max_rate).astype(obs.dtype)

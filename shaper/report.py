@@ -93,7 +93,7 @@ def summarise(runs: dict, reports: dict) -> dict:
             group = out.setdefault(group_of(name), {}).setdefault(label, {})
             for k, v in shares(report["policies"][name]).items():
                 group.setdefault(k, []).append(v)
-        for base in ("random", "still"):
+        for base in evaluate_lib.BASELINES:
             if base in report["policies"]:
                 out.setdefault(f"({base})", {})[label] = {k: [v] for k, v in
                                                            shares(report["policies"][base]).items()}

@@ -42,6 +42,35 @@ TABLES = {
     "defend": {"safe_wall": 50.0, "goal_box": 300.0, "target_wall": -500.0, "cannon": 250.0},
 }
 MILESTONES = ("contact", "safe_wall", "goal_box")
+
+# The policy's inputs, by name, in order. Each link contributes angle, rate, start x, z, end x, z.
+_PAPER_INPUTS = ("polygon_x", "polygon_z", "polygon_angle", "polygon_spin", "polygon_vx",
+                 "polygon_vz",
+                 *(f"link{i}_{q}" for i in (1, 2, 3)
+                   for q in ("angle", "rate", "start_x", "start_z", "end_x", "end_z")),
+                 "cannon_angle", "cannon_x", "cannon_z", "launch_power")
+OBSERVATIONS = {
+    "paper": _PAPER_INPUTS,
+    # Free-flight predictions, gravity only. `crossing`: whether the polygon moves towards the
+    # vertical line through the arm's base (1 or 0), the time until it crosses it (over
+    # INTERCEPT_HORIZON, at most 1; 1 if it does not) and the height where it crosses (over the
+    # arena's half height, clipped; its height now if it does not approach). `interception`: the
+    # direction from the base of the point where the flight comes within reach, scaled as the
+    # links' angles are (so a linear policy can steer a link towards it). And the flight's age
+    # over its time-out.
+    "intercept": _PAPER_INPUTS + ("approaching", "crossing_time", "crossing_z", "intercept_angle",
+                                  "flight_age"),
+}
+INTERCEPT_DT = 1.0 / 60.0      # s between the predicted positions tested
+INTERCEPT_SAMPLES = 91         # predictions from now to INTERCEPT_HORIZON
+INTERCEPT_HORIZON = (INTERCEPT_SAMPLES - 1) * INTERCEPT_DT   # 1.5 s
+INTERCEPT_REACH = 0.75         # of the arm's length: a point the arm's outer part covers
+ARENA_HALF = (7.5, 4.25)  # m: the window's half width and half height
+
+
+def observation_names(config: "RulesConfig") -> tuple:
+    """The names of the policy's inputs under `config`, in order."""
+    return OBSERVATIONS[config.observation]
 NAN_SCORE = -1.0e9  # the score of an episode whose physics blew up: worse than any real one
 
 
@@ -73,12 +102,17 @@ class RulesConfig:
     contact_dv: float = 0.25                   # m/s change of velocity: the original's 300 impulse / 12 mass
     count_per_step: bool = False               # the original counted arm contact every step
     obs_scaling: str = "program"               # "program" (pixels, y down, clip, /10) or "metric"
+    # "paper": the original's 28 inputs; "intercept" adds 4: where and when the polygon's free
+    # flight crosses the arm's vertical line, and the time since the launch.
+    observation: str = "paper"
 
     def __post_init__(self):
         if self.cannon_side not in ("random", "left", "right"):
             raise ValueError(f"cannon_side={self.cannon_side!r}: choose 'random', 'left' or 'right'")
         if self.obs_scaling not in ("program", "metric"):
             raise ValueError(f"obs_scaling={self.obs_scaling!r}: choose 'program' or 'metric'")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation={self.observation!r}: choose one of {tuple(OBSERVATIONS)}")
         if self.launch_pool < 1:
             raise ValueError(f"launch_pool={self.launch_pool!r}: must be >= 1")
         if self.launch_tries < 1:
@@ -211,6 +245,11 @@ def launch_start(consts: Consts, cannon_pos, angle, radius):
     return cannon_pos + direction * (consts.muzzle_offset + radius)
 
 
+def flight_height(consts: Consts, z0, vz, t):
+    """Height after t seconds of free flight (gravity only) from height z0 at vertical speed vz."""
+    return z0 + vz * t - 0.5 * consts.gravity * t * t
+
+
 def free_flight_hits_target(consts: Consts, fires_right, goal_centre, start, velocity, radius):
     """Whether a flight with no arm in the way reaches the target wall, missing the ceiling,
     the floor and the goal box (all kept `radius` away). Closed form of the parabola."""
@@ -226,7 +265,7 @@ def free_flight_hits_target(consts: Consts, fires_right, goal_centre, start, vel
         """Lowest and highest z of the flight while x is between x0 and x1 (x0 nearer)."""
         t0 = jnp.clip((x0 - start[0]) / safe_vx, 0.0, None)
         t1 = jnp.clip((x1 - start[0]) / safe_vx, 0.0, None)
-        z = lambda t: start[1] + vz * t - 0.5 * g * t * t
+        z = lambda t: flight_height(consts, start[1], vz, t)
         t_apex = jnp.clip(vz / jnp.maximum(g, 1e-6), t0, t1)
         zs = jnp.stack([z(t0), z(t1), z(t_apex)])
         return zs.min(), zs.max()
@@ -358,14 +397,16 @@ def link_geometry(consts: Consts, joint_angle, joint_vel):
 
 
 def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
-    """The 28 inputs of the paper's network, (28,) float32.
+    """The policy's inputs, (len(observation_names(config)),) float32.
 
-    Polygon: x, z, angle, angular rate, vx, vz. Each link: angle, angular rate, start x, z,
-    end x, z. Cannon: aim angle, x, z. Launch power in [0, 1].
+    "paper" (the original's 28): polygon x, z, angle, angular rate, vx, vz. Each link: angle,
+    angular rate, start x, z, end x, z. Cannon: aim angle, x, z. Launch power in [0, 1].
     "program" scaling is the original's: pixel positions over the window size with y down,
     angles over 2 pi, the polygon's velocity over 2500 px/s, link rates over 4; clipped to
     [-1, 1] and divided by 10. "metric" centres positions on the arena and scales them by its
-    half sizes, velocities by 10 m/s, angles by pi, rates by the joint limit of 4 rad/s."""
+    half sizes, velocities by 10 m/s, angles by pi, rates by the joint limit of 4 rad/s.
+    "intercept" appends 5 inputs (see OBSERVATIONS): the angle scaled as the links' angles,
+    the others in [-1, 1]; "program" clips and divides them by 10 too."""
     angle, rate, starts, ends = link_geometry(consts, view.joint_angle, view.joint_vel)
     launch = episode.launch
     if config.obs_scaling == "program":
@@ -374,20 +415,64 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
         pvel = view.polygon_vel * jnp.array([100.0, -100.0]) / 2500
         spin, link_rate = -view.polygon_angvel, -rate / 4
     else:
-        px = lambda p: p / jnp.array([7.5, 4.25])
+        px = lambda p: p / jnp.array(ARENA_HALF)
         turn = lambda a: jnp.angle(jnp.exp(1j * a)) / math.pi
         pvel = view.polygon_vel / 10
         spin, link_rate = view.polygon_angvel / 10, rate / 4
     links = jnp.concatenate([turn(angle)[:, None], link_rate[:, None],
                              px(starts), px(ends)], axis=1).reshape(-1)
-    obs = jnp.concatenate([
-        px(view.polygon_pos), jnp.stack([turn(view.polygon_angle), spin]), pvel,
-        links,
-        jnp.stack([turn(launch.angle)]), px(episode.cannon_pos), jnp.stack([launch.power]),
-    ]).astype(jnp.float32)
+    parts = [px(view.polygon_pos), jnp.stack([turn(view.polygon_angle), spin]), pvel,
+             links,
+             jnp.stack([turn(launch.angle)]), px(episode.cannon_pos), jnp.stack([launch.power])]
+    if config.observation == "intercept":
+        approaching, t, z = crossing(consts, view, base=starts[0])
+        _, _, toward = interception(consts, view, base=starts[0])
+        age = episode.flight_steps * consts.control_dt / config.flight_timeout
+        parts.append(jnp.stack([approaching.astype(jnp.float32),
+                                jnp.where(approaching, jnp.minimum(t / INTERCEPT_HORIZON, 1.0), 1.0),
+                                jnp.clip(z / ARENA_HALF[1], -1.0, 1.0), turn(toward),
+                                jnp.minimum(age, 1.0)]))
+    obs = jnp.concatenate(parts).astype(jnp.float32)
     if config.obs_scaling == "program":
         obs = jnp.clip(obs, -1.0, 1.0) / 10.0
     return jnp.where(jnp.isfinite(obs), obs, 0.0)
+
+
+def input_angle(config: RulesConfig, value):
+    """A link's world angle (radians) from its observed input: the inverse of `observe`'s
+    scaling of angles (exact while |angle| < 2 pi under "program", which clips beyond)."""
+    if config.obs_scaling == "program":
+        return -value * 10.0 * 2 * math.pi
+    return value * math.pi
+
+
+def crossing(consts: Consts, view: View, base):
+    """Free flight (gravity only) of the polygon to the vertical line through `base` (2,):
+    (whether it moves towards the line, seconds until it crosses it (0 if not), the height
+    where it crosses (its height now if not))."""
+    dx = base[0] - view.polygon_pos[0]
+    vx, vz = view.polygon_vel[0], view.polygon_vel[1]
+    approaching = dx * vx > 0
+    t = jnp.where(approaching, dx / jnp.where(approaching, vx, 1.0), 0.0)
+    return approaching, t, flight_height(consts, view.polygon_pos[1], vz, t)
+
+
+def interception(consts: Consts, view: View, base):
+    """Where the polygon's free flight (gravity only) first comes within INTERCEPT_REACH of the
+    arm's length from `base` (2,), sampled every INTERCEPT_DT up to INTERCEPT_HORIZON:
+    (whether it does, seconds until then (0 if it does not), world angle of that point as seen
+    from the base, in the links' convention: 0 straight down, counter-clockwise positive). A
+    flight that does not come near gives the angle of where it is now."""
+    t = jnp.arange(INTERCEPT_SAMPLES, dtype=jnp.float32) * INTERCEPT_DT
+    x = view.polygon_pos[0] + view.polygon_vel[0] * t
+    z = flight_height(consts, view.polygon_pos[1], view.polygon_vel[1], t)
+    dx, dz = x - base[0], z - base[1]
+    near = jnp.hypot(dx, dz) <= INTERCEPT_REACH * consts.link_lengths.sum()
+    comes = near.any()
+    first = jnp.argmax(near)
+    pick = lambda v: jnp.where(comes, v[first], v[0])
+    angle = jnp.arctan2(pick(dx), -pick(dz))
+    return comes, jnp.where(comes, t[first], 0.0), angle
 
 
 # ----------------------------------------------------------------------------- events

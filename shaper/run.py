@@ -70,6 +70,7 @@ class RunConfig:
     gravity: float = scene_lib.Physics.gravity
     max_joint_rate: float = scene_lib.Physics.max_joint_rate
     obs_scaling: str = rules.RulesConfig.obs_scaling
+    observation: str = rules.RulesConfig.observation
     count_per_step: bool = False
     hidden: tuple = (100,)
     activation: str = "linear"
@@ -102,6 +103,7 @@ class RunConfig:
              "openes samples antithetic pairs: use an even population")
         need(self.activation in policy_lib.ACTIVATIONS, "activation", f"choose one of {tuple(policy_lib.ACTIVATIONS)}")
         need(self.obs_scaling in ("program", "metric"), "obs_scaling", "choose 'program' or 'metric'")
+        need(self.observation in rules.OBSERVATIONS, "observation", f"choose one of {tuple(rules.OBSERVATIONS)}")
         try:
             self.physics(), self.curriculum_config(), self.policy_config(), self.ga_config()
         except UsageError:
@@ -115,12 +117,14 @@ class RunConfig:
                                  max_joint_rate=self.max_joint_rate)
 
     def rules_config(self) -> rules.RulesConfig:
-        return rules.RulesConfig(obs_scaling=self.obs_scaling, count_per_step=self.count_per_step)
+        return rules.RulesConfig(obs_scaling=self.obs_scaling, observation=self.observation,
+                                 count_per_step=self.count_per_step)
 
     def policy_config(self) -> policy_lib.PolicyConfig:
         return policy_lib.PolicyConfig(hidden=tuple(self.hidden), activation=self.activation,
                                        biases=self.biases, output_scale=self.max_joint_rate,
-                                       max_rate=self.max_joint_rate)
+                                       max_rate=self.max_joint_rate,
+                                       inputs=len(rules.observation_names(self.rules_config())))
 
     def ga_config(self) -> ga_lib.GAConfig:
         return ga_lib.GAConfig(population=self.population, parents=self.parents,
@@ -275,8 +279,8 @@ class Trainer:
 
 # Settings that fix the model, the rules and the policy network: agents that differ in none of
 # them can fly in one batch (a sweep's champions on held-out flights).
-MODEL_SETTINGS = ("substeps", "gravity", "max_joint_rate", "obs_scaling", "count_per_step",
-                  "hidden", "activation", "biases")
+MODEL_SETTINGS = ("substeps", "gravity", "max_joint_rate", "obs_scaling", "observation",
+                  "count_per_step", "hidden", "activation", "biases")
 # And every run of one Lockstep must share the backend and the shape of the batched call too.
 SHARED_SETTINGS = ("backend", "threads", *MODEL_SETTINGS, "episode_steps", "episodes_per_agent")
 

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from shaper import report, run
+from shaper import evaluate, report, run
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -44,7 +44,7 @@ def test_results_of_a_sweep(sweep, tmp_path):
     assert set(data["summary"]) == {"crossover=uniform", "crossover=average", "(random)", "(still)"}
     for label, rep in data["reports"].items():
         assert rep["physics"]["substeps"] == int(label.split()[0])
-        names = [n for n in rep["policies"] if n not in ("random", "still")]
+        names = [n for n in rep["policies"] if n not in evaluate.BASELINES]
         assert names == json.loads((sweep / "sweep.json").read_text())["runs"]
         for name in names:
             shares = report.shares(rep["policies"][name])
