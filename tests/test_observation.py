@@ -1,0 +1,113 @@
+"""The policy's inputs: named layouts, the 'intercept' predictions, and the scripted interceptor."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from shaper import evaluate, policy as policy_lib, rules, run, scene
+
+SCENE = scene.load()
+CONSTS = rules.make_consts(SCENE)
+G = float(CONSTS.gravity)
+
+
+def view(pos=(0.0, 0.0), vel=(0.0, 0.0), joints=(0.0, 0.0, 0.0)):
+    return rules.View(polygon_pos=jnp.array(pos, jnp.float32), polygon_angle=jnp.float32(0.0),
+                      polygon_vel=jnp.array(vel, jnp.float32), polygon_angvel=jnp.float32(0.0),
+                      joint_angle=jnp.array(joints, jnp.float32), joint_vel=jnp.zeros(3),
+                      touching=jnp.zeros(len(scene.OBJECTS), bool), finite=jnp.bool_(True))
+
+
+def observed(config, v, flight_steps=0):
+    ep, _, _, _ = rules.reset_episode(config, CONSTS, jax.random.key(0))
+    ep = ep.replace(flight_steps=jnp.int32(flight_steps))
+    obs = np.asarray(rules.observe(config, CONSTS, ep, v))
+    return dict(zip(rules.observation_names(config), obs))
+
+
+@pytest.mark.parametrize("observation", tuple(rules.OBSERVATIONS))
+@pytest.mark.parametrize("scaling", ("program", "metric"))
+def test_every_input_has_a_name(observation, scaling):
+    config = rules.RulesConfig(observation=observation, obs_scaling=scaling)
+    names = rules.observation_names(config)
+    ep, _, _, _ = rules.reset_episode(config, CONSTS, jax.random.key(0))
+    obs = rules.observe(config, CONSTS, ep, view(pos=(-3.0, 1.0), vel=(6.0, 2.0)))
+    assert obs.shape == (len(names),) and len(set(names)) == len(names)
+    assert names[:28] == rules.OBSERVATIONS["paper"]
+    assert np.all(np.isfinite(np.asarray(obs)))
+
+
+def test_crossing_predicts_the_parabola():
+    # From 2 m left of the base at 4 m/s: it crosses the base's vertical after 0.5 s.
+    approaching, t, z = rules.crossing(CONSTS, view(pos=(-2.0, 1.0), vel=(4.0, 1.0)), jnp.zeros(2))
+    assert bool(approaching)
+    np.testing.assert_allclose([float(t), float(z)], [0.5, 1.0 + 0.5 - 0.5 * G * 0.25], rtol=1e-6)
+    # Moving away: not approaching, the height now.
+    approaching, t, z = rules.crossing(CONSTS, view(pos=(-2.0, 1.0), vel=(-4.0, 1.0)), jnp.zeros(2))
+    assert not bool(approaching) and float(t) == 0.0 and float(z) == 1.0
+
+
+def test_intercept_inputs():
+    config = rules.RulesConfig(observation="intercept", obs_scaling="metric")
+    # Dropped from 3 m above the base: already within 0.75 of the arm's 3.5 m reach at the
+    # first sample, straight up from the base (the links' angle pi).
+    obs = observed(config, view(pos=(0.0, 2.5), vel=(0.0, 0.0)), flight_steps=600)
+    assert abs(abs(obs["intercept_angle"]) - 1.0) < 1e-5        # metric: angle / pi
+    assert obs["flight_age"] == pytest.approx(600 / 120 / config.flight_timeout)
+    # Fired at the arm from the left at 8 m/s, level: crosses at 0.5 s, 2.5 m up.
+    obs = observed(config, view(pos=(-4.0, 2.5 + 0.5 * G * 0.25), vel=(8.0, 0.0)))
+    assert obs["approaching"] == 1.0
+    assert obs["crossing_time"] == pytest.approx(0.5 / rules.INTERCEPT_HORIZON, rel=1e-5)
+    assert obs["crossing_z"] == pytest.approx(2.5 / rules.ARENA_HALF[1], rel=1e-5)
+    # It comes within reach on the left of the base, above it: between straight left
+    # (-pi/2, clockwise from hanging down) and straight up.
+    assert -1.0 < obs["intercept_angle"] < -0.5
+
+
+@pytest.mark.parametrize("scaling", ("program", "metric"))
+def test_input_angle_inverts_the_links_scaling(scaling):
+    config = rules.RulesConfig(observation="intercept", obs_scaling=scaling)
+    joints = (0.4, -1.1, 0.3)
+    obs = observed(config, view(joints=joints))
+    world = np.cumsum(joints)
+    got = [float(rules.input_angle(config, obs[f"link{i}_angle"])) for i in (1, 2, 3)]
+    np.testing.assert_allclose(got, world, atol=1e-5)
+
+
+def test_network_inputs_follow_the_observation():
+    config = run.RunConfig(observation="intercept")
+    pc = config.policy_config()
+    assert pc.inputs == len(rules.OBSERVATIONS["intercept"])
+    assert pc.n_genes == pc.inputs * 100 + 100 * 3
+    assert run.RunConfig().policy_config().n_genes == 3100
+    with pytest.raises(run.UsageError, match="observation='radar'"):
+        run.RunConfig(observation="radar")
+
+
+def test_interceptor_stands_in_the_way():
+    config = rules.RulesConfig(observation="intercept")
+    icpt = policy_lib.Interceptor(config)
+    # Hanging arm, a flight that will cross above the base: the shoulder turns at full rate.
+    obs = jnp.asarray(list(observed(config, view(pos=(-4.0, 1.0), vel=(8.0, 1.0))).values()))
+    ctrl = np.asarray(icpt(None, obs))
+    assert abs(ctrl[0]) == pytest.approx(4.0) and np.allclose(ctrl[1:], 0.0, atol=1e-5)
+    # Standing up already, elbow bent: the shoulder holds, the elbow straightens.
+    up = observed(config, view(pos=(-4.0, 1.0), vel=(8.0, 1.0), joints=(math.pi, 0.2, 0.0)))
+    ctrl = np.asarray(icpt(None, jnp.asarray(list(up.values()))))
+    assert abs(ctrl[0]) < 1e-4 and ctrl[1] == pytest.approx(-8.0 * 0.2, rel=1e-3)
+    with pytest.raises(ValueError, match="observation='paper'"):
+        policy_lib.Interceptor(rules.RulesConfig())
+
+
+def test_interceptor_flies_beside_the_champion():
+    rc = run.RunConfig(observation="intercept")
+    result = evaluate.evaluate(evaluate.EvalConfig(flights=40, random_genomes=1), None,
+                               physics=rc.physics(), rules_config=rc.rules_config(),
+                               policy_config=rc.policy_config())
+    report = result.to_json()["policies"]
+    assert set(report) == {"random", "still", "interceptor"}
+    # It stands in the way: far fewer flights reach the target wall than past a still arm.
+    assert report["interceptor"]["outcomes"]["target_wall"] < 0.6 * report["still"]["outcomes"]["target_wall"]
