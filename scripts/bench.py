@@ -294,10 +294,13 @@ def measure_cpu(scene, threads: int, population: int, args) -> dict:
     # Episodes and every ceiling path take turns, one timed run each per repeat: this shared
     # machine's speed drifts by up to 2x within minutes, and the ratio must not measure that.
     times, ceiling_times, short = [], {path: [] for path in args.ceiling_paths}, {}
+    parts = {}
     for _ in range(args.repeats):
         with jax.default_device(cpu):
             t, result = timed(lambda: backend.run(policy, params, keys, table, args.steps), 1)
         times += t
+        for part, spent in backend.timings.items():
+            parts.setdefault(part, []).append(spent)
         for path in args.ceiling_paths:
             t, clocks = ceiling(path)
             ceiling_times[path] += t
@@ -309,6 +312,10 @@ def measure_cpu(scene, threads: int, population: int, args) -> dict:
     sims_steps = population * args.steps
     record.update(seconds=seconds, times=times, steps_per_second=sims_steps / seconds,
                   physics_steps_per_second=sims_steps * substeps / seconds, **_evidence(result))
+    # Where a control step's time goes, microseconds (medians over the repeats; the rest of
+    # `seconds` is the loop's own Python).
+    record["us_per_control_step"] = {part: 1e6 * statistics.median(v) / args.steps
+                                     for part, v in parts.items()}
     paths = {path: sims_steps / statistics.median(t) for path, t in ceiling_times.items()}
     best = max(paths, key=paths.get)
     record.update(ceiling_steps_per_second=paths[best], ceiling_path=best,
@@ -361,9 +368,11 @@ def run_cpu(args, report) -> None:
             log(f"cpu: population {population}, {t} threads, {len(shapes)} shapes, "
                 f"{substeps} substeps, {args.steps} steps x {args.repeats} ...")
             r = measure_cpu(scenes[key], t, population, args)
+            split = ", ".join(f"{k} {v:.0f}" for k, v in r["us_per_control_step"].items())
             log(f"cpu: {r['steps_per_second']:,.0f} steps/s ({r['physics_steps_per_second']:,.0f} "
                 f"physics), ceiling {r['ceiling_steps_per_second']:,.0f} by {r['ceiling_path']} "
-                f"({r['ratio']:.0%}); warm-up {r['warmup_seconds']:.1f} s")
+                f"({r['ratio']:.0%}); per control step, us: {split}; "
+                f"warm-up {r['warmup_seconds']:.1f} s")
             report["results"].append(r)
             write_report(report, args)
 

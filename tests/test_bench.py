@@ -49,6 +49,10 @@ def test_cpu_bench_writes_documented_json(tmp_path):
     assert record["ceiling_steps_per_second"] == max(record["ceiling_by_path"].values())
     assert "ceiling_sims_not_at_end" not in record
     assert record["launches"] >= 4  # every episode launched at least once: the sims ran
+    # Where the time goes: the parts are timed inside the run and add up to less than it.
+    parts = record["us_per_control_step"]
+    assert set(parts) == {"physics", "rules", "write_back"} and min(parts.values()) > 0
+    assert sum(parts.values()) * 60 / 1e6 < record["seconds"]
 
 
 def test_bad_arguments_exit_with_usage_error():

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import time
 
 import jax
 import jax.numpy as jnp
@@ -50,6 +51,9 @@ class CpuBackend:
         self.scene, self.config, self.threads = scene, config, threads
         self.consts = rules.make_consts(scene)
         self._batches = {}
+        # Seconds the last run spent in each part of its control steps (see `_run`): what
+        # scripts/bench.py reports as where the time goes.
+        self.timings = {}
         episode, pool, _, _ = rules.reset_episode(config, self.consts, jax.random.key(0))
         _, self._unravel_episode = ravel_pytree(episode)
         n = len(scene.shapes)
@@ -176,8 +180,12 @@ class CpuBackend:
         self._write_back(b, arrays, out)
         b.forward()
         trace = {"qpos": [], "events": [], "shape": [], "aim": []} if record else None
+        clock = time.perf_counter
+        spent = {"physics": 0.0, "rules": 0.0, "write_back": 0.0}
         for t in range(int(steps)):
+            t0 = clock()
             b.step(nstep=substeps)
+            t1 = clock()
             qpos = view("qpos")
             # C MuJoCo resets a simulation whose state blew up (and its clock with it): the
             # rules see that as the non-finite state it was.
@@ -188,6 +196,7 @@ class CpuBackend:
             packed, out = self._step(policy, shared, params, table, packed, pool, qpos,
                                      view("qvel"), view("sensordata"))
             out = np.asarray(out).reshape(nsim, -1)
+            t2 = clock()
             if record:
                 trace["qpos"].append(qpos.reshape(nsim, -1).copy())
                 trace["events"].append(out[:, _SLICES["events"]].astype(np.int32))
@@ -195,6 +204,12 @@ class CpuBackend:
             if record:
                 trace["shape"].append(out[:, _SLICES["shape"]][:, 0].astype(np.int32))
                 trace["aim"].append(out[:, _SLICES["aim"]][:, 0])
+            spent["physics"] += t1 - t0
+            spent["rules"] += t2 - t1
+            spent["write_back"] += clock() - t2
+        # physics: Batch.step; rules: the jitted rules-and-policy call with its inputs and
+        # outputs; write_back: commands and relaunches into the batch (and the trace).
+        self.timings = spent
         episode = jax.vmap(jax.vmap(self._unravel_episode))(packed)
         result = episode_lib.Result(score=episode.score, counts=episode.counts)
         if not record:
