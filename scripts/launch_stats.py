@@ -1,6 +1,8 @@
 #!/usr/bin/env python3
 """How many launches drawn from the original program's raw ranges would miss the target wall
 in free flight (no arm): the share that hits the ceiling, the floor or the goal box instead.
+And what the arm has to work with: when and how high the aimed launches (the ones training
+and evaluation fly) cross the vertical line through the arm's base.
 
     python scripts/launch_stats.py [--launches 100000] [--seed 0]
 """
@@ -43,6 +45,24 @@ def main(argv=None):
     for side, name in ((True, "cannon left, firing right"), (False, "cannon right, firing left")):
         m = np.asarray(episode.fires_right) == side
         print(f"  {name}: reach {reaches[m].mean():.1%}, ceiling/floor {1 - walls_only[m].mean():.1%}")
+
+    aimed = rules.RulesConfig(launch_pool=1)
+    _, pool, _, _ = jax.vmap(lambda k: rules.reset_episode(aimed, consts, k))(keys)
+    launch = jax.tree.map(lambda x: x[:, 0], pool)
+    still = jnp.zeros(len(scene.OBJECTS), bool)
+    cross = jax.vmap(lambda p, v: rules.crossing(consts, rules.View(
+        polygon_pos=p, polygon_angle=0.0, polygon_vel=v, polygon_angvel=0.0, joint_angle=jnp.zeros(3),
+        joint_vel=jnp.zeros(3), touching=still, finite=True), jnp.zeros(2)))
+    approaching, t, z = (np.asarray(x) for x in cross(launch.position, launch.velocity))
+    q = (5, 25, 50, 75, 95)
+    fmt = lambda x: " ".join(f"{v:.2f}" for v in np.percentile(x[approaching], q))
+    print(f"{args.launches} aimed launches, crossing the arm's vertical (x of the base), "
+          f"percentiles {q}:")
+    print(f"  seconds after the launch: {fmt(t)}")
+    print(f"  height above the base, m: {fmt(z)}; above it: {(z[approaching] > 0).mean():.1%}")
+    reach = float(consts.link_lengths.sum())
+    print(f"  a half turn of the straight arm at {scene.Physics().max_joint_rate:g} rad/s takes "
+          f"{np.pi / scene.Physics().max_joint_rate:.2f} s; its reach is {reach:.2f} m")
 
 
 if __name__ == "__main__":

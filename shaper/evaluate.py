@@ -188,8 +188,14 @@ class Evaluation:
             counts[rules.EVENTS.index(e)] = np.sum(end == i)
         counts[_ARM] = contacts.sum()
         scores = {t: float(counts @ rules.table_weights(t) / flights) for t in rules.TABLES}
+        # The first flight of an episode starts with the arm at rest, hanging down; later ones
+        # find it wherever the last flight left it.
+        target = self.end[rows] == ENDS.index("target_wall")           # (agents, E, K)
+        by_flight = [float(target[:, self.counted[:, k], k].mean())
+                     for k in range(self.counted.shape[1]) if self.counted[:, k].any()]
         return {"agents": len(rows), "outcomes": shares,
-                "arm_contacts_per_flight": float(contacts.sum() / flights), "mean_score": scores}
+                "arm_contacts_per_flight": float(contacts.sum() / flights), "mean_score": scores,
+                "target_wall_by_flight": by_flight}
 
     def launch_of_flight(self):
         """(shape, aim), each (E, K): the launch of each flight, read from an agent that flew it;

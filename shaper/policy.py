@@ -109,14 +109,17 @@ def init_population(config: PolicyConfig, key, size: int):
 @dataclasses.dataclass(frozen=True)
 class Interceptor:
     """A scripted baseline, not evolved: what the arm does with the "intercept" inputs and a
-    simple rule. The straight arm stands up while the flight will cross the vertical line
-    through the base above it (`rules.crossing`), and hangs down while it will cross below,
-    so that the arm stands in the way; the elbow and wrist are held straight. Each joint's
-    command is gain x angle error, clipped to the joint-rate limit. `params` is ignored.
+    simple rule. The straight arm stands in the way: straight up while the flight will cross
+    the vertical line through the base above it (`rules.crossing`), straight down while it
+    will cross below; it turns between the two through the side away from the incoming flight
+    (the target wall's side). The elbow and wrist are held straight. Each joint's command is
+    gain x angle error, clipped to the joint-rate limit. `params` is ignored.
 
-    (Turning the arm towards where the flight comes within reach did worse on held-out flights,
-    49-58 % target wall against 25 %: a link that tracks the polygon sweeps along with it and
-    pushes it on towards the target wall.)"""
+    Two variants did worse on held-out flights (300 flights, metric inputs): turning through
+    the flight's side (29-31 % target wall, leaning 0.05-0.4 rad towards the flight; 5 % for
+    this rule), where the rising arm meets the polygon mid-swing and bats it on; and turning
+    the arm towards where the flight comes within reach (49-58 %), where a link that tracks
+    the polygon sweeps along with it."""
 
     rules_config: rules.RulesConfig
     gain: float = 8.0             # rad/s per rad of error
@@ -130,11 +133,17 @@ class Interceptor:
     def __call__(self, params, obs):
         del params
         names = rules.observation_names(self.rules_config)
-        world = jnp.stack([rules.input_angle(self.rules_config, obs[names.index(f"link{i}_angle")])
+        at = lambda name: obs[names.index(name)]
+        world = jnp.stack([rules.input_angle(self.rules_config, at(f"link{i}_angle"))
                            for i in (1, 2, 3)])
-        # crossing_z is the height now when nothing approaches: the arm waits on that side.
-        up = obs[names.index("crossing_z")] > 0
         wrap = lambda a: jnp.angle(jnp.exp(1j * a))
-        error = jnp.stack([wrap(jnp.where(up, jnp.pi, 0.0) - world[0]),
-                           -wrap(world[1] - world[0]), -wrap(world[2] - world[1])])
+        # Angles 0 (down) and +-pi (up) meet on the far side: +pi/2 points right, and a flight
+        # from the left (vx > 0) is met by turning through the right half, and vice versa.
+        away = jnp.where(at("polygon_vx") >= 0, 1.0, -1.0)
+        centre = away * jnp.pi / 2
+        shoulder = centre + wrap(world[0] - centre)       # continuous through the far side
+        # crossing_z is the height now when nothing approaches: the arm waits on that side.
+        target = jnp.where(at("crossing_z") > 0, away * jnp.pi, 0.0)
+        error = jnp.stack([target - shoulder, -wrap(world[1] - world[0]),
+                           -wrap(world[2] - world[1])])
         return jnp.clip(self.gain * error, -self.max_rate, self.max_rate).astype(obs.dtype)
