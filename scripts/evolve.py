@@ -56,6 +56,9 @@ def parse_args(argv=None):
                               "(+4: where and when the flight crosses the arm's line, its age)")
     add("--activation", help="hidden-layer activation: linear (the paper's), tanh or relu")
     add("--hidden", help="hidden layer sizes, e.g. 100 or 64/64")
+    add("--base-policy", help="none (the network alone) or interceptor (the network's output "
+                              "adds to the scripted interceptor's: a residual policy)")
+    add("--output-scale", type=float, help="rad/s per unit of network output (0: the joint-rate limit)")
     add("--checkpoint-every", type=int)
     add("--out", help="run directory (default runs/<preset>-<time>)")
     add("--resume", help="continue the run in this directory")
@@ -69,7 +72,7 @@ def build_config(args):
     for name in ("population", "parents", "generations", "episode_steps", "episodes_per_agent",
                  "crossover", "strategy", "window", "seed", "backend", "threads", "substeps",
                  "gravity", "max_joint_rate", "checkpoint_every", "single_table", "observation",
-                 "activation"):
+                 "activation", "base_policy", "output_scale"):
         value = getattr(args, name)
         if value is not None:
             given[name] = value

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 
 from shaper import rules
 
+BASES = ("none", "interceptor")
 ACTIVATIONS = {
     "linear": lambda x: x,
     "tanh": jnp.tanh,
@@ -33,6 +34,11 @@ class PolicyConfig:
     output_scale: float = 4.0     # network output 1 -> 4 rad/s before clipping
     max_rate: float = 4.0         # rad/s: the scene's control range
     inputs: int = N_INPUTS
+    # "none": the network alone (the paper's). "interceptor": the network's output is added to
+    # the scripted Interceptor's command (a residual policy), which reads its inputs under
+    # `base_rules` (a rules.RulesConfig with the "intercept" observation).
+    base: str = "none"
+    base_rules: object = None
 
     def __post_init__(self):
         if self.activation not in ACTIVATIONS:
@@ -41,6 +47,10 @@ class PolicyConfig:
             raise ValueError(f"hidden={self.hidden!r}: every layer needs >= 1 unit")
         if int(self.inputs) < 1:
             raise ValueError(f"inputs={self.inputs!r}: the network needs >= 1 input")
+        if self.base not in BASES:
+            raise ValueError(f"base={self.base!r}: choose one of {BASES}")
+        if self.base == "interceptor":
+            Interceptor(self.base_rules, max_rate=self.max_rate)   # names what it lacks
 
     @property
     def layer_sizes(self):
@@ -85,6 +95,8 @@ class Policy:
         for w, b in layers:
             x = act(x @ w + (0.0 if b is None else b))
         out = x * self.config.output_scale
+        if self.config.base == "interceptor":
+            out = out + Interceptor(self.config.base_rules, max_rate=self.config.max_rate)(None, obs)
         return jnp.clip(out, -self.config.max_rate, self.config.max_rate)
 
     def __call__(self, genome, obs):
@@ -126,9 +138,11 @@ class Interceptor:
     max_rate: float = 4.0
 
     def __post_init__(self):
-        if "crossing_z" not in rules.observation_names(self.rules_config):
-            raise ValueError(f"observation={self.rules_config.observation!r}: the interceptor "
-                             "needs the 'intercept' observation")
+        if not isinstance(self.rules_config, rules.RulesConfig) or \
+                "crossing_z" not in rules.observation_names(self.rules_config):
+            observation = getattr(self.rules_config, "observation", None)
+            raise ValueError(f"observation={observation!r}: the interceptor needs the "
+                             "'intercept' observation")
 
     def __call__(self, params, obs):
         del params

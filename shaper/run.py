@@ -75,6 +75,8 @@ class RunConfig:
     hidden: tuple = (100,)
     activation: str = "linear"
     biases: bool = False
+    base_policy: str = "none"              # "interceptor": the network adds to the scripted one
+    output_scale: float = 0.0              # rad/s per unit of network output; 0: max_joint_rate
     sigma: float = 0.1                     # openes / cmaes / sep_cmaes
     learning_rate: float = 0.05            # openes
     checkpoint_every: int = 25
@@ -104,6 +106,10 @@ class RunConfig:
         need(self.activation in policy_lib.ACTIVATIONS, "activation", f"choose one of {tuple(policy_lib.ACTIVATIONS)}")
         need(self.obs_scaling in ("program", "metric"), "obs_scaling", "choose 'program' or 'metric'")
         need(self.observation in rules.OBSERVATIONS, "observation", f"choose one of {tuple(rules.OBSERVATIONS)}")
+        need(self.base_policy in policy_lib.BASES, "base_policy", f"choose one of {policy_lib.BASES}")
+        need(self.base_policy == "none" or self.observation == "intercept", "base_policy",
+             "the interceptor reads the 'intercept' inputs: add --observation intercept")
+        need(self.output_scale >= 0, "output_scale", "must be >= 0 rad/s (0: the joint-rate limit)")
         try:
             self.physics(), self.curriculum_config(), self.policy_config(), self.ga_config()
         except UsageError:
@@ -122,9 +128,12 @@ class RunConfig:
 
     def policy_config(self) -> policy_lib.PolicyConfig:
         return policy_lib.PolicyConfig(hidden=tuple(self.hidden), activation=self.activation,
-                                       biases=self.biases, output_scale=self.max_joint_rate,
+                                       biases=self.biases,
+                                       output_scale=self.output_scale or self.max_joint_rate,
                                        max_rate=self.max_joint_rate,
-                                       inputs=len(rules.observation_names(self.rules_config())))
+                                       inputs=len(rules.observation_names(self.rules_config())),
+                                       base=self.base_policy,
+                                       base_rules=self.rules_config() if self.base_policy != "none" else None)
 
     def ga_config(self) -> ga_lib.GAConfig:
         return ga_lib.GAConfig(population=self.population, parents=self.parents,
@@ -280,7 +289,7 @@ class Trainer:
 # Settings that fix the model, the rules and the policy network: agents that differ in none of
 # them can fly in one batch (a sweep's champions on held-out flights).
 MODEL_SETTINGS = ("substeps", "gravity", "max_joint_rate", "obs_scaling", "observation",
-                  "count_per_step", "hidden", "activation", "biases")
+                  "count_per_step", "hidden", "activation", "biases", "base_policy", "output_scale")
 # And every run of one Lockstep must share the backend and the shape of the batched call too.
 SHARED_SETTINGS = ("backend", "threads", *MODEL_SETTINGS, "episode_steps", "episodes_per_agent")
 

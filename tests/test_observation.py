@@ -111,3 +111,29 @@ def test_interceptor_flies_beside_the_champion():
     assert set(report) == {"random", "still", "interceptor"}
     # It stands in the way: far fewer flights reach the target wall than past a still arm.
     assert report["interceptor"]["outcomes"]["target_wall"] < 0.6 * report["still"]["outcomes"]["target_wall"]
+
+
+def test_interceptor_turns_through_the_far_side():
+    # From hanging down to straight up: counter-clockwise (through the right) for a flight
+    # from the left, clockwise for one from the right; never through the flight's own side.
+    config = rules.RulesConfig(observation="intercept")
+    icpt = policy_lib.Interceptor(config)
+    obs = lambda x, vx: jnp.asarray(list(observed(config, view(pos=(x, 1.0), vel=(vx, 1.0))).values()))
+    assert float(icpt(None, obs(-4.0, 8.0))[0]) == pytest.approx(4.0)
+    assert float(icpt(None, obs(4.0, -8.0))[0]) == pytest.approx(-4.0)
+
+
+def test_residual_policy_adds_the_network_to_the_interceptor():
+    rc = run.RunConfig(observation="intercept", base_policy="interceptor", output_scale=0.5)
+    pc = rc.policy_config()
+    net = policy_lib.make_policy(pc)
+    icpt = policy_lib.Interceptor(rc.rules_config())
+    obs = jnp.asarray(list(observed(rc.rules_config(), view(pos=(-4.0, 1.0), vel=(8.0, -2.0),
+                                                               joints=(0.3, 0.1, 0.0))).values()))
+    np.testing.assert_allclose(net(jnp.zeros(pc.n_genes), obs), icpt(None, obs), atol=1e-6)
+    genome = policy_lib.init_population(pc, jax.random.key(0), 1)[0]
+    plain = policy_lib.make_policy(run.RunConfig(observation="intercept", output_scale=0.5).policy_config())
+    expected = np.clip(np.asarray(plain(genome, obs)) + np.asarray(icpt(None, obs)), -4.0, 4.0)
+    np.testing.assert_allclose(net(genome, obs), expected, atol=1e-5)
+    with pytest.raises(run.UsageError, match="base-policy='interceptor'.*observation intercept"):
+        run.RunConfig(base_policy="interceptor")
