@@ -53,7 +53,8 @@ def parse_args(argv=None):
     add("--gravity", type=float, help="m/s^2 (the original 5, the paper 10)")
     add("--max-joint-rate", type=float, help="rad/s")
     add("--observation", help="the policy's inputs: paper (the original's 28) or intercept "
-                              "(+4: where and when the flight crosses the arm's line, its age)")
+                              "(+5: where and when the flight crosses the arm's vertical, the direction where it "
+                              "comes within reach, its age)")
     add("--activation", help="hidden-layer activation: linear (the paper's), tanh or relu")
     add("--hidden", help="hidden layer sizes, e.g. 100 or 64/64")
     add("--base-policy", help="none (the network alone) or interceptor (the network's output "

@@ -148,8 +148,7 @@ class Interceptor:
         del params
         names = rules.observation_names(self.rules_config)
         at = lambda name: obs[names.index(name)]
-        world = jnp.stack([rules.input_angle(self.rules_config, at(f"link{i}_angle"))
-                           for i in (1, 2, 3)])
+        world = rules.input_link_angles(self.rules_config, at)
         wrap = lambda a: jnp.angle(jnp.exp(1j * a))
         # Angles 0 (down) and +-pi (up) meet on the far side: +pi/2 points right, and a flight
         # from the left (vx > 0) is met by turning through the right half, and vice versa.

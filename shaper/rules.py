@@ -102,8 +102,7 @@ class RulesConfig:
     contact_dv: float = 0.25                   # m/s change of velocity: the original's 300 impulse / 12 mass
     count_per_step: bool = False               # the original counted arm contact every step
     obs_scaling: str = "program"               # "program" (pixels, y down, clip, /10) or "metric"
-    # "paper": the original's 28 inputs; "intercept" adds 4: where and when the polygon's free
-    # flight crosses the arm's vertical line, and the time since the launch.
+    # "paper": the original's 28 inputs; "intercept" adds 5 predictions (see OBSERVATIONS).
     observation: str = "paper"
 
     def __post_init__(self):
@@ -438,12 +437,25 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
     return jnp.where(jnp.isfinite(obs), obs, 0.0)
 
 
-def input_angle(config: RulesConfig, value):
-    """A link's world angle (radians) from its observed input: the inverse of `observe`'s
-    scaling of angles (exact while |angle| < 2 pi under "program", which clips beyond)."""
+def input_point(config: RulesConfig, x, z):
+    """A point (x, z) in metres from its two observed inputs: the inverse of `observe`'s
+    scaling of positions (exact for points inside the window, which "program" never clips)."""
     if config.obs_scaling == "program":
-        return -value * 10.0 * 2 * math.pi
-    return value * math.pi
+        return (x * 10.0 * 1500 - 750) / 100, (425 - z * 10.0 * 850) / 100
+    return x * ARENA_HALF[0], z * ARENA_HALF[1]
+
+
+def input_link_angles(config: RulesConfig, obs_of):
+    """World angles (3,) of the links, in (-pi, pi], from their observed end points;
+    `obs_of(name)` reads one input. (The observed angles themselves are not wrapped under
+    "program", and clip once a link has turned 2 pi.)"""
+    point = lambda link, end: input_point(config, obs_of(f"link{link}_{end}_x"),
+                                          obs_of(f"link{link}_{end}_z"))
+    angles = []
+    for link in (1, 2, 3):
+        (x0, z0), (x1, z1) = point(link, "start"), point(link, "end")
+        angles.append(jnp.arctan2(x1 - x0, -(z1 - z0)))
+    return jnp.stack(angles)
 
 
 def crossing(consts: Consts, view: View, base):

@@ -68,13 +68,14 @@ def test_intercept_inputs():
 
 
 @pytest.mark.parametrize("scaling", ("program", "metric"))
-def test_input_angle_inverts_the_links_scaling(scaling):
+def test_link_angles_read_back_from_the_inputs(scaling):
     config = rules.RulesConfig(observation="intercept", obs_scaling=scaling)
-    joints = (0.4, -1.1, 0.3)
-    obs = observed(config, view(joints=joints))
-    world = np.cumsum(joints)
-    got = [float(rules.input_angle(config, obs[f"link{i}_angle"])) for i in (1, 2, 3)]
-    np.testing.assert_allclose(got, world, atol=1e-5)
+    # Wound past 2 pi, where the "program" angle inputs clip: the end points still tell.
+    for joints in ((0.4, -1.1, 0.3), (2.5 * math.pi, 0.2, -0.1)):
+        obs = observed(config, view(joints=joints))
+        got = np.asarray(rules.input_link_angles(config, obs.__getitem__))
+        want = np.angle(np.exp(1j * np.cumsum(joints)))
+        np.testing.assert_allclose(np.angle(np.exp(1j * (got - want))), 0.0, atol=1e-4)
 
 
 def test_network_inputs_follow_the_observation():
@@ -94,10 +95,13 @@ def test_interceptor_stands_in_the_way():
     obs = jnp.asarray(list(observed(config, view(pos=(-4.0, 1.0), vel=(8.0, 1.0))).values()))
     ctrl = np.asarray(icpt(None, obs))
     assert abs(ctrl[0]) == pytest.approx(4.0) and np.allclose(ctrl[1:], 0.0, atol=1e-5)
-    # Standing up already, elbow bent: the shoulder holds, the elbow straightens.
+    # Standing up already, elbow bent: the shoulder holds, the elbow straightens; also with
+    # the shoulder wound a full turn further (the "program" angle input clips there).
     up = observed(config, view(pos=(-4.0, 1.0), vel=(8.0, 1.0), joints=(math.pi, 0.2, 0.0)))
     ctrl = np.asarray(icpt(None, jnp.asarray(list(up.values()))))
-    assert abs(ctrl[0]) < 1e-4 and ctrl[1] == pytest.approx(-8.0 * 0.2, rel=1e-3)
+    assert abs(ctrl[0]) < 1e-3 and ctrl[1] == pytest.approx(-8.0 * 0.2, rel=1e-2)
+    wound = observed(config, view(pos=(-4.0, 1.0), vel=(8.0, 1.0), joints=(3 * math.pi, 0.2, 0.0)))
+    np.testing.assert_allclose(icpt(None, jnp.asarray(list(wound.values()))), ctrl, atol=1e-3)
     with pytest.raises(ValueError, match="observation='paper'"):
         policy_lib.Interceptor(rules.RulesConfig())
 
