@@ -127,11 +127,12 @@ class Interceptor:
     (the target wall's side). The elbow and wrist are held straight. Each joint's command is
     gain x angle error, clipped to the joint-rate limit. `params` is ignored.
 
-    Two variants did worse on held-out flights (300 flights, metric inputs): turning through
-    the flight's side (29-31 % target wall, leaning 0.05-0.4 rad towards the flight; 5 % for
-    this rule), where the rising arm meets the polygon mid-swing and bats it on; and turning
-    the arm towards where the flight comes within reach (49-58 %), where a link that tracks
-    the polygon sweeps along with it."""
+    Two variants did worse in exploratory runs (300 held-out flights, metric inputs, an earlier
+    version that read the links' angle inputs): turning through the flight's side (29-31 %
+    target wall, leaning 0.05-0.4 rad towards the flight; 5 % for this rule then), where the
+    rising arm meets the polygon mid-swing and bats it on; and turning the arm towards where
+    the flight comes within reach (49-58 %), where a link that tracks the polygon sweeps along
+    with it."""
 
     rules_config: rules.RulesConfig
     gain: float = 8.0             # rad/s per rad of error
