@@ -15,6 +15,7 @@ different tables on one scale; "best" and "mean" are the logged scores under the
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 import sys
 
@@ -28,6 +29,9 @@ def parse_args(argv=None):
     p.add_argument("--compare", nargs="+", metavar="LABEL:RUN,RUN",
                    help="groups of runs (e.g. seeds) to compare: mean and spread per group")
     p.add_argument("--sweep", help="a sweep directory: --compare its groups of seeds")
+    p.add_argument("--heldout", nargs="+", metavar="REPORT.json",
+                   help="results.py reports: held-out target and goal+cannon shares per group, "
+                        "both physics steps, seed ranges as error bars")
     p.add_argument("--metric", default="all",
                    help="--compare: best, mean, or a score table (contact, safe_wall, goal_box, all)")
     p.add_argument("--band", choices=("minmax", "std"), default="minmax", help="--compare spread")
@@ -54,6 +58,23 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper import plots
     try:
+        if args.heldout:
+            if args.runs or args.compare or args.sweep:
+                raise ValueError("give --heldout alone, without runs, --compare or --sweep")
+            if pathlib.Path(args.out).suffix.lower() != ".png":
+                raise ValueError(f"--out {args.out!r}: plots are PNG files")
+            reports = {}
+            for f in args.heldout:
+                try:
+                    data = json.loads(pathlib.Path(f).read_text())
+                except (OSError, ValueError) as e:
+                    raise ValueError(f"--heldout {f!r}: not a readable results.py report ({e})") from None
+                if "summary" not in data:
+                    raise ValueError(f"--heldout {f!r}: no 'summary': write it with results.py --json")
+                reports[pathlib.Path(f).stem] = data
+            plots.heldout_png(reports, args.out, title=args.title)
+            print(f"wrote {args.out}")
+            return 0
         if args.sweep:
             if args.runs or args.compare:
                 raise ValueError("give --sweep alone, without run directories or --compare")

@@ -167,3 +167,48 @@ def compare_png(groups: dict, path, metric: str = "all", band: str = "minmax",
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
     _save(fig, path)
+
+
+def heldout_rows(reports: dict) -> list:
+    """[(label, {physics: {share: [values over seeds]}})] from results.py reports
+    {name: its JSON}: every group of each, labelled 'name: group', and each baseline once."""
+    rows, baselines = [], {}
+    for name, data in reports.items():
+        for group, by_physics in data["summary"].items():
+            if group.startswith("("):
+                baselines.setdefault(group, by_physics)
+            else:
+                rows.append((f"{name}: {group}", by_physics))
+    return rows + sorted(baselines.items())
+
+
+def heldout_png(reports: dict, path, shares=("target", "goal+cannon"), title: str | None = None):
+    """Held-out outcome shares of results.py reports, one panel per share: per group the mean
+    over seeds at each physics step, with the range over seeds as error bars."""
+    plt = _pyplot()
+    rows = heldout_rows(reports)
+    if not rows:
+        raise ValueError("the reports hold no groups")
+    physics = list(rows[0][1])
+    fig, axes = plt.subplots(1, len(shares), figsize=(5 + 3 * len(shares), 0.9 + 0.32 * len(rows)),
+                             sharey=True)
+    axes = np.atleast_1d(axes)
+    y = np.arange(len(rows))
+    height = 0.8 / len(physics)
+    colours = ("#2c3e50", "#e67e22", "#27ae60")
+    for ax, share in zip(axes, shares):
+        for k, label in enumerate(physics):
+            values = [100 * np.asarray(by.get(label, {}).get(share, [np.nan])) for _, by in rows]
+            mean = np.array([v.mean() for v in values])
+            err = np.array([[m - v.min(), v.max() - m] for m, v in zip(mean, values)]).T
+            ax.barh(y + (k - (len(physics) - 1) / 2) * height, mean, height, xerr=err,
+                    color=colours[k % len(colours)], label=label, capsize=2)
+        ax.set_xlabel(f"{share} share of held-out flights, %")
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(y)
+    axes[0].set_yticklabels([label for label, _ in rows], fontsize=8)
+    axes[0].invert_yaxis()
+    axes[-1].legend(loc="lower right", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    _save(fig, path)

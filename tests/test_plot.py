@@ -108,3 +108,32 @@ def test_plots_a_real_run(tmp_path):
                              "--out", str(tmp_path / "fig8.png")]) == 0
     generation, values = plots.metric_curve(tmp_path / "run", "contact")
     assert list(generation) == [1, 2, 3] and np.isfinite(values).all()
+
+
+def fake_report(groups):
+    """A results.py report's summary: {group: {physics: {share: [values over seeds]}}}."""
+    shares = ("target", "safe", "neutral", "goal+cannon", "timeout")
+    return {"summary": {g: {p: {s: list(v) for s in shares} for p in ("2 substeps", "8 substeps")}
+                        for g, v in groups.items()}}
+
+
+def test_heldout_plot_of_results_reports(tmp_path):
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(fake_report({"strategy=ga": (0.2, 0.3), "(still)": (0.76,)})))
+    b.write_text(json.dumps(fake_report({"seeds": (0.01, 0.02), "(still)": (0.76,)})))
+    rows = plots.heldout_rows({"a": json.loads(a.read_text()), "b": json.loads(b.read_text())})
+    # Every group once, labelled by its report; the shared baseline once, last.
+    assert [label for label, _ in rows] == ["a: strategy=ga", "b: seeds", "(still)"]
+    out = tmp_path / "heldout.png"
+    assert plot_script.main(["--heldout", str(a), str(b), "--out", str(out)]) == 0
+    w, h = png_size(out)
+    assert w > 400 and h > 100
+
+
+def test_heldout_plot_refuses_what_is_not_a_report(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"results": []}))
+    out = tmp_path / "x.png"
+    assert plot_script.main(["--heldout", str(bad), "--out", str(out)]) == 2
+    assert "bad.json" in capsys.readouterr().err and not out.exists()
+    assert plot_script.main(["--heldout", str(tmp_path / "none.json"), "--out", str(out)]) == 2
