@@ -58,11 +58,11 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper import plots
     try:
+        if pathlib.Path(args.out).suffix.lower() != ".png":
+            raise ValueError(f"--out {args.out!r}: plots are PNG files")
         if args.heldout:
             if args.runs or args.compare or args.sweep:
                 raise ValueError("give --heldout alone, without runs, --compare or --sweep")
-            if pathlib.Path(args.out).suffix.lower() != ".png":
-                raise ValueError(f"--out {args.out!r}: plots are PNG files")
             reports = {}
             for f in args.heldout:
                 try:
@@ -85,8 +85,6 @@ def main(argv=None) -> int:
             args.compare = [f"{g}:{','.join(r)}" for g, r in groups.items()]
         if bool(args.runs) == bool(args.compare):
             raise ValueError("give run directories, or --compare groups (not both)")
-        if pathlib.Path(args.out).suffix.lower() != ".png":
-            raise ValueError(f"--out {args.out!r}: plots are PNG files")
         groups = parse_groups(args.compare) if args.compare else {"": args.runs}
         for run in (r for runs in groups.values() for r in runs):
             if not (pathlib.Path(run) / "metrics.csv").exists():

@@ -3,8 +3,8 @@
 The rules draw each episode's launches up front from its key (flight n takes launch n of the
 pool), so agents that meet the same episode keys meet the same flights whatever they do. Here
 E held-out episodes are flown by every policy in one batch (champion, R random genomes, a still
-arm and, with the "intercept" observation, a scripted interceptor), each run long enough that every agent completes its first K flights, and exactly those
-K flights are counted (E * K = N; the last episode may count fewer). Each flight's outcome and
+arm and, with the "intercept" observation, a scripted interceptor), each run long enough that
+every agent completes its first K flights, and exactly those K flights are counted (E * K = N; the last episode may count fewer). Each flight's outcome and
 its arm contacts are read off the per-step event trace: a flight ends at the step where one
 outcome event fires, and the arm contacts since the previous end belong to it.
 
@@ -29,7 +29,6 @@ from shaper.sim import episode as episode_lib
 
 HELD_OUT_TAG = 0x48454C44  # "HELD"
 BACKENDS = ("cpu", "mjx")
-POLICIES = ("champion", "random", "still", "interceptor")
 # Baselines flown beside the champions: random networks, a still arm and, where the observation
 # has the inputs it needs, the scripted interceptor (policy.Interceptor).
 BASELINES = ("random", "still", "interceptor")
@@ -92,11 +91,6 @@ def cached_policy(policy_config: policy_lib.PolicyConfig):
     return policy_lib.make_policy(policy_config)
 
 
-def scripted_available(rules_config: rules.RulesConfig) -> bool:
-    """Whether the observation carries what the scripted interceptor reads."""
-    return "crossing_z" in rules.observation_names(rules_config)
-
-
 @functools.lru_cache(maxsize=8)
 def mixed_policy(policy_config: policy_lib.PolicyConfig, rules_config: rules.RulesConfig):
     """policy({"genome": (G,), "still": bool, "scripted": bool}, obs): the network, a still arm
@@ -105,7 +99,7 @@ def mixed_policy(policy_config: policy_lib.PolicyConfig, rules_config: rules.Rul
     One policy function lets the champion and the baselines share one batch and one compile."""
     net = cached_policy(policy_config)
     interceptor = (policy_lib.Interceptor(rules_config, max_rate=policy_config.max_rate)
-                   if scripted_available(rules_config) else episode_lib.still_policy)
+                   if policy_lib.interceptor_can_read(rules_config) else episode_lib.still_policy)
 
     def policy(params, obs):
         ctrl = jnp.where(params["scripted"], interceptor(None, obs), net(params["genome"], obs))
@@ -263,7 +257,7 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
     if config.random_genomes:
         genomes.append(random_genomes(policy_config, config.seed, config.random_genomes))
         agents += ["random"] * config.random_genomes
-    scripted = ["interceptor"] if config.scripted and scripted_available(rules_config) else []
+    scripted = ["interceptor"] if config.scripted and policy_lib.interceptor_can_read(rules_config) else []
     for name in ["still"] + scripted:
         genomes.append(np.zeros((1, policy_config.n_genes), np.float32))
         agents.append(name)

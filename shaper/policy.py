@@ -118,6 +118,12 @@ def init_population(config: PolicyConfig, key, size: int):
     return uniform_genomes(key, size, config.n_genes)
 
 
+def interceptor_can_read(rules_config) -> bool:
+    """Whether observations under `rules_config` carry what the Interceptor reads."""
+    return (isinstance(rules_config, rules.RulesConfig)
+            and "crossing_z" in rules.observation_names(rules_config))
+
+
 @dataclasses.dataclass(frozen=True)
 class Interceptor:
     """A scripted baseline, not evolved: what the arm does with the "intercept" inputs and a
@@ -127,20 +133,17 @@ class Interceptor:
     (the target wall's side). The elbow and wrist are held straight. Each joint's command is
     gain x angle error, clipped to the joint-rate limit. `params` is ignored.
 
-    Two variants did worse in exploratory runs (300 held-out flights, metric inputs, an earlier
-    version that read the links' angle inputs): turning through the flight's side (29-31 %
-    target wall, leaning 0.05-0.4 rad towards the flight; 5 % for this rule then), where the
-    rising arm meets the polygon mid-swing and bats it on; and turning the arm towards where
-    the flight comes within reach (49-58 %), where a link that tracks the polygon sweeps along
-    with it."""
+    Two variants did clearly worse in exploratory runs that were not kept (on an earlier
+    version of this class): turning through the flight's own side, where the rising arm meets
+    the polygon mid-swing and bats it on; and turning the arm towards where the flight comes
+    within reach, where a link that tracks the polygon sweeps along with it."""
 
     rules_config: rules.RulesConfig
     gain: float = 8.0             # rad/s per rad of error
     max_rate: float = 4.0
 
     def __post_init__(self):
-        if not isinstance(self.rules_config, rules.RulesConfig) or \
-                "crossing_z" not in rules.observation_names(self.rules_config):
+        if not interceptor_can_read(self.rules_config):
             observation = getattr(self.rules_config, "observation", None)
             raise ValueError(f"observation={observation!r}: the interceptor needs the "
                              "'intercept' observation")

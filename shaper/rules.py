@@ -42,6 +42,7 @@ TABLES = {
     "defend": {"safe_wall": 50.0, "goal_box": 300.0, "target_wall": -500.0, "cannon": 250.0},
 }
 MILESTONES = ("contact", "safe_wall", "goal_box")
+NAN_SCORE = -1.0e9  # the score of an episode whose physics blew up: worse than any real one
 
 # The policy's inputs, by name, in order. Each link contributes angle, rate, start x, z, end x, z.
 _PAPER_INPUTS = ("polygon_x", "polygon_z", "polygon_angle", "polygon_spin", "polygon_vx",
@@ -54,10 +55,10 @@ OBSERVATIONS = {
     # Free-flight predictions, gravity only. `crossing`: whether the polygon moves towards the
     # vertical line through the arm's base (1 or 0), the time until it crosses it (over
     # INTERCEPT_HORIZON, at most 1; 1 if it does not) and the height where it crosses (over the
-    # arena's half height, clipped; its height now if it does not approach). `interception`: the
-    # direction from the base of the point where the flight comes within reach, scaled as the
-    # links' angles are (so a linear policy can steer a link towards it). And the flight's age
-    # over its time-out.
+    # arena's half height, clipped; its height now if it does not approach).
+    # `interception_angle`: the direction from the base of the point where the flight comes
+    # within reach, scaled as the links' angles are (so a linear policy can steer a link
+    # towards it). And the flight's age over its time-out.
     "intercept": _PAPER_INPUTS + ("approaching", "crossing_time", "crossing_z", "intercept_angle",
                                   "flight_age"),
 }
@@ -66,12 +67,15 @@ INTERCEPT_SAMPLES = 91         # predictions from now to INTERCEPT_HORIZON
 INTERCEPT_HORIZON = (INTERCEPT_SAMPLES - 1) * INTERCEPT_DT   # 1.5 s
 INTERCEPT_REACH = 0.75         # of the arm's length: a point the arm's outer part covers
 ARENA_HALF = (7.5, 4.25)  # m: the window's half width and half height
+# The original program's window: 1500 x 850 px, 100 px a metre, the arena's centre at pixel
+# (750, 425), y down; its inputs are then clipped to [-1, 1] and divided by PROGRAM_SHRINK.
+_WINDOW_PX, _CENTRE_PX, _PX_PER_M = (1500.0, 850.0), (750.0, 425.0), 100.0
+PROGRAM_SHRINK = 10.0
 
 
 def observation_names(config: "RulesConfig") -> tuple:
     """The names of the policy's inputs under `config`, in order."""
     return OBSERVATIONS[config.observation]
-NAN_SCORE = -1.0e9  # the score of an episode whose physics blew up: worse than any real one
 
 
 def table_weights(name: str) -> np.ndarray:
@@ -409,9 +413,10 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
     angle, rate, starts, ends = link_geometry(consts, view.joint_angle, view.joint_vel)
     launch = episode.launch
     if config.obs_scaling == "program":
-        px = lambda p: jnp.stack([(p[..., 0] * 100 + 750) / 1500, (425 - p[..., 1] * 100) / 850], -1)
+        px = lambda p: jnp.stack([(p[..., 0] * _PX_PER_M + _CENTRE_PX[0]) / _WINDOW_PX[0],
+                                  (_CENTRE_PX[1] - p[..., 1] * _PX_PER_M) / _WINDOW_PX[1]], -1)
         turn = lambda a: -a / (2 * math.pi)          # pygame angles turn clockwise (y down)
-        pvel = view.polygon_vel * jnp.array([100.0, -100.0]) / 2500
+        pvel = view.polygon_vel * jnp.array([_PX_PER_M, -_PX_PER_M]) / 2500
         spin, link_rate = -view.polygon_angvel, -rate / 4
     else:
         px = lambda p: p / jnp.array(ARENA_HALF)
@@ -425,7 +430,7 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
              jnp.stack([turn(launch.angle)]), px(episode.cannon_pos), jnp.stack([launch.power])]
     if config.observation == "intercept":
         approaching, t, z = crossing(consts, view, base=starts[0])
-        _, _, toward = interception(consts, view, base=starts[0])
+        toward = interception_angle(consts, view, base=starts[0])
         age = episode.flight_steps * consts.control_dt / config.flight_timeout
         parts.append(jnp.stack([approaching.astype(jnp.float32),
                                 jnp.where(approaching, jnp.minimum(t / INTERCEPT_HORIZON, 1.0), 1.0),
@@ -433,7 +438,7 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
                                 jnp.minimum(age, 1.0)]))
     obs = jnp.concatenate(parts).astype(jnp.float32)
     if config.obs_scaling == "program":
-        obs = jnp.clip(obs, -1.0, 1.0) / 10.0
+        obs = jnp.clip(obs, -1.0, 1.0) / PROGRAM_SHRINK
     return jnp.where(jnp.isfinite(obs), obs, 0.0)
 
 
@@ -441,7 +446,9 @@ def input_point(config: RulesConfig, x, z):
     """A point (x, z) in metres from its two observed inputs: the inverse of `observe`'s
     scaling of positions (exact for points inside the window, which "program" never clips)."""
     if config.obs_scaling == "program":
-        return (x * 10.0 * 1500 - 750) / 100, (425 - z * 10.0 * 850) / 100
+        x, z = x * PROGRAM_SHRINK, z * PROGRAM_SHRINK
+        return ((x * _WINDOW_PX[0] - _CENTRE_PX[0]) / _PX_PER_M,
+                (_CENTRE_PX[1] - z * _WINDOW_PX[1]) / _PX_PER_M)
     return x * ARENA_HALF[0], z * ARENA_HALF[1]
 
 
@@ -469,22 +476,19 @@ def crossing(consts: Consts, view: View, base):
     return approaching, t, flight_height(consts, view.polygon_pos[1], vz, t)
 
 
-def interception(consts: Consts, view: View, base):
-    """Where the polygon's free flight (gravity only) first comes within INTERCEPT_REACH of the
-    arm's length from `base` (2,), sampled every INTERCEPT_DT up to INTERCEPT_HORIZON:
-    (whether it does, seconds until then (0 if it does not), world angle of that point as seen
-    from the base, in the links' convention: 0 straight down, counter-clockwise positive). A
-    flight that does not come near gives the angle of where it is now."""
+def interception_angle(consts: Consts, view: View, base):
+    """The world angle, seen from `base` (2,), of the point where the polygon's free flight
+    (gravity only) first comes within INTERCEPT_REACH of the arm's length, sampled every
+    INTERCEPT_DT up to INTERCEPT_HORIZON; in the links' convention (0 straight down,
+    counter-clockwise positive). A flight that does not come near gives the angle of where it
+    is now."""
     t = jnp.arange(INTERCEPT_SAMPLES, dtype=jnp.float32) * INTERCEPT_DT
     x = view.polygon_pos[0] + view.polygon_vel[0] * t
     z = flight_height(consts, view.polygon_pos[1], view.polygon_vel[1], t)
     dx, dz = x - base[0], z - base[1]
     near = jnp.hypot(dx, dz) <= INTERCEPT_REACH * consts.link_lengths.sum()
-    comes = near.any()
-    first = jnp.argmax(near)
-    pick = lambda v: jnp.where(comes, v[first], v[0])
-    angle = jnp.arctan2(pick(dx), -pick(dz))
-    return comes, jnp.where(comes, t[first], 0.0), angle
+    at = jnp.argmax(near)       # the first sample within reach; 0 (now) if none is
+    return jnp.arctan2(dx[at], -dz[at])
 
 
 # ----------------------------------------------------------------------------- events

@@ -127,13 +127,14 @@ class RunConfig:
                                  count_per_step=self.count_per_step)
 
     def policy_config(self) -> policy_lib.PolicyConfig:
+        rules_config = self.rules_config()
         return policy_lib.PolicyConfig(hidden=tuple(self.hidden), activation=self.activation,
                                        biases=self.biases,
                                        output_scale=self.output_scale or self.max_joint_rate,
                                        max_rate=self.max_joint_rate,
-                                       inputs=len(rules.observation_names(self.rules_config())),
+                                       inputs=len(rules.observation_names(rules_config)),
                                        base=self.base_policy,
-                                       base_rules=self.rules_config() if self.base_policy != "none" else None)
+                                       base_rules=rules_config if self.base_policy != "none" else None)
 
     def ga_config(self) -> ga_lib.GAConfig:
         return ga_lib.GAConfig(population=self.population, parents=self.parents,
