@@ -24,6 +24,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import NamedSharding, PartitionSpec
 import numpy as np
 
 from shaper import policy as policy_lib
@@ -383,7 +384,13 @@ class Lockstep:
             steps = self.trainers[0].config.episode_steps
             episode, _, _ = self.backend._run(self.policy, steps, False, params, keys, table)
             return self._tell(populations, asked, episode.score, episode.counts)
-        return jax.jit(generation)
+        jitted = jax.jit(generation)
+        # The call returns states typed with the backend's mesh; the first generation's states
+        # (fresh or from a checkpoint) get the same placement, so generation 2 does not trace
+        # the whole episode again (tens of seconds) for a type that differs only in its mesh.
+        replicated = NamedSharding(self.backend.mesh, PartitionSpec())
+        return lambda states, k_asks, episode_keys: jitted(
+            jax.device_put(states, replicated), k_asks, episode_keys)
 
 
 # ---------------------------------------------------------------------------- saving state
