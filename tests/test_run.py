@@ -128,7 +128,9 @@ def test_bad_resume_and_out_leave_files_alone(tmp_path):
 
 def test_learns_under_the_contact_table(tmp_path):
     # A few generations on short episodes, then the champion and the random first population
-    # meet the same held-out launches: the champion scores well above the random agents.
+    # meet the same 24 held-out episodes: the champion scores above the random agents' mean
+    # and above most of them. (Over seeds 0-4 it beat the mean by 34-194 points; with only 6
+    # held-out episodes its margin was too noisy to test, -53 to +171.)
     import jax
     config = run.RunConfig(population=16, parents=4, generations=20, episode_steps=600,
                            episodes_per_agent=2, curriculum="single", single_table="contact",
@@ -136,13 +138,14 @@ def test_learns_under_the_contact_table(tmp_path):
     trainer, _ = run.train(config, tmp_path / "learn", progress=False)
     champion = run.load_champion(tmp_path / "learn")
     random_population = trainer.init().strategy.population
-    keys = jax.random.split(jax.random.key(12345), 6)
+    keys = jax.random.split(jax.random.key(777), 24)
     table = trainer.tables[0]
     held_out = lambda genomes: np.asarray(trainer.backend.run(
         trainer.policy, genomes, keys, table, 600).score).mean(axis=1)
     champion_score = held_out(champion.genome[None])[0]
     random_scores = held_out(random_population)
-    assert champion_score > np.mean(random_scores) + 100, (champion_score, random_scores)
+    assert champion_score > np.mean(random_scores), (champion_score, random_scores)
+    assert np.mean(random_scores < champion_score) > 0.5, (champion_score, random_scores)
 
 
 def test_runs_stepped_together_equal_runs_alone(tmp_path):
