@@ -10,6 +10,7 @@ initialised uniform in [-1, 1]. Its three outputs are joint rates: scaled by `ou
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -81,13 +82,18 @@ def unflatten(config: PolicyConfig, genome):
 class Policy:
     """policy(genome, obs) -> joint-rate commands (3,) in the control range.
 
-    `prepare(genome) -> layers` and `apply(layers, obs)` split the call, so a backend that
-    steps in Python can unflatten the genomes once per episode rather than every step."""
+    `prepare(genome) -> layers` and `apply(layers, obs)` split the call, so that backends
+    unflatten the genomes once per episode rather than every step. A linear network without
+    biases (the paper's) is one matrix, W1 @ W2 @ ...: `prepare` multiplies it out, and each
+    step costs one (inputs x 3) product instead of one per layer."""
 
     config: PolicyConfig
 
     def prepare(self, genome):
-        return unflatten(self.config, genome)
+        layers = unflatten(self.config, genome)
+        if self.config.activation == "linear" and not self.config.biases:
+            return [(functools.reduce(jnp.matmul, [w for w, _ in layers]), None)]
+        return layers
 
     def apply(self, layers, obs):
         act = ACTIVATIONS[self.config.activation]

@@ -9,7 +9,6 @@ another: on a small CPU the cost of a jitted call grows with the number of array
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import os
 import time
@@ -51,6 +50,7 @@ class CpuBackend:
         self.scene, self.config, self.threads = scene, config, threads
         self.consts = rules.make_consts(scene)
         self._batches = {}
+        self._steps = {}
         # Seconds the last run spent in each part of its control steps (see `_run`): what
         # scripts/bench.py reports as where the time goes.
         self.timings = {}
@@ -98,18 +98,30 @@ class CpuBackend:
         packed = jax.vmap(jax.vmap(lambda ep: ravel_pytree(ep)[0]))(episodes)
         return packed, pool, out, placement
 
-    @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-    def _step(self, policy, shared, params, table, packed, pool, qpos, qvel, sensordata):
+    def _step_fn(self, policy, shared: bool):
+        """The jitted control step of `policy`, made once per policy: a jit with static
+        arguments hashes them (the policy's whole configuration) at every call, which cost
+        about 30 us a control step."""
+        key = (policy, shared)
+        if key not in self._steps:
+            self._steps[key] = jax.jit(functools.partial(self._step, policy, shared))
+        return self._steps[key]
+
+    def _step(self, policy, shared, params, table, packed, pool, state):
+        """state: (P, E, nq + nv + nsensordata), the physics state in one float32 array (each
+        array a jitted call takes costs about 10 us on a small CPU)."""
+        m = self.scene.model
         # The pool stays a Launch of (E, L) leaves ((P, E, L) unless shared): each simulation
         # gathers its one launch, rather than unpacking the whole pool every step.
-        def one(p, tab, flat, q, v, s, launches):
+        def one(p, tab, flat, st, launches):
+            q, v, s = jnp.split(st, [m.nq, m.nq + m.nv])
             episode = self._unravel_episode(flat)
             episode, reset, events, ctrl = episode_lib.control_step(
                 self.config, self.consts, policy, p, tab, episode, launches, q, v, s)
             return ravel_pytree(episode)[0], self._pack_out(reset, episode, events, ctrl)
-        inner = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0))
-        return jax.vmap(inner, in_axes=(0, 0, 0, 0, 0, 0, None if shared else 0))(
-            params, table, packed, qpos, qvel, sensordata, pool)
+        inner = jax.vmap(one, in_axes=(None, None, 0, 0, 0))
+        return jax.vmap(inner, in_axes=(0, 0, 0, 0, None if shared else 0))(
+            params, table, packed, state, pool)
 
     # ------------------------------------------------------------------ writing back
     def _write_back(self, b, arrays, out):
@@ -145,7 +157,7 @@ class CpuBackend:
             if hasattr(policy, "prepare"):
                 # Unflatten the genomes once, not at every control step.
                 params = _prepare(policy, params)
-                policy = _Prepared(policy)
+                policy = episode_lib.Prepared(policy)
             return self._run(policy, params, keys, table, steps, record)
 
     def _run(self, policy, params, keys, table, steps, record):
@@ -159,6 +171,7 @@ class CpuBackend:
         table = episode_lib.per_agent_table(table, n_agents)
         dt = scene_lib.CONTROL_DT
         substeps = self.scene.physics.substeps
+        nq = self.scene.model.nq
         shape = (n_agents, n_eps)
         view = lambda name: arrays[name].reshape(shape + arrays[name].shape[1:])
 
@@ -180,25 +193,25 @@ class CpuBackend:
         self._write_back(b, arrays, out)
         b.forward()
         trace = {"qpos": [], "events": [], "shape": [], "aim": []} if record else None
+        step = self._step_fn(policy, shared)
         clock = time.perf_counter
         spent = {"physics": 0.0, "rules": 0.0, "write_back": 0.0}
         for t in range(int(steps)):
             t0 = clock()
             b.step(nstep=substeps)
             t1 = clock()
-            qpos = view("qpos")
+            state = np.concatenate([arrays["qpos"], arrays["qvel"], arrays["sensordata"]],
+                                   axis=-1, dtype=np.float32)
             # C MuJoCo resets a simulation whose state blew up (and its clock with it): the
             # rules see that as the non-finite state it was.
             blown = arrays["time"] < (t + 0.5) * dt
             if blown.any():
-                qpos = qpos.copy()
-                qpos.reshape(nsim, -1)[blown] = np.nan
-            packed, out = self._step(policy, shared, params, table, packed, pool, qpos,
-                                     view("qvel"), view("sensordata"))
+                state[blown, :nq] = np.nan
+            packed, out = step(params, table, packed, pool, state.reshape(shape + (-1,)))
             out = np.asarray(out).reshape(nsim, -1)
             t2 = clock()
             if record:
-                trace["qpos"].append(qpos.reshape(nsim, -1).copy())
+                trace["qpos"].append(np.where(blown[:, None], np.nan, arrays["qpos"]))
                 trace["events"].append(out[:, _SLICES["events"]].astype(np.int32))
             self._write_back(b, arrays, out)
             if record:
@@ -223,17 +236,7 @@ class CpuBackend:
 @functools.partial(jax.jit, static_argnums=0)
 def _prepare(policy, genomes):
     """Every agent's layers from its genome, (P, G) -> per-layer (P, ...); compiled once."""
-    return jax.vmap(policy.prepare)(genomes)
-
-
-@dataclasses.dataclass(frozen=True)
-class _Prepared:
-    """A policy called with prepared (unflattened) parameters."""
-
-    policy: object
-
-    def __call__(self, layers, obs):
-        return self.policy.apply(layers, obs)
+    return episode_lib.prepared(policy, genomes)[1]
 
 
 def _per_agent(f, params, per_sim):

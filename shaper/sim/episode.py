@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Callable
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from shaper import pytree
@@ -72,3 +74,22 @@ def still_policy(params, obs):
     """A still arm: commands zero joint rates."""
     del params
     return jnp.zeros(3, obs.dtype)
+
+
+def prepared(policy, params):
+    """(policy, params) with every agent's genome prepared once (`policy.prepare`, (P, G) ->
+    per-layer (P, ...)), for a call per control step that skips it; other policies as given.
+    Traceable: the backends call it inside their jitted episode starts."""
+    if not hasattr(policy, "prepare"):
+        return policy, params
+    return Prepared(policy), jax.vmap(policy.prepare)(params)
+
+
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """A policy called with prepared parameters."""
+
+    policy: object
+
+    def __call__(self, layers, obs):
+        return self.policy.apply(layers, obs)

@@ -102,6 +102,8 @@ class MjxBackend:
             shard = NamedSharding(self.mesh, PartitionSpec("population"))
             params = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, shard), params)
         table = episode_lib.per_agent_table(table, n_agents)
+        # Unflatten the genomes once per call, not at every control step.
+        policy, params = episode_lib.prepared(policy, params)
         one = functools.partial(self._episode, policy, steps, record)
         per_agent = jax.vmap(one, in_axes=(None, 0, None))          # episodes share the agent
         if keys.ndim == 1:      # every agent meets the same episodes
