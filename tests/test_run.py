@@ -128,9 +128,10 @@ def test_bad_resume_and_out_leave_files_alone(tmp_path):
 
 def test_learns_under_the_contact_table(tmp_path):
     # A few generations on short episodes, then the champion and the random first population
-    # meet the same 24 held-out episodes: the champion scores above the random agents' mean
-    # and above most of them. (Over seeds 0-4 it beat the mean by 34-194 points; with only 6
-    # held-out episodes its margin was too noisy to test, -53 to +171.)
+    # meet the same 24 held-out episodes: the champion scores above three quarters of the
+    # random agents. (Over seeds 0-4 it beat their 75th percentile by 12-149 points, as of
+    # d961a67. A random agent clears that bar one time in four; with 6 held-out episodes and
+    # a margin of 100 over their mean, the outcome was too noisy to test: -53 to +171.)
     import jax
     config = run.RunConfig(population=16, parents=4, generations=20, episode_steps=600,
                            episodes_per_agent=2, curriculum="single", single_table="contact",
@@ -144,8 +145,7 @@ def test_learns_under_the_contact_table(tmp_path):
         trainer.policy, genomes, keys, table, 600).score).mean(axis=1)
     champion_score = held_out(champion.genome[None])[0]
     random_scores = held_out(random_population)
-    assert champion_score > np.mean(random_scores), (champion_score, random_scores)
-    assert np.mean(random_scores < champion_score) > 0.5, (champion_score, random_scores)
+    assert champion_score > np.percentile(random_scores, 75), (champion_score, random_scores)
 
 
 def test_runs_stepped_together_equal_runs_alone(tmp_path):

@@ -3,8 +3,9 @@
 Only the stepping lives here. After each control step one jitted call of
 `episode.control_step` (vmapped over agents and episodes) decides events, scores, relaunches
 and the next commands, and this module writes them back into the batch's live arrays.
-The episode state crosses that call packed into one float array, the per-step outputs into
-another: on a small CPU the cost of a jitted call grows with the number of arrays it moves.
+The episode state crosses that call packed into one float array, the physics state (qpos,
+qvel, sensordata) into another and the per-step outputs into a third: on a small CPU the cost
+of a jitted call grows with the number of arrays it moves.
 """
 
 from __future__ import annotations
@@ -111,6 +112,7 @@ class CpuBackend:
         """state: (P, E, nq + nv + nsensordata), the physics state in one float32 array (each
         array a jitted call takes costs about 10 us on a small CPU)."""
         m = self.scene.model
+        assert state.shape[-1] == m.nq + m.nv + m.nsensordata, state.shape
         # The pool stays a Launch of (E, L) leaves ((P, E, L) unless shared): each simulation
         # gathers its one launch, rather than unpacking the whole pool every step.
         def one(p, tab, flat, st, launches):
@@ -154,11 +156,11 @@ class CpuBackend:
         cpu_device = jax.devices("cpu")[0]
         with jax.default_device(cpu_device):
             params = jax.device_put(params, cpu_device)
-            if hasattr(policy, "prepare"):
-                # Unflatten the genomes once, not at every control step.
+            # Unflatten the genomes once, not at every control step.
+            wrapped = episode_lib.prepared_policy(policy)
+            if wrapped is not policy:
                 params = _prepare(policy, params)
-                policy = episode_lib.Prepared(policy)
-            return self._run(policy, params, keys, table, steps, record)
+            return self._run(wrapped, params, keys, table, steps, record)
 
     def _run(self, policy, params, keys, table, steps, record):
         n_agents = jax.tree.leaves(params)[0].shape[0]

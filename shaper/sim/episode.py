@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Callable
-
 import dataclasses
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -76,13 +75,20 @@ def still_policy(params, obs):
     return jnp.zeros(3, obs.dtype)
 
 
+def prepared_policy(policy):
+    """The policy to call with prepared parameters (see `prepared`): `policy` itself when it
+    has no `prepare`."""
+    return Prepared(policy) if hasattr(policy, "prepare") else policy
+
+
 def prepared(policy, params):
     """(policy, params) with every agent's genome prepared once (`policy.prepare`, (P, G) ->
     per-layer (P, ...)), for a call per control step that skips it; other policies as given.
-    Traceable: the backends call it inside their jitted episode starts."""
-    if not hasattr(policy, "prepare"):
+    Traceable: both backends call it inside a jitted call."""
+    wrapped = prepared_policy(policy)
+    if wrapped is policy:
         return policy, params
-    return Prepared(policy), jax.vmap(policy.prepare)(params)
+    return wrapped, jax.vmap(policy.prepare)(params)
 
 
 @dataclasses.dataclass(frozen=True)
