@@ -324,6 +324,7 @@ class Lockstep:
                              f"but one has {a!r} and another {b!r}")
         self.backend, self.policy = first.backend, first.policy
         self.sizes = [t.config.population for t in self.trainers]
+        self.traces = 0     # times the mjx generation was traced (tests: once per Lockstep)
 
     @property
     def steps_per_generation(self) -> int:
@@ -380,6 +381,7 @@ class Lockstep:
     @functools.cached_property
     def _generation_jit(self):
         def generation(states, k_asks, episode_keys):
+            self.traces += 1
             populations, asked, params, table, keys = self._ask(states, k_asks, episode_keys)
             steps = self.trainers[0].config.episode_steps
             episode, _, _ = self.backend._run(self.policy, steps, False, params, keys, table)

@@ -99,3 +99,19 @@ def test_mjx_deterministic(mixed):
         policy_lib.make_policy(pc), genomes, keys, CONTACT, STEPS, record=True)
     np.testing.assert_array_equal(again[1]["events"], tm["events"])
     np.testing.assert_array_equal(np.asarray(again[0].score), np.asarray(rm.score))
+
+
+def test_mjx_generations_trace_once():
+    # Training on the mjx backend: each generation is one jitted call, and its second call
+    # reuses the first's trace (a trace costs ~40 s on a small CPU, and tens of seconds on a
+    # GPU host). It traced twice when the first states were placed unlike the call's outputs.
+    from shaper import run
+    config = run.RunConfig(backend="mjx", population=4, parents=2, generations=3,
+                           episode_steps=8, episodes_per_agent=1, curriculum="single",
+                           single_table="contact", **run.GENTLE_MUTATION)
+    trainer = run.Trainer(config)
+    state = trainer.init()
+    for _ in range(3):
+        state, stats = trainer.step(state)
+    assert int(state.generation) == 3 and np.isfinite(np.asarray(stats["fitness"])).all()
+    assert trainer._alone.traces == 1
