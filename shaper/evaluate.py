@@ -97,14 +97,28 @@ def mixed_policy(policy_config: policy_lib.PolicyConfig, rules_config: rules.Rul
     where `still`, the scripted interceptor where `scripted`.
 
     One policy function lets the champion and the baselines share one batch and one compile."""
-    net = cached_policy(policy_config)
     interceptor = (policy_lib.Interceptor(rules_config, max_rate=policy_config.max_rate)
                    if policy_lib.interceptor_can_read(rules_config) else episode_lib.still_policy)
+    return MixedPolicy(cached_policy(policy_config), interceptor)
 
-    def policy(params, obs):
-        ctrl = jnp.where(params["scripted"], interceptor(None, obs), net(params["genome"], obs))
-        return jnp.where(params["still"], episode_lib.still_policy(None, obs), ctrl)
-    return policy
+
+@dataclasses.dataclass(frozen=True)
+class MixedPolicy:
+    """See `mixed_policy`. Prepares the network's genome once, as `policy_lib.Policy` does."""
+
+    net: policy_lib.Policy
+    interceptor: object
+
+    def prepare(self, params):
+        return dict(params, genome=self.net.prepare(params["genome"]))
+
+    def apply(self, prepared, obs):
+        ctrl = jnp.where(prepared["scripted"], self.interceptor(None, obs),
+                         self.net.apply(prepared["genome"], obs))
+        return jnp.where(prepared["still"], episode_lib.still_policy(None, obs), ctrl)
+
+    def __call__(self, params, obs):
+        return self.apply(self.prepare(params), obs)
 
 
 def held_out_keys(seed: int, episodes: int):
