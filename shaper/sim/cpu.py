@@ -101,16 +101,15 @@ class CpuBackend:
 
     def _step_fn(self, policy, shared: bool):
         """The jitted control step of `policy`, made once per policy: a jit with static
-        arguments hashes them (the policy's whole configuration) at every call, which cost
-        about 30 us a control step."""
+        arguments would hash them (the policy's whole configuration) at every call."""
         key = (policy, shared)
         if key not in self._steps:
             self._steps[key] = jax.jit(functools.partial(self._step, policy, shared))
         return self._steps[key]
 
     def _step(self, policy, shared, params, table, packed, pool, state):
-        """state: (P, E, nq + nv + nsensordata), the physics state in one float32 array (each
-        array a jitted call takes costs about 10 us on a small CPU)."""
+        """state: (P, E, nq + nv + nsensordata), the physics state in one float32 array: each
+        array a jitted call takes costs a host-to-device copy of its own."""
         m = self.scene.model
         assert state.shape[-1] == m.nq + m.nv + m.nsensordata, state.shape
         # The pool stays a Launch of (E, L) leaves ((P, E, L) unless shared): each simulation
@@ -157,10 +156,8 @@ class CpuBackend:
         with jax.default_device(cpu_device):
             params = jax.device_put(params, cpu_device)
             # Unflatten the genomes once, not at every control step.
-            wrapped = episode_lib.prepared_policy(policy)
-            if wrapped is not policy:
-                params = _prepare(policy, params)
-            return self._run(wrapped, params, keys, table, steps, record)
+            policy, params = episode_lib.prepared(policy, params)
+            return self._run(policy, params, keys, table, steps, record)
 
     def _run(self, policy, params, keys, table, steps, record):
         n_agents = jax.tree.leaves(params)[0].shape[0]
@@ -233,12 +230,6 @@ class CpuBackend:
                  for k, v in trace.items()}
         trace["placement"] = jax.tree.map(np.asarray, placement)
         return result, trace
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _prepare(policy, genomes):
-    """Every agent's layers from its genome, (P, G) -> per-layer (P, ...); compiled once."""
-    return episode_lib.prepared(policy, genomes)[1]
 
 
 def _per_agent(f, params, per_sim):

@@ -75,20 +75,13 @@ def still_policy(params, obs):
     return jnp.zeros(3, obs.dtype)
 
 
-def prepared_policy(policy):
-    """The policy to call with prepared parameters (see `prepared`): `policy` itself when it
-    has no `prepare`."""
-    return Prepared(policy) if hasattr(policy, "prepare") else policy
-
-
 def prepared(policy, params):
     """(policy, params) with every agent's genome prepared once (`policy.prepare`, (P, G) ->
-    per-layer (P, ...)), for a call per control step that skips it; other policies as given.
-    Traceable: both backends call it inside a jitted call."""
-    wrapped = prepared_policy(policy)
-    if wrapped is policy:
+    per-layer (P, ...)), for a call per control step that skips it; a policy without
+    `prepare` as given. Traceable: both backends call it inside a jitted call."""
+    if not hasattr(policy, "prepare"):
         return policy, params
-    return wrapped, jax.vmap(policy.prepare)(params)
+    return Prepared(policy), jax.vmap(policy.prepare)(params)
 
 
 @dataclasses.dataclass(frozen=True)
