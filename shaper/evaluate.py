@@ -4,9 +4,10 @@ The rules draw each episode's launches up front from its key (flight n takes lau
 pool), so agents that meet the same episode keys meet the same flights whatever they do. Here
 E held-out episodes are flown by every policy in one batch (champion, R random genomes, a still
 arm and, with the "intercept" observation, a scripted interceptor), each run long enough that
-every agent completes its first K flights, and exactly those K flights are counted (E * K = N; the last episode may count fewer). Each flight's outcome and
-its arm contacts are read off the per-step event trace: a flight ends at the step where one
-outcome event fires, and the arm contacts since the previous end belong to it.
+every agent completes its first K flights, and exactly those K flights are counted (E * K = N;
+the last episode may count fewer). Each flight's outcome and its arm contacts are read off the
+per-step event trace: a flight ends at the step where one outcome event fires, and the arm
+contacts since the previous end belong to it.
 
 Held-out keys are split from fold_in(key(seed), HELD_OUT_TAG). Training's episode keys are split
 from split(fold_in(key(seed), generation))[1], a key made by split, never by fold_in alone, so

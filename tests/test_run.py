@@ -129,9 +129,9 @@ def test_bad_resume_and_out_leave_files_alone(tmp_path):
 def test_learns_under_the_contact_table(tmp_path):
     # A few generations on short episodes, then the champion and the random first population
     # meet the same 24 held-out episodes: the champion scores above three quarters of the
-    # random agents. (Over seeds 0-4 it beat their 75th percentile by 12-149 points, as of
-    # d961a67. A random agent clears that bar one time in four; with 6 held-out episodes and
-    # a margin of 100 over their mean, the outcome was too noisy to test: -53 to +171.)
+    # random agents, a bar a random agent clears one time in four. (Chosen after an ad-hoc
+    # check over seeds 0-4, as of d961a67, where every champion cleared it; with 6 held-out
+    # episodes and a margin of 100 over their mean, the outcome depended on the seed.)
     import jax
     config = run.RunConfig(population=16, parents=4, generations=20, episode_steps=600,
                            episodes_per_agent=2, curriculum="single", single_table="contact",
