@@ -28,6 +28,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 import numpy as np
 
 from shaper import policy as policy_lib
+from shaper import pytree
 from shaper import rules
 from shaper import scene as scene_lib
 from shaper.evolve import curriculum as curriculum_lib
@@ -363,9 +364,10 @@ class Lockstep:
     def step(self, states):
         """One generation of every run. Returns (states, stats), a list each."""
         k_asks, episode_keys = self._keys(states)
+        states = pytree.strong(list(states))   # as the call's outputs are typed: one trace
         if self.trainers[0].backend_name == "mjx":
-            return self._generation_jit(list(states), k_asks, episode_keys)
-        populations, asked, params, table, keys = self._ask_jit(list(states), k_asks, episode_keys)
+            return self._generation_jit(states, k_asks, episode_keys)
+        populations, asked, params, table, keys = self._ask_jit(states, k_asks, episode_keys)
         steps = self.trainers[0].config.episode_steps
         result = self.backend.run(self.policy, params, keys, table, steps)
         return self._tell_jit(populations, asked, result.score, result.counts)

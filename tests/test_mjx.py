@@ -104,14 +104,17 @@ def test_mjx_deterministic(mixed):
 def test_mjx_generations_trace_once():
     # Training on the mjx backend: each generation is one jitted call, and its second call
     # reuses the first's trace (a trace costs ~40 s on a small CPU, and tens of seconds on a
-    # GPU host). It traced twice when the first states were placed unlike the call's outputs.
+    # GPU host). It traced twice when the first states were placed unlike the call's outputs,
+    # and again for the evosax strategies, whose fresh state holds weak-typed floats.
     from shaper import run
-    config = run.RunConfig(backend="mjx", population=4, parents=2, generations=3,
-                           episode_steps=8, episodes_per_agent=1, curriculum="single",
-                           single_table="contact", **run.GENTLE_MUTATION)
-    trainer = run.Trainer(config)
-    state = trainer.init()
+    trainers = [run.Trainer(run.RunConfig(
+        backend="mjx", population=4, parents=2, generations=3, episode_steps=8,
+        episodes_per_agent=1, curriculum="single", single_table="contact", strategy=name,
+        **run.GENTLE_MUTATION)) for name in ("ga", "openes", "sep_cmaes")]
+    lockstep = run.Lockstep(trainers)
+    states = [t.init() for t in trainers]
     for _ in range(3):
-        state, stats = trainer.step(state)
-    assert int(state.generation) == 3 and np.isfinite(np.asarray(stats["fitness"])).all()
-    assert trainer._alone.traces == 1
+        states, stats = lockstep.step(states)
+    assert [int(s.generation) for s in states] == [3, 3, 3]
+    assert all(np.isfinite(np.asarray(st["fitness"])).all() for st in stats)
+    assert lockstep.traces == 1
