@@ -445,20 +445,26 @@ def _npz_bytes(arrays: dict) -> bytes:
     return buf.getvalue()
 
 
-def save_checkpoint(path: pathlib.Path, trainer: Trainer, state: TrainState, info: dict):
-    """Write `path`.npz (every array of the state) and `path`.json (what it is), atomically:
-    the .json is written last and names the .npz, so a reader never sees half a checkpoint."""
+def save_checkpoint(path: pathlib.Path, trainer: Trainer, state: TrainState, info: dict, stats):
+    """Write `path`.npz (every array of the state, and the generation's population and scores
+    from `stats`, whatever the strategy keeps, so that any checkpoint names its best agent) and
+    `path`.json (what it is), atomically: the .json is written last and names the .npz, so a
+    reader never sees half a checkpoint."""
     arrays = {"state/" + k: v for k, v in _flatten(state).items()}
-    population = getattr(state.strategy, "population", None)
-    if population is not None:
-        arrays["population"] = np.asarray(population)
-        arrays["scores"] = np.asarray(state.strategy.fitness)
+    arrays["population"] = np.asarray(stats["population"])
+    arrays["scores"] = _champion_scores(stats)
     arrays["rng_key"] = np.asarray(jax.random.key_data(trainer.key))
     _atomic_write(path.with_suffix(".npz"), _npz_bytes(arrays))
     meta = {"generation": int(state.generation),
             "milestone": trainer.table_names[int(state.curriculum.milestone)],
             "npz": path.with_suffix(".npz").name, **info}
     _atomic_write(path.with_suffix(".json"), json.dumps(meta, indent=1).encode())
+
+
+def _champion_scores(stats) -> np.ndarray:
+    """A generation's scores with failed episodes (non-finite) at -inf: the champion is their
+    argmax, in the champion file and in any checkpoint alike."""
+    return np.where(np.asarray(stats["finite"]), np.asarray(stats["fitness"]), -np.inf)
 
 
 def load_checkpoint(path: pathlib.Path, trainer: Trainer) -> TrainState:
@@ -629,15 +635,15 @@ class RunDir:
             os.fsync(f.fileno())
         g, trainer, config = int(state.generation), self.trainer, self.config
         info = {"best": row["best"], "mean": row["mean"]}
-        save_checkpoint(self.ckpt_dir / "latest", trainer, state, info)
+        save_checkpoint(self.ckpt_dir / "latest", trainer, state, info, stats)
         if row["switched"]:
-            save_checkpoint(self.ckpt_dir / f"switch_{g:05d}", trainer, state, info)
+            save_checkpoint(self.ckpt_dir / f"switch_{g:05d}", trainer, state, info, stats)
         if g % config.checkpoint_every == 0 or row["switched"] or g == config.generations:
             if g % config.checkpoint_every == 0:
-                save_checkpoint(self.ckpt_dir / f"gen_{g:05d}", trainer, state, info)
+                save_checkpoint(self.ckpt_dir / f"gen_{g:05d}", trainer, state, info, stats)
             _refresh_plot(self.out)
         if g == config.generations:
-            fitness = np.where(np.asarray(stats["finite"]), np.asarray(stats["fitness"]), -np.inf)
+            fitness = _champion_scores(stats)
             best = int(np.argmax(fitness))
             save_champion(self.out, trainer, np.asarray(stats["population"])[best], fitness[best],
                           g, row["milestone"])

@@ -45,6 +45,21 @@ def test_same_seed_same_run(tmp_path):
     assert not np.array_equal(final(tmp_path / "c")["population"], a["population"])
 
 
+@pytest.mark.parametrize("strategy", ["ga", "openes"])
+def test_every_checkpoint_names_its_best_agent(tmp_path, strategy):
+    # evaluate.py --checkpoint replays a checkpoint's best agent, also of a run cut short; an
+    # evosax strategy keeps only its distribution, so the checkpoint saves the generation's
+    # population and scores beside it. The last checkpoint's best is the run's champion.
+    config = run.RunConfig(**{**TINY, "strategy": strategy, "curriculum": "single"})
+    run.train(config, tmp_path, progress=False)
+    champion = run.load_champion(tmp_path)
+    latest = run.load_champion(tmp_path / "checkpoints" / "latest.json")
+    np.testing.assert_array_equal(latest.genome, champion.genome)
+    early = run.load_champion(tmp_path / "checkpoints" / "gen_00002.json")
+    assert early.generation == 2 and early.genome.shape == champion.genome.shape
+    assert early.config == champion.config
+
+
 def test_resume_equals_uninterrupted(tmp_path):
     config = run.RunConfig(**TINY)
     run.train(config, tmp_path / "whole", progress=False)
