@@ -498,9 +498,13 @@ class Champion:
         return policy_lib.make_policy(self.config.policy_config())
 
 
+ES_MEAN = "state/.strategy.inner.mean"
+
+
 def load_champion(path) -> Champion:
     """Load a champion from a run directory, its champion.{npz,json}, or any checkpoint
-    (the best agent of that checkpoint's population)."""
+    (the best agent of that checkpoint's population; in an evosax strategy's checkpoint
+    written before populations were saved, the distribution's mean)."""
     path = pathlib.Path(path)
     if path.is_dir():
         path = path / "champion.json"
@@ -520,6 +524,8 @@ def load_champion(path) -> Champion:
         elif "population" in z.files:
             best = int(np.argmax(np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)))
             genome = z["population"][best]
+        elif ES_MEAN in z.files:   # an evosax run's checkpoint from before 0dc75b9
+            genome = z[ES_MEAN]
         else:
             raise UsageError(f"{str(path)!r} holds no genome or population")
     return Champion(genome=np.asarray(genome, np.float32), config=config,

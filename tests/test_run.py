@@ -58,6 +58,13 @@ def test_every_checkpoint_names_its_best_agent(tmp_path, strategy):
     early = run.load_champion(tmp_path / "checkpoints" / "gen_00002.json")
     assert early.generation == 2 and early.genome.shape == champion.genome.shape
     assert early.config == champion.config
+    if strategy == "openes":   # a checkpoint from before populations were saved: the mean
+        path = tmp_path / "checkpoints" / "latest.npz"
+        with np.load(path) as z:
+            kept = {k: z[k] for k in z.files if k not in ("population", "scores")}
+        np.savez(path, **kept)
+        np.testing.assert_array_equal(run.load_champion(path.with_suffix(".json")).genome,
+                                      kept[run.ES_MEAN])
 
 
 def test_resume_equals_uninterrupted(tmp_path):
