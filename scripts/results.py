@@ -37,6 +37,9 @@ def parse_args(argv=None):
                    help="random-weight agents of the random baseline (0: none; the baselines "
                         "fly the same flights for a given --seed and physics, so one report of "
                         "them serves every sweep)")
+    p.add_argument("--agents", choices=["champion", "latest"], default="champion",
+                   help="each run's champion, or the best agent of its latest checkpoint (runs "
+                        "cut short)")
     p.add_argument("--threads", type=int, help="cpu backend threads (default: all cores)")
     p.add_argument("--json", help="also write every report to this file")
     p.add_argument("--quiet", action="store_true")
@@ -53,7 +56,7 @@ def main(argv=None) -> int:
         config = evaluate.EvalConfig(flights=args.flights, seed=args.seed, threads=args.threads,
                                      random_genomes=args.random_genomes)
         runs = report.run_dirs(args.dirs)
-        champions = report.load_champions(runs)
+        champions = report.load_champions(runs, args.agents)
         trained = next(iter(champions.values())).config.substeps
         fine = 4 * trained if args.fine_substeps is None else args.fine_substeps
         if fine < 0:

@@ -44,12 +44,21 @@ def group_of(name: str) -> str:
     return prefix + (group or "seeds")
 
 
-def load_champions(runs: dict) -> dict:
-    """{run name: Champion}, refusing runs without one and runs that cannot fly in one batch."""
-    missing = [n for n, d in runs.items() if not (pathlib.Path(d) / "champion.json").exists()]
+CHAMPION_FILES = {"champion": "champion.json", "latest": "checkpoints/latest.json"}
+
+
+def load_champions(runs: dict, which: str = "champion") -> dict:
+    """{run name: Champion}: each run's champion, or with which="latest" the best agent of its
+    latest checkpoint (a run cut short). Refuses runs without one and runs that cannot fly in
+    one batch."""
+    if which not in CHAMPION_FILES:
+        raise run_lib.UsageError(f"agents from {which!r}: must be one of {sorted(CHAMPION_FILES)}")
+    files = {n: pathlib.Path(d) / CHAMPION_FILES[which] for n, d in runs.items()}
+    missing = [n for n, f in files.items() if not f.exists()]
     if missing:
-        raise run_lib.UsageError(f"runs without a champion yet (unfinished?): {missing}")
-    champions = {name: run_lib.load_champion(d) for name, d in runs.items()}
+        hint = " (unfinished? --agents latest takes their latest checkpoints)" if which == "champion" else ""
+        raise run_lib.UsageError(f"runs without {CHAMPION_FILES[which]}{hint}: {missing}")
+    champions = {name: run_lib.load_champion(f) for name, f in files.items()}
     differ = run_lib.first_difference([c.config for c in champions.values()], run_lib.MODEL_SETTINGS)
     if differ:
         name, a, b = differ

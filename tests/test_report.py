@@ -67,6 +67,14 @@ def test_results_refuse_an_unfinished_run(tmp_path):
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(tmp_path / "cut")],
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2 and "'cut'" in result.stderr and "unfinished" in result.stderr
+    # Asked to, it flies the best agent of the latest checkpoint instead.
+    out = tmp_path / "cut.json"
+    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(tmp_path / "cut"),
+                             "--agents", "latest", "--flights", "10", "--fine-substeps", "0",
+                             "--random-genomes", "0", "--quiet", "--json", str(out)],
+                            capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    assert sum(json.loads(out.read_text())["reports"]["2 substeps"]["policies"]["cut"]["outcomes"].values()) == pytest.approx(1.0)
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(tmp_path)],
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2 and "neither a run nor a sweep" in result.stderr
