@@ -24,6 +24,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 def parse_args(argv=None):
     from shaper.evaluate import EvalConfig
+    from shaper.report import CHAMPION_FILES
     d = EvalConfig()
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -37,7 +38,7 @@ def parse_args(argv=None):
                    help="random-weight agents of the random baseline (0: none; the baselines "
                         "fly the same flights for a given --seed and physics, so one report of "
                         "them serves every sweep)")
-    p.add_argument("--agents", choices=["champion", "latest"], default="champion",
+    p.add_argument("--agents", choices=sorted(CHAMPION_FILES), default="champion",
                    help="each run's champion, or the best agent of its latest checkpoint (runs "
                         "cut short)")
     p.add_argument("--threads", type=int, help="cpu backend threads (default: all cores)")

@@ -19,9 +19,8 @@ def strong(tree):
     """`tree` with JAX's weak types dropped (a weak float32 becomes a float32).
 
     A jitted call traces again for an argument whose only difference is a weak type, so state
-    fed back into one (a strategy's state from evosax's init, then from its tell) is passed
-    strong every time."""
-    def leaf(x):
-        typ = jax.typeof(x) if isinstance(x, jax.Array) else None
-        return jax.lax.convert_element_type(x, x.dtype) if getattr(typ, "weak_type", False) else x
-    return jax.tree.map(leaf, tree)
+    fed back into one (evosax's init makes weak floats, its tell strong ones) is passed strong
+    every time."""
+    return jax.tree.map(
+        lambda x: jax.lax.convert_element_type(x, x.dtype)
+        if getattr(x, "weak_type", False) else x, tree)
