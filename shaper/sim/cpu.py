@@ -32,6 +32,13 @@ for _name, _size in _OUT.items():
     _SLICES[_name] = slice(_at, _at + _size)
     _at += _size
 
+# XLA's CPU compiler by default schedules a program for concurrency: its runtime then hands
+# independent kernels to a thread pool, a cross-thread handoff for each of the rules' ~60 tiny
+# kernels (16-256 simulations) while MuJoCo's threads want the same cores. Run in sequence,
+# the per-step call takes about half the time at 16 simulations (BENCHMARKS.md). Scheduling
+# changes no arithmetic: results are bitwise the same.
+_COMPILER_OPTIONS = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+
 
 def default_threads() -> int:
     """The cores this process may use."""
@@ -57,6 +64,7 @@ class CpuBackend:
         self.timings = {}
         episode, pool, _, _ = rules.reset_episode(config, self.consts, jax.random.key(0))
         _, self._unravel_episode = ravel_pytree(episode)
+        _, self._unravel_launch = ravel_pytree(jax.tree.map(lambda x: x[0], pool))
         n = len(scene.shapes)
         home = scene.geometry.shape_home
         # geom_pos of every shape geom when shape s is in play: (S, S, 3).
@@ -81,7 +89,7 @@ class CpuBackend:
             episode.launch.shape[None].astype(jnp.float32), episode.launch.angle[None],
             events.astype(jnp.float32)])
 
-    @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3), compiler_options=_COMPILER_OPTIONS)
     def _start(self, policy, n_agents, shared, params, keys, qpos, qvel, sensordata):
         """Episode starts and every agent's first command. `shared`: keys (E,) are met by every
         agent; otherwise keys are (P, E), each agent's own."""
@@ -97,14 +105,19 @@ class CpuBackend:
         zeros = jnp.zeros(len(rules.EVENTS))
         out = jax.vmap(jax.vmap(lambda r, ep, c: self._pack_out(r, ep, zeros, c)))(resets, episodes, ctrl)
         packed = jax.vmap(jax.vmap(lambda ep: ravel_pytree(ep)[0]))(episodes)
-        return packed, pool, out, placement
+        # The pool as one float array too: (E, L, launch size), (P, E, L, ...) unless shared.
+        flat_launch = lambda launch: ravel_pytree(launch)[0]
+        for _ in range(jax.tree.leaves(pool)[0].ndim):
+            flat_launch = jax.vmap(flat_launch)
+        return packed, flat_launch(pool), out, placement
 
     def _step_fn(self, policy, shared: bool):
         """The jitted control step of `policy`, made once per policy: a jit with static
         arguments would hash them (the policy's whole configuration) at every call."""
         key = (policy, shared)
         if key not in self._steps:
-            self._steps[key] = jax.jit(functools.partial(self._step, policy, shared))
+            self._steps[key] = jax.jit(functools.partial(self._step, policy, shared),
+                                           compiler_options=_COMPILER_OPTIONS)
         return self._steps[key]
 
     def _step(self, policy, shared, params, table, packed, pool, state):
@@ -112,11 +125,12 @@ class CpuBackend:
         array a jitted call takes costs a host-to-device copy of its own."""
         m = self.scene.model
         assert state.shape[-1] == m.nq + m.nv + m.nsensordata, state.shape
-        # The pool stays a Launch of (E, L) leaves ((P, E, L) unless shared): each simulation
-        # gathers its one launch, rather than unpacking the whole pool every step.
-        def one(p, tab, flat, st, launches):
+        # pool: (E, L, launch size) ((P, E, ...) unless shared). Unpacked into a Launch of (L,)
+        # leaves per simulation, its slices fuse into the one gather of the current launch.
+        def one(p, tab, flat, st, pool_flat):
             q, v, s = jnp.split(st, [m.nq, m.nq + m.nv])
             episode = self._unravel_episode(flat)
+            launches = jax.vmap(self._unravel_launch)(pool_flat)
             episode, reset, events, ctrl = episode_lib.control_step(
                 self.config, self.consts, policy, p, tab, episode, launches, q, v, s)
             return ravel_pytree(episode)[0], self._pack_out(reset, episode, events, ctrl)
