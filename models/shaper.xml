@@ -164,50 +164,21 @@
     <velocity name="wrist"    class="joint_rate" joint="wrist"/>
   </actuator>
 
-  <!-- Contact sensors, shape x object: 1 while the shape touches the object. Contact sensors match
-       geoms only in MJX, hence one per pair; parked shapes never fire. The goal box's sides
-       score nothing (its region does), so they have none. -->
+  <!-- Contact sensors, one per object: 1 while the polygon touches it. Each names only the object,
+       so it matches a contact with any geom; every pair that can collide has a polygon shape in it
+       (contype/conaffinity; tests/test_scene.py checks), so whichever shape is in play, it is the
+       one seen. (MJX matches contact sensors by geom, not by body.) Eight sensors, not one per
+       shape and object: C MuJoCo evaluates every sensor at every physics step. The goal box's
+       sides score nothing (its region does), so they have none. -->
   <sensor>
-    <contact name="arrow_left_wall" data="found" num="1" geom1="arrow" geom2="left_wall"/>
-    <contact name="arrow_right_wall" data="found" num="1" geom1="arrow" geom2="right_wall"/>
-    <contact name="arrow_ceiling" data="found" num="1" geom1="arrow" geom2="ceiling"/>
-    <contact name="arrow_floor" data="found" num="1" geom1="arrow" geom2="floor"/>
-    <contact name="arrow_cannon" data="found" num="1" geom1="arrow" geom2="cannon"/>
-    <contact name="arrow_link1" data="found" num="1" geom1="arrow" geom2="link1"/>
-    <contact name="arrow_link2" data="found" num="1" geom1="arrow" geom2="link2"/>
-    <contact name="arrow_link3" data="found" num="1" geom1="arrow" geom2="link3"/>
-    <contact name="triangle_left_wall" data="found" num="1" geom1="triangle" geom2="left_wall"/>
-    <contact name="triangle_right_wall" data="found" num="1" geom1="triangle" geom2="right_wall"/>
-    <contact name="triangle_ceiling" data="found" num="1" geom1="triangle" geom2="ceiling"/>
-    <contact name="triangle_floor" data="found" num="1" geom1="triangle" geom2="floor"/>
-    <contact name="triangle_cannon" data="found" num="1" geom1="triangle" geom2="cannon"/>
-    <contact name="triangle_link1" data="found" num="1" geom1="triangle" geom2="link1"/>
-    <contact name="triangle_link2" data="found" num="1" geom1="triangle" geom2="link2"/>
-    <contact name="triangle_link3" data="found" num="1" geom1="triangle" geom2="link3"/>
-    <contact name="square_left_wall" data="found" num="1" geom1="square" geom2="left_wall"/>
-    <contact name="square_right_wall" data="found" num="1" geom1="square" geom2="right_wall"/>
-    <contact name="square_ceiling" data="found" num="1" geom1="square" geom2="ceiling"/>
-    <contact name="square_floor" data="found" num="1" geom1="square" geom2="floor"/>
-    <contact name="square_cannon" data="found" num="1" geom1="square" geom2="cannon"/>
-    <contact name="square_link1" data="found" num="1" geom1="square" geom2="link1"/>
-    <contact name="square_link2" data="found" num="1" geom1="square" geom2="link2"/>
-    <contact name="square_link3" data="found" num="1" geom1="square" geom2="link3"/>
-    <contact name="pentagon_left_wall" data="found" num="1" geom1="pentagon" geom2="left_wall"/>
-    <contact name="pentagon_right_wall" data="found" num="1" geom1="pentagon" geom2="right_wall"/>
-    <contact name="pentagon_ceiling" data="found" num="1" geom1="pentagon" geom2="ceiling"/>
-    <contact name="pentagon_floor" data="found" num="1" geom1="pentagon" geom2="floor"/>
-    <contact name="pentagon_cannon" data="found" num="1" geom1="pentagon" geom2="cannon"/>
-    <contact name="pentagon_link1" data="found" num="1" geom1="pentagon" geom2="link1"/>
-    <contact name="pentagon_link2" data="found" num="1" geom1="pentagon" geom2="link2"/>
-    <contact name="pentagon_link3" data="found" num="1" geom1="pentagon" geom2="link3"/>
-    <contact name="quad_left_wall" data="found" num="1" geom1="quad" geom2="left_wall"/>
-    <contact name="quad_right_wall" data="found" num="1" geom1="quad" geom2="right_wall"/>
-    <contact name="quad_ceiling" data="found" num="1" geom1="quad" geom2="ceiling"/>
-    <contact name="quad_floor" data="found" num="1" geom1="quad" geom2="floor"/>
-    <contact name="quad_cannon" data="found" num="1" geom1="quad" geom2="cannon"/>
-    <contact name="quad_link1" data="found" num="1" geom1="quad" geom2="link1"/>
-    <contact name="quad_link2" data="found" num="1" geom1="quad" geom2="link2"/>
-    <contact name="quad_link3" data="found" num="1" geom1="quad" geom2="link3"/>
+    <contact name="touch_left_wall" data="found" num="1" geom1="left_wall"/>
+    <contact name="touch_right_wall" data="found" num="1" geom1="right_wall"/>
+    <contact name="touch_ceiling" data="found" num="1" geom1="ceiling"/>
+    <contact name="touch_floor" data="found" num="1" geom1="floor"/>
+    <contact name="touch_cannon" data="found" num="1" geom1="cannon"/>
+    <contact name="touch_link1" data="found" num="1" geom1="link1"/>
+    <contact name="touch_link2" data="found" num="1" geom1="link2"/>
+    <contact name="touch_link3" data="found" num="1" geom1="link3"/>
   </sensor>
 
   <keyframe>

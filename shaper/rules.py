@@ -137,7 +137,7 @@ class Consts:
     polygon_dof: jax.Array      # (3,) int
     arm_qpos: jax.Array         # (3,) int
     arm_dof: jax.Array          # (3,) int
-    touch: jax.Array            # (S, O) int sensordata addresses
+    touch: jax.Array            # (O,) int sensordata addresses
     walls: jax.Array            # (4,) left, right, ceiling, floor inner faces
     muzzle_offset: jax.Array
     goal_centre: jax.Array      # (2,) for a cannon on the left
@@ -365,7 +365,7 @@ def reset_episode(config: RulesConfig, consts: Consts, key):
 def make_view(consts: Consts, qpos, qvel, sensordata) -> View:
     """The rules' view of one simulation from its qpos (nq,), qvel (nv,), sensordata (ns,)."""
     pq, pd = qpos[consts.polygon_qpos], qvel[consts.polygon_dof]
-    touching = sensordata[consts.touch].max(axis=0) > 0  # any shape: parked ones never touch
+    touching = sensordata[consts.touch] > 0  # (O,): the shape in play touches each object
     finite = jnp.isfinite(qpos).all() & jnp.isfinite(qvel).all()
     return View(polygon_pos=consts.polygon_origin + pq[:2], polygon_angle=pq[2],
                 polygon_vel=pd[:2], polygon_angvel=pd[2],

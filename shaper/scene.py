@@ -17,7 +17,7 @@ CONTROL_HZ = 120
 CONTROL_DT = 1.0 / CONTROL_HZ
 
 SHAPES = ("arrow", "triangle", "square", "pentagon", "quad")
-# What a polygon can touch, in the order of the contact sensors' object axis.
+# What a polygon can touch, in the order of the contact sensors (touch_<object>).
 OBJECTS = ("left_wall", "right_wall", "ceiling", "floor", "cannon", "link1", "link2", "link3")
 LINKS = ("link1", "link2", "link3")
 ARM_JOINTS = ("shoulder", "elbow", "wrist")
@@ -65,7 +65,7 @@ class SceneIds:
     link_start_sites: np.ndarray  # (3,) site ids of link{i}_start
     link_end_sites: np.ndarray    # (3,) site ids of link{i}_end
     shape_geoms: np.ndarray       # (S,) geom ids of the shapes, in SHAPES order
-    touch_sensors: np.ndarray     # (S, O) sensordata addresses, shape x object
+    touch_sensors: np.ndarray     # (O,) sensordata addresses, one per object
     cannon_mocap: int
     goal_mocap: int
 
@@ -111,9 +111,6 @@ def load_model(physics: Physics = Physics(), shapes=SHAPES,
     spec = mujoco.MjSpec.from_file(str(path))
     for name in SHAPES:
         if name not in shapes:
-            for sensor in list(spec.sensors):
-                if sensor.name.startswith(name + "_"):
-                    spec.delete(sensor)
             spec.delete(spec.geom(name))
     spec.option.timestep = physics.timestep
     spec.option.gravity = [0.0, 0.0, -physics.gravity]
@@ -123,7 +120,7 @@ def load_model(physics: Physics = Physics(), shapes=SHAPES,
         act.ctrlrange = [-physics.max_joint_rate, physics.max_joint_rate]
         act.gainprm[0] = physics.joint_gain
         act.biasprm[2] = -physics.joint_gain
-    # The keyframe's qpos stays valid: only geoms and sensors are removed.
+    # The keyframe's qpos stays valid: only geoms are removed.
     return spec.compile()
 
 
@@ -138,7 +135,7 @@ def load(physics: Physics = Physics(), shapes=SHAPES) -> Scene:
     def dadr(name):
         return int(model.joint(name).dofadr[0])
 
-    touch = np.array([[int(model.sensor(f"{s}_{o}").adr[0]) for o in OBJECTS] for s in shapes])
+    touch = np.array([int(model.sensor(f"touch_{o}").adr[0]) for o in OBJECTS])
     ids = SceneIds(
         polygon_body=model.body("polygon").id,
         polygon_qpos=np.array([qadr(j) for j in POLYGON_JOINTS]),
