@@ -367,6 +367,9 @@ class Lockstep:
         states = pytree.strong(list(states))   # as the call's outputs are typed: one trace
         if self.trainers[0].backend_name == "mjx":
             return self._generation_jit(states, k_asks, episode_keys)
+        # Committed where the backend's results land, as the generation's outputs are: else
+        # generation 2 compiles ask, the episode's calls and tell again (seconds on a CPU).
+        states = jax.device_put(states, self.backend.device)
         populations, asked, params, table, keys = self._ask_jit(states, k_asks, episode_keys)
         steps = self.trainers[0].config.episode_steps
         result = self.backend.run(self.policy, params, keys, table, steps)

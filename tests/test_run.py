@@ -215,3 +215,25 @@ def test_sweep_cli_names_runs_and_resumes(tmp_path):
         result = _evolve(*flags, *bad, "--out", str(tmp_path / "bad"))
         assert result.returncode == 2 and named in result.stderr, result.stderr
         assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+
+
+def test_cpu_generations_compile_once():
+    # On the cpu backend a generation is an ask call, the episode's start and per-step calls
+    # and a tell call. Each is compiled once: generation 2 compiled all four again when the
+    # first generation's states were not committed to a device and its outputs were.
+    trainers = [run.Trainer(run.RunConfig(
+        backend="cpu", population=4, parents=2, generations=3, episode_steps=8,
+        episodes_per_agent=1, curriculum="single", single_table="contact", strategy=name,
+        **run.GENTLE_MUTATION)) for name in ("ga", "openes")]
+    for trainer in trainers:
+        lockstep = run.Lockstep([trainer])
+        backend = lockstep.backend
+        starts = backend._start._cache_size()   # one jit for every CpuBackend: count new ones
+        states = [trainer.init()]
+        for _ in range(3):
+            states, _ = lockstep.step(states)
+        assert int(states[0].generation) == 3
+        assert [f._cache_size() for f in backend._steps.values()] == [1]
+        assert backend._start._cache_size() == starts + 1
+        assert lockstep._ask_jit._cache_size() == 1
+        assert lockstep._tell_jit._cache_size() == 1

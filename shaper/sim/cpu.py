@@ -50,6 +50,11 @@ class CpuBackend:
 
     name = "cpu"
 
+    @property
+    def device(self):
+        """Where the rules run and results land: the host CPU, even where JAX has a GPU."""
+        return jax.devices("cpu")[0]
+
     def __init__(self, scene: scene_lib.Scene, config: rules.RulesConfig = rules.RulesConfig(),
                  threads: int | None = None):
         threads = default_threads() if threads is None else int(threads)
@@ -166,9 +171,11 @@ class CpuBackend:
 
         The per-step rules run on the host CPU even where JAX has a GPU: each step's call is
         small, and a device round trip per step would cost more than it computes."""
-        cpu_device = jax.devices("cpu")[0]
+        cpu_device = self.device
         with jax.default_device(cpu_device):
-            params = jax.device_put(params, cpu_device)
+            # Committed to the CPU, whoever made them: a jitted call compiles again for an
+            # argument that differs only in being committed to a device.
+            params, keys, table = jax.device_put((params, keys, table), cpu_device)
             # Unflatten the genomes once, not at every control step.
             policy, params = episode_lib.prepared(policy, params)
             return self._run(policy, params, keys, table, steps, record)
