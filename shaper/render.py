@@ -252,11 +252,7 @@ class Replayer:
         self.camera = check_camera(camera, self.model)
         self.data = mujoco.MjData(self.model)
         self.renderer = mujoco.Renderer(self.model, height, width)
-        n = len(scene.shapes)
-        from shaper import scene as scene_lib
-        # geom_pos of every shape geom while shape s is in play: (S, S, 3).
-        self.shape_offsets = scene.geometry.shape_home + np.where(
-            np.eye(n, dtype=bool)[..., None], 0.0, scene_lib.PARKED_OFFSET)
+        self.shape_offsets = scene.geometry.shape_offsets()
 
     def draw(self, qpos, shape: int, aim: float, cannon_pos, goal_pos, goal_quat) -> np.ndarray:
         """(height, width, 3) uint8: the scene with arm and polygon at `qpos` (nq,), shape index

@@ -24,7 +24,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-from jax.sharding import NamedSharding, PartitionSpec
 import numpy as np
 
 from shaper import policy as policy_lib
@@ -364,12 +363,12 @@ class Lockstep:
     def step(self, states):
         """One generation of every run. Returns (states, stats), a list each."""
         k_asks, episode_keys = self._keys(states)
-        states = pytree.strong(list(states))   # as the call's outputs are typed: one trace
+        # Typed and placed as the generation's outputs are, fresh or from a checkpoint: a weak
+        # type or another placement makes generation 2 trace and compile its calls again (on
+        # mjx the whole episode, tens of seconds; on cpu ask, the episode's calls and tell).
+        states = jax.device_put(pytree.strong(list(states)), self.backend.placement)
         if self.trainers[0].backend_name == "mjx":
             return self._generation_jit(states, k_asks, episode_keys)
-        # Committed where the backend's results land, as the generation's outputs are: else
-        # generation 2 compiles ask, the episode's calls and tell again (seconds on a CPU).
-        states = jax.device_put(states, self.backend.device)
         populations, asked, params, table, keys = self._ask_jit(states, k_asks, episode_keys)
         steps = self.trainers[0].config.episode_steps
         result = self.backend.run(self.policy, params, keys, table, steps)
@@ -391,13 +390,7 @@ class Lockstep:
             steps = self.trainers[0].config.episode_steps
             episode, _, _ = self.backend._run(self.policy, steps, False, params, keys, table)
             return self._tell(populations, asked, episode.score, episode.counts)
-        jitted = jax.jit(generation)
-        # The call returns states typed with the backend's mesh; the first generation's states
-        # (fresh or from a checkpoint) get the same placement, so generation 2 does not trace
-        # the whole episode again (tens of seconds) for a type that differs only in its mesh.
-        replicated = NamedSharding(self.backend.mesh, PartitionSpec())
-        return lambda states, k_asks, episode_keys: jitted(
-            jax.device_put(states, replicated), k_asks, episode_keys)
+        return jax.jit(generation)
 
 
 # ---------------------------------------------------------------------------- saving state

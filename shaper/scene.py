@@ -87,6 +87,11 @@ class Geometry:
     shape_home: np.ndarray        # (S, 3) geom_pos of each shape geom when it is in play
     link_lengths: np.ndarray      # (3,)
 
+    def shape_offsets(self) -> np.ndarray:
+        """geom_pos of every shape geom while shape s is in play, the others parked: (S, S, 3)."""
+        in_play = np.eye(len(self.shape_home), dtype=bool)[..., None]
+        return self.shape_home + np.where(in_play, 0.0, PARKED_OFFSET)
+
 
 @dataclasses.dataclass(frozen=True)
 class Scene:

@@ -67,7 +67,6 @@ def test_links_collide_only_with_the_polygon():
                 assert i in polygon or j in polygon, (m.geom(i).name, m.geom(j).name)
 
 
-
 @pytest.mark.parametrize("shape", scene.SHAPES)
 def test_touch_sensors_see_the_shape_in_play(shape):
     """One contact sensor per object, matching any geom, reads exactly the contacts between
@@ -77,12 +76,11 @@ def test_touch_sensors_see_the_shape_in_play(shape):
     m, ids = s.model, s.ids
     d = mujoco.MjData(m)
     shape_id = m.geom(shape).id
-    for i, g in enumerate(ids.shape_geoms):
-        m.geom_pos[g] = s.geometry.shape_home[i] + (0.0 if g == shape_id else scene.PARKED_OFFSET)
+    m.geom_pos[ids.shape_geoms] = s.geometry.shape_offsets()[scene.SHAPES.index(shape)]
     objects = {m.geom(o).id: k for k, o in enumerate(scene.OBJECTS)}
     seen = np.zeros(len(scene.OBJECTS), bool)
     rng = np.random.default_rng(0)
-    for flight in range(12):
+    for _ in range(12):
         mujoco.mj_resetData(m, d)
         d.qpos[ids.polygon_qpos] = [rng.uniform(-5, 5), rng.uniform(-2.5, 2.5), rng.uniform(0, 6)]
         d.qvel[ids.polygon_dof] = [rng.uniform(-12, 12), rng.uniform(-8, 8), 0.0]
@@ -98,6 +96,7 @@ def test_touch_sensors_see_the_shape_in_play(shape):
             np.testing.assert_array_equal(d.sensordata[ids.touch_sensors] > 0, from_contacts)
             seen |= from_contacts
     assert seen.sum() >= 3, dict(zip(scene.OBJECTS, seen))
+
 
 def test_physics_options():
     assert scene.load(scene.Physics(gravity=10.0)).model.opt.gravity[2] == -10.0

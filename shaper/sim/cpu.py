@@ -50,11 +50,6 @@ class CpuBackend:
 
     name = "cpu"
 
-    @property
-    def device(self):
-        """Where the rules run and results land: the host CPU, even where JAX has a GPU."""
-        return jax.devices("cpu")[0]
-
     def __init__(self, scene: scene_lib.Scene, config: rules.RulesConfig = rules.RulesConfig(),
                  threads: int | None = None):
         threads = default_threads() if threads is None else int(threads)
@@ -70,11 +65,17 @@ class CpuBackend:
         episode, pool, _, _ = rules.reset_episode(config, self.consts, jax.random.key(0))
         _, self._unravel_episode = ravel_pytree(episode)
         _, self._unravel_launch = ravel_pytree(jax.tree.map(lambda x: x[0], pool))
-        n = len(scene.shapes)
-        home = scene.geometry.shape_home
-        # geom_pos of every shape geom when shape s is in play: (S, S, 3).
-        self._shape_offsets = np.stack([home + np.where((np.arange(n) == s)[:, None], 0.0,
-                                                        scene_lib.PARKED_OFFSET) for s in range(n)])
+        self._shape_offsets = scene.geometry.shape_offsets()
+
+    @property
+    def device(self):
+        """Where the rules run and results land: the host CPU, even where JAX has a GPU."""
+        return jax.devices("cpu")[0]
+
+    @property
+    def placement(self):
+        """Where a generation's states live: with the results, on the host CPU."""
+        return self.device
 
     def _batch(self, nsim: int):
         """One Batch per simulation count, made once and reused across generations."""

@@ -40,6 +40,11 @@ class MjxBackend:
         self.ids = scene.ids
         self._data0 = mjx.make_data(scene.model)
 
+    @property
+    def placement(self):
+        """Where a generation's states live: replicated over the mesh, as the call returns them."""
+        return NamedSharding(self.mesh, PartitionSpec())
+
     # ------------------------------------------------------------------ one simulation
     def _apply_reset(self, model, data, reset: rules.Reset, geom_pos):
         ids = self.ids
