@@ -10,21 +10,25 @@
   Hinge axes are (0 -1 0), so positive angles turn counter-clockwise as seen by the 'arena' camera.
 
   The cannon and the goal box are mocap bodies: code moves them per episode (cannon side and
-  height; the goal box is mirrored to the target wall's side). Five polygon shapes live on one
-  planar body; the shape in play sits at the body's origin and the others are parked 50 m below it
-  (geom_pos), so exactly one can touch anything. Code swaps them per launch.
+  height; the goal box is mirrored to the target wall's side). The polygon is one planar body with
+  one mesh geom; five convex prisms are assets, and code gives the geom the mesh of each launch's
+  shape (shaper/scene.py), so a simulation only ever collides the one shape in play. As written
+  here it is the original program's arrow.
 
   Collision: contype 1 = polygon, conaffinity 1 on everything the polygon may touch; arm links,
-  walls, cannon and goal box never collide with each other.
+  walls, cannon and goal box never collide with each other. The walls' colliders are planes
+  (half-spaces: nothing passes them at any speed, and a plane-convex test is cheap); boxes of the
+  walls' thickness only draw them. The goal box's sides are capsules, the cheapest colliders
+  against a convex mesh.
 -->
 <mujoco model="shaper">
   <compiler angle="radian" autolimits="true"/>
 
   <!-- 120 Hz control; scene.py sets the physics substeps (timestep = 1/120 / substeps). -->
   <option timestep="0.00416666666666667" gravity="0 0 -5" integrator="implicitfast"
-          cone="pyramidal" solver="Newton" iterations="8" ls_iterations="8" jacobian="dense">
-    <!-- No midphase: its bounding-volume tree is built from the geoms' XML places, and code moves
-         the polygon's shapes (geom_pos) in and out of play. -->
+          cone="pyramidal" solver="Newton" iterations="4" ls_iterations="4" jacobian="dense">
+    <!-- No midphase: its bounding-volume tree is built from the geoms as compiled, and code
+         changes the polygon's mesh per launch. -->
     <flag energy="disable" midphase="disable"/>
   </option>
 
@@ -39,7 +43,12 @@
 
   <default>
     <default class="wall">
-      <geom type="box" contype="0" conaffinity="1" condim="1" priority="1" rgba="0.35 0.37 0.42 1"/>
+      <!-- A plane's collider is its local +z half-space boundary; group 3 is hidden by default. -->
+      <geom type="plane" size="0 0 1" contype="0" conaffinity="1" condim="1" priority="1" group="3"
+            rgba="0.35 0.37 0.42 1"/>
+    </default>
+    <default class="wall_visual">
+      <geom type="box" contype="0" conaffinity="0" rgba="0.35 0.37 0.42 1"/>
     </default>
     <default class="target_marker">
       <geom type="box" contype="0" conaffinity="0" group="2"/>
@@ -54,12 +63,18 @@
             rgba="0.85 0.15 0.2 1"/>
     </default>
     <default class="goal">
-      <geom type="box" contype="0" conaffinity="1" condim="1" priority="1" rgba="0.2 0.7 0.3 1"/>
+      <geom type="capsule" size="0.05" contype="0" conaffinity="1" condim="1" priority="1"
+            rgba="0.2 0.7 0.3 1"/>
     </default>
     <default class="joint_rate">
-      <!-- Velocity actuators: kv is high enough that a loaded joint reaches 90 % of the command
-           within a few control steps; the control range is the joint-rate limit in rad/s. -->
-      <velocity kv="40000" ctrlrange="-4 4"/>
+      <!-- Velocity actuators; the control range is the joint-rate limit in rad/s. Each joint's kv
+           (below) is about its largest inertia (stretched arm) over the physics step: the
+           constraint solver sees the actuator's force explicitly while the implicit integrator
+           damps it, so a servo much stiffer than that (kv 40,000 on every joint, as before)
+           pressing a link into the 0.12 kg polygon made contact forces of kilonewtons and flung
+           it at 100-300 m/s. One joint alone reaches 90 % of its command within 4 control steps
+           under the arm's weight. -->
+      <velocity ctrlrange="-4 4"/>
     </default>
   </default>
 
@@ -90,11 +105,17 @@
     <geom name="backdrop" type="box" pos="0 0.6 0" size="7.5 0.01 4.25" material="backdrop"
           contype="0" conaffinity="0" group="1"/>
 
-    <!-- Boundary walls. Which of left/right is the target wall depends on the cannon's side. -->
-    <geom name="left_wall"  class="wall" pos="-7.25 0 0" size="0.25 0.5 4.25"/>
-    <geom name="right_wall" class="wall" pos="7.25 0 0"  size="0.25 0.5 4.25"/>
-    <geom name="ceiling"    class="wall" pos="0 0 4.0"   size="7.5 0.5 0.25"/>
-    <geom name="floor"      class="wall" pos="0 0 -4.0"  size="7.5 0.5 0.25"/>
+    <!-- Boundary walls. Which of left/right is the target wall depends on the cannon's side.
+         Each is a plane on its inner face, its normal (local z) pointing into the arena, and a
+         box 0.5 m thick outward that only draws it. -->
+    <geom name="left_wall"  class="wall" pos="-7 0 0"    zaxis="1 0 0"/>
+    <geom name="right_wall" class="wall" pos="7 0 0"     zaxis="-1 0 0"/>
+    <geom name="ceiling"    class="wall" pos="0 0 3.75"  zaxis="0 0 -1"/>
+    <geom name="floor"      class="wall" pos="0 0 -3.75" zaxis="0 0 1"/>
+    <geom name="left_wall_visual"  class="wall_visual" pos="-7.25 0 0" size="0.25 0.5 4.25"/>
+    <geom name="right_wall_visual" class="wall_visual" pos="7.25 0 0"  size="0.25 0.5 4.25"/>
+    <geom name="ceiling_visual"    class="wall_visual" pos="0 0 4.0"   size="7.5 0.5 0.25"/>
+    <geom name="floor_visual"      class="wall_visual" pos="0 0 -4.0"  size="7.5 0.5 0.25"/>
 
     <!-- The arm: a fixed base at the centre and three links that hang down at zero angles.
          Link lengths 1.75, 1.25, 0.5 m; 0.1 m wide; masses 10 kg per metre, as the original's
@@ -136,32 +157,28 @@
          it serves a cannon on the left (target wall on the right): x 3.5..5.5, z 1.75..3.25, the
          original's px (1100..1300, 100..250). Code mirrors it for a cannon on the right. -->
     <body name="goal_box" mocap="true" pos="4.5 0 2.5">
-      <geom name="goal_top"    class="goal" pos="0 0 0.75"  size="1.0 0.5 0.05"/>
-      <geom name="goal_bottom" class="goal" pos="0 0 -0.75" size="1.0 0.5 0.05"/>
-      <geom name="goal_back"   class="goal" pos="1.0 0 0"   size="0.05 0.5 0.8"/>
+      <geom name="goal_top"    class="goal" fromto="-1.0 0 0.75 1.0 0 0.75"/>
+      <geom name="goal_bottom" class="goal" fromto="-1.0 0 -0.75 1.0 0 -0.75"/>
+      <geom name="goal_back"   class="goal" fromto="1.0 0 -0.75 1.0 0 0.75"/>
       <site name="goal_region" type="box" size="0.95 0.1 0.7" rgba="0.2 0.8 0.3 0.15"/>
     </body>
 
     <!-- The polygon: planar joints (slide x, slide z, hinge about y) keep it exactly in the plane
          with 3 degrees of freedom instead of a free joint's 6. Slide joints measure from this
-         body's position. One explicit inertia serves every shape. -->
+         body's position. One explicit inertia serves every shape; code swaps the geom's mesh. -->
     <body name="polygon" pos="-4.0 0 0">
       <joint name="polygon_x" type="slide" axis="1 0 0"/>
       <joint name="polygon_z" type="slide" axis="0 0 1"/>
       <joint name="polygon_angle" type="hinge" axis="0 -1 0" damping="0.002"/>
       <inertial pos="0 0 0" mass="0.12" diaginertia="0.0005 0.0005 0.0005"/>
-      <geom name="arrow"    class="polygon" mesh="arrow"/>
-      <geom name="triangle" class="polygon" mesh="triangle" pos="0 0 -50"/>
-      <geom name="square"   class="polygon" mesh="square"   pos="0 0 -50"/>
-      <geom name="pentagon" class="polygon" mesh="pentagon" pos="0 0 -50"/>
-      <geom name="quad"     class="polygon" mesh="quad"     pos="0 0 -50"/>
+      <geom name="polygon" class="polygon" mesh="arrow"/>
     </body>
   </worldbody>
 
   <actuator>
-    <velocity name="shoulder" class="joint_rate" joint="shoulder"/>
-    <velocity name="elbow"    class="joint_rate" joint="elbow"/>
-    <velocity name="wrist"    class="joint_rate" joint="wrist"/>
+    <velocity name="shoulder" class="joint_rate" joint="shoulder" kv="30000"/>
+    <velocity name="elbow"    class="joint_rate" joint="elbow"    kv="4000"/>
+    <velocity name="wrist"    class="joint_rate" joint="wrist"    kv="120"/>
   </actuator>
 
   <!-- Contact sensors, one per object: 1 while the polygon touches it. Each names only the object,

@@ -238,8 +238,8 @@ def check_camera(name: str, model=None) -> str:
 
 
 class Replayer:
-    """Draws the scene at any recorded control step. Owns a copy of the model, since the shapes'
-    geom_pos change with the shape in play."""
+    """Draws the scene at any recorded control step. Owns a copy of the model, since the
+    polygon's mesh changes with the shape in play."""
 
     def __init__(self, scene, size, camera: str = "arena"):
         import mujoco
@@ -252,14 +252,13 @@ class Replayer:
         self.camera = check_camera(camera, self.model)
         self.data = mujoco.MjData(self.model)
         self.renderer = mujoco.Renderer(self.model, height, width)
-        self.shape_offsets = scene.geometry.shape_offsets()
 
     def draw(self, qpos, shape: int, aim: float, cannon_pos, goal_pos, goal_quat) -> np.ndarray:
         """(height, width, 3) uint8: the scene with arm and polygon at `qpos` (nq,), shape index
         `shape` in play, the barrel aimed at `aim` and the mocap bodies placed."""
         from shaper import rules
         m, d, ids = self.model, self.data, self.scene.ids
-        m.geom_pos[ids.shape_geoms] = self.shape_offsets[int(shape)]
+        self.scene.set_shape(m, int(shape))
         d.qpos[:] = qpos
         d.qvel[:] = 0.0
         d.mocap_pos[ids.cannon_mocap] = cannon_pos

@@ -143,7 +143,6 @@ class Consts:
     goal_centre: jax.Array      # (2,) for a cannon on the left
     goal_half: jax.Array        # (2,)
     shape_radius: jax.Array     # (S,)
-    shape_home: jax.Array       # (S, 3) geom_pos of each shape when in play
     link_lengths: jax.Array     # (3,)
     gravity: jax.Array
     control_dt: jax.Array
@@ -159,7 +158,6 @@ def make_consts(scene: scene_lib.Scene) -> Consts:
         walls=f32([g.wall_left, g.wall_right, g.wall_ceiling, g.wall_floor]),
         muzzle_offset=f32(g.muzzle_offset), goal_centre=f32(g.goal_centre),
         goal_half=f32(g.goal_half), shape_radius=f32(g.shape_radius),
-        shape_home=f32(g.shape_home),
         link_lengths=f32(g.link_lengths), gravity=f32(scene.physics.gravity),
         control_dt=f32(scene_lib.CONTROL_DT))
 
@@ -220,7 +218,7 @@ class Reset:
     relaunch: jax.Array        # bool: put the polygon at `polygon_qpos` / `polygon_qvel`
     polygon_qpos: jax.Array    # (3,) slide x, slide z, angle
     polygon_qvel: jax.Array    # (3,)
-    shape_offsets: jax.Array   # (S, 3) geom_pos of every shape geom: 0 in play, parked otherwise
+    shape: jax.Array           # int: the shape of the new launch (the polygon's mesh)
     cannon_quat: jax.Array     # (4,) mocap_quat that aims the barrel
     revive: jax.Array          # bool: also zero the arm (after a blow-up)
 
@@ -319,14 +317,10 @@ def aim_quat(angle):
 
 
 def launch_reset(consts: Consts, launch: Launch, relaunch, revive=False) -> Reset:
-    n_shapes = consts.shape_radius.shape[0]
-    in_play = jnp.arange(n_shapes) == launch.shape
-    parked = jnp.asarray(scene_lib.PARKED_OFFSET, jnp.float32)
-    offsets = consts.shape_home + jnp.where(in_play[:, None], 0.0, parked)
     qpos = jnp.concatenate([launch.position - consts.polygon_origin, launch.angle[None]])
     qvel = jnp.concatenate([launch.velocity, jnp.zeros(1)])
     return Reset(relaunch=jnp.asarray(relaunch), polygon_qpos=qpos, polygon_qvel=qvel,
-                 shape_offsets=offsets, cannon_quat=aim_quat(launch.angle),
+                 shape=launch.shape, cannon_quat=aim_quat(launch.angle),
                  revive=jnp.asarray(revive))
 
 

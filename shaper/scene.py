@@ -16,13 +16,20 @@ MODEL_PATH = pathlib.Path(__file__).resolve().parent.parent / "models" / "shaper
 CONTROL_HZ = 120
 CONTROL_DT = 1.0 / CONTROL_HZ
 
-SHAPES = ("arrow", "triangle", "square", "pentagon", "quad")
+SHAPES = ("arrow", "triangle", "square", "pentagon", "quad")   # the polygon's meshes
 # What a polygon can touch, in the order of the contact sensors (touch_<object>).
 OBJECTS = ("left_wall", "right_wall", "ceiling", "floor", "cannon", "link1", "link2", "link3")
 LINKS = ("link1", "link2", "link3")
 ARM_JOINTS = ("shoulder", "elbow", "wrist")
 POLYGON_JOINTS = ("polygon_x", "polygon_z", "polygon_angle")
-PARKED_OFFSET = np.array([0.0, 0.0, -50.0])  # where shapes not in play sit, in the body frame
+# What differs between the scene compiled with each shape's mesh on the polygon geom (the
+# compiler re-centres a mesh on its centroid and principal axes, so the geom's pose moves with
+# it); every simulation copies these rows of its launch's shape. tests/test_scene.py checks
+# that nothing else differs.
+SHAPE_GEOM_FIELDS = ("geom_dataid", "geom_pos", "geom_quat", "geom_size", "geom_rbound",
+                     "geom_aabb", "geom_sameframe")
+SHAPE_DOF_FIELDS = ("dof_length",)      # of the polygon's hinge
+# The polygon body's bounding volume (bvh_aabb) differs too: unused, as the midphase is off.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,9 +39,11 @@ class Physics:
     substeps: int = 2
     gravity: float = 5.0          # m/s^2 downwards; the original's 500 px/s^2. The paper: 10.
     max_joint_rate: float = 4.0   # rad/s, the velocity actuators' control range
-    joint_gain: float = 40000.0   # velocity actuators' kv: ~1 control step to track under load
-    solver_iterations: int = 8
-    ls_iterations: int = 8
+    joint_gain: float = 1.0       # scales the velocity actuators' kv (per joint, in the XML)
+    # Newton iterations: 4 and 4 move no outcome share of random networks or a still arm by
+    # more than 1 point from 8 and 8 (BENCHMARKS.md), at 1.6x the MJX step rate.
+    solver_iterations: int = 4
+    ls_iterations: int = 4
 
     def __post_init__(self):
         if int(self.substeps) < 1:
@@ -64,7 +73,8 @@ class SceneIds:
     arm_dof: np.ndarray           # (3,)
     link_start_sites: np.ndarray  # (3,) site ids of link{i}_start
     link_end_sites: np.ndarray    # (3,) site ids of link{i}_end
-    shape_geoms: np.ndarray       # (S,) geom ids of the shapes, in SHAPES order
+    polygon_geom: int             # the one geom of the polygon, whose mesh is the shape in play
+    shape_meshes: np.ndarray      # (S,) mesh ids of the scene's shapes, in their order
     touch_sensors: np.ndarray     # (O,) sensordata addresses, one per object
     cannon_mocap: int
     goal_mocap: int
@@ -84,55 +94,82 @@ class Geometry:
     goal_centre: np.ndarray       # (2,) for a cannon on the left; mirrored in x otherwise
     goal_half: np.ndarray         # (2,) half sizes of the goal region
     shape_radius: np.ndarray      # (S,) bounding radius in the plane of each shape
-    shape_home: np.ndarray        # (S, 3) geom_pos of each shape geom when it is in play
     link_lengths: np.ndarray      # (3,)
-
-    def shape_offsets(self) -> np.ndarray:
-        """geom_pos of every shape geom while shape s is in play, the others parked: (S, S, 3)."""
-        in_play = np.eye(len(self.shape_home), dtype=bool)[..., None]
-        return self.shape_home + np.where(in_play, 0.0, PARKED_OFFSET)
 
 
 @dataclasses.dataclass(frozen=True)
 class Scene:
+    """The scene compiled with its first shape in play (`model`) and with each shape in play
+    (`shape_models[s]`: the same sizes, only the polygon geom's mesh and the rows of
+    SHAPE_*_FIELDS differ)."""
+
     model: mujoco.MjModel
     physics: Physics
     shapes: tuple
     ids: SceneIds
     geometry: Geometry
+    shape_models: tuple
+
+    def shape_rows(self) -> dict:
+        """{field: (row, (S, ...) values)}: the polygon's row of every SHAPE_*_FIELDS field and
+        its values with each shape in play (what a simulation copies at a relaunch)."""
+        return {field: (row, np.stack([getattr(m, field)[row] for m in self.shape_models]))
+                for field, row in _shape_field_rows(self.ids).items()}
+
+    def set_shape(self, model: mujoco.MjModel, shape: int):
+        """Put shape index `shape` in play in `model` (a copy of this scene's model), in place."""
+        for field, (row, values) in self.shape_rows().items():
+            getattr(model, field)[row] = values[int(shape)]
 
 
-def _inner_face(model, name: str, axis: int, sign: float) -> float:
-    g = model.geom(name)
-    return float(g.pos[axis] - sign * g.size[axis])
+def _shape_field_rows(ids: "SceneIds") -> dict:
+    """{field: the polygon's row in it} for the fields that differ with the shape in play."""
+    return {**{f: ids.polygon_geom for f in SHAPE_GEOM_FIELDS},
+            **{f: int(ids.polygon_dof[2]) for f in SHAPE_DOF_FIELDS}}
 
 
-def load_model(physics: Physics = Physics(), shapes=SHAPES,
-               path: str | pathlib.Path = MODEL_PATH) -> mujoco.MjModel:
-    """Compile the scene with `physics` applied. `shapes` may drop shapes (for speed studies)."""
-    unknown = [s for s in shapes if s not in SHAPES]
-    if unknown or not shapes:
-        raise ValueError(f"shapes={tuple(shapes)!r}: choose one or more of {SHAPES}")
+def _inner_face(model, name: str, axis: int) -> float:
+    """Where a wall's plane (normal along `axis`, into the arena) crosses that axis."""
+    return float(model.geom(name).pos[axis])
+
+
+def load_spec(physics: Physics = Physics(), path: str | pathlib.Path = MODEL_PATH) -> mujoco.MjSpec:
+    """The scene's MjSpec with `physics` applied (the polygon as written: the first shape)."""
     spec = mujoco.MjSpec.from_file(str(path))
-    for name in SHAPES:
-        if name not in shapes:
-            spec.delete(spec.geom(name))
     spec.option.timestep = physics.timestep
     spec.option.gravity = [0.0, 0.0, -physics.gravity]
     spec.option.iterations = physics.solver_iterations
     spec.option.ls_iterations = physics.ls_iterations
     for act in spec.actuators:
         act.ctrlrange = [-physics.max_joint_rate, physics.max_joint_rate]
-        act.gainprm[0] = physics.joint_gain
-        act.biasprm[2] = -physics.joint_gain
-    # The keyframe's qpos stays valid: only geoms are removed.
+        act.gainprm[0] *= physics.joint_gain
+        act.biasprm[2] *= physics.joint_gain
+    return spec
+
+
+def _check_shapes(shapes) -> tuple:
+    shapes = tuple(shapes)
+    unknown = [s for s in shapes if s not in SHAPES]
+    if unknown or not shapes:
+        raise ValueError(f"shapes={shapes!r}: choose one or more of {SHAPES}")
+    return shapes
+
+
+def load_model(physics: Physics = Physics(), shape: str = SHAPES[0],
+               path: str | pathlib.Path = MODEL_PATH) -> mujoco.MjModel:
+    """Compile the scene with `physics` applied and `shape`'s mesh on the polygon."""
+    _check_shapes((shape,))
+    spec = load_spec(physics, path)
+    spec.geom("polygon").meshname = shape
     return spec.compile()
 
 
 def load(physics: Physics = Physics(), shapes=SHAPES) -> Scene:
-    """Load the scene and look up what the rules and backends need."""
-    shapes = tuple(shapes)
-    model = load_model(physics, shapes)
+    """Load the scene and look up what the rules and backends need. `shapes`: the polygon
+    shapes launches draw from (all five by default; fewer for speed studies)."""
+    shapes = _check_shapes(shapes)
+    shape_models = tuple(load_model(physics, s) for s in shapes)
+    model = shape_models[0]
 
     def qadr(name):
         return int(model.joint(name).qposadr[0])
@@ -149,7 +186,8 @@ def load(physics: Physics = Physics(), shapes=SHAPES) -> Scene:
         arm_dof=np.array([dadr(j) for j in ARM_JOINTS]),
         link_start_sites=np.array([model.site(f"{l}_start").id for l in LINKS]),
         link_end_sites=np.array([model.site(f"{l}_end").id for l in LINKS]),
-        shape_geoms=np.array([model.geom(s).id for s in shapes]),
+        polygon_geom=model.geom("polygon").id,
+        shape_meshes=np.array([model.mesh(s).id for s in shapes]),
         touch_sensors=touch,
         cannon_mocap=int(model.body("cannon").mocapid[0]),
         goal_mocap=int(model.body("goal_box").mocapid[0]),
@@ -157,23 +195,25 @@ def load(physics: Physics = Physics(), shapes=SHAPES) -> Scene:
     goal_pos = model.body("goal_box").pos
     region = model.site("goal_region")
     radius = []
-    for s in shapes:
-        mesh = model.mesh(s)
-        verts = model.mesh_vert[mesh.vertadr[0]: mesh.vertadr[0] + mesh.vertnum[0]]
-        radius.append(float(np.max(np.hypot(verts[:, 0], verts[:, 2]))))
+    for s, m in zip(shapes, shape_models):
+        mesh, geom = m.mesh(s), m.geom("polygon")
+        verts = m.mesh_vert[mesh.vertadr[0]: mesh.vertadr[0] + mesh.vertnum[0]]
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, geom.quat)
+        in_body = verts @ rot.reshape(3, 3).T + geom.pos   # the mesh frame is the compiler's
+        radius.append(float(np.max(np.hypot(in_body[:, 0], in_body[:, 2]))))
     geometry = Geometry(
         polygon_origin=model.body("polygon").pos[[0, 2]].copy(),
-        wall_left=_inner_face(model, "left_wall", 0, -1.0),
-        wall_right=_inner_face(model, "right_wall", 0, 1.0),
-        wall_ceiling=_inner_face(model, "ceiling", 2, 1.0),
-        wall_floor=_inner_face(model, "floor", 2, -1.0),
+        wall_left=_inner_face(model, "left_wall", 0),
+        wall_right=_inner_face(model, "right_wall", 0),
+        wall_ceiling=_inner_face(model, "ceiling", 2),
+        wall_floor=_inner_face(model, "floor", 2),
         muzzle_offset=float(model.site("muzzle").pos[0]),
         cannon_radius=float(model.geom("cannon").size[0]),
         goal_centre=(goal_pos[[0, 2]] + region.pos[[0, 2]]).copy(),
         goal_half=region.size[[0, 2]].copy(),
         shape_radius=np.array(radius),
-        shape_home=np.array([model.geom(s).pos - (PARKED_OFFSET if model.geom(s).pos[2] < PARKED_OFFSET[2] / 2
-                                                  else 0.0) for s in shapes]),
         link_lengths=np.array([np.linalg.norm(model.site(f"{l}_end").pos) for l in LINKS]),
     )
-    return Scene(model=model, physics=physics, shapes=shapes, ids=ids, geometry=geometry)
+    return Scene(model=model, physics=physics, shapes=shapes, ids=ids, geometry=geometry,
+                 shape_models=shape_models)

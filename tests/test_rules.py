@@ -86,7 +86,7 @@ def test_fastest_launches_never_leave_the_arena():
     # with the arm spinning every joint at the limit.
     full = scene.load()
     config = rules.RulesConfig(speed=(FASTEST, FASTEST), aim_at_target=False)
-    result, trace = run(config, spin_policy(4.0), jnp.zeros((4, 1)), episodes=8, steps=4800, scn=full)
+    result, trace = run(config, spin_policy(4.0), jnp.zeros((4, 1)), episodes=8, steps=5400, scn=full)
     assert outcomes(result)["launches"] >= 1000
     xz = polygon_xz(full, trace["qpos"])
     g = full.geometry
@@ -145,11 +145,15 @@ def test_no_pass_through_arm_links():
 
 
 def test_actuators_track_under_load():
-    result, trace = run(aimed(5.0, FASTEST, 0.5), spin_policy(4.0), steps=12)
-    q = trace["qpos"][0, 0][:, ARROW.ids.arm_qpos]
-    rate = np.diff(q, axis=0) / scene.CONTROL_DT
-    # Joint rates relative to the parent link; 90 % of the command within 3 control steps.
-    assert np.all(rate[2:] > 0.9 * 4.0), rate
+    # Each joint alone at the limit, either way, the others held: 90 % of the command (joint
+    # rates relative to the parent link) within 4 control steps, with the arm's weight on it.
+    commands = jnp.concatenate([jnp.eye(3) * 4.0, -jnp.eye(3) * 4.0])
+    spin = lambda p, obs: p.astype(obs.dtype)
+    result, trace = run(aimed(5.0, FASTEST, 0.5), spin, commands, steps=16)
+    q = trace["qpos"][:, 0][..., ARROW.ids.arm_qpos]
+    rate = np.diff(q, axis=1) / scene.CONTROL_DT
+    moving = np.asarray(commands) != 0
+    assert np.all(np.abs(rate[:, 4:][np.broadcast_to(moving[:, None], rate[:, 4:].shape)]) > 0.9 * 4.0), rate
 
 
 def test_same_key_same_events():

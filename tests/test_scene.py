@@ -1,5 +1,6 @@
 """The MJCF scene: loads everywhere with no edits, and is what the docs say it is."""
 
+import copy
 import os
 import tempfile
 
@@ -41,23 +42,58 @@ def test_save_last_xml_round_trip():
 def test_names_and_layout():
     s = scene.load()
     m = s.model
-    for name in ("left_wall", "right_wall", "ceiling", "floor", "cannon", "goal_top",
-                 "goal_bottom", "goal_back", "link1", "link2", "link3", *scene.SHAPES):
-        assert m.geom(name).id >= 0
-    assert m.site("goal_region").id >= 0 and m.site("muzzle").id >= 0
     g = s.geometry
     assert (g.wall_left, g.wall_right, g.wall_ceiling, g.wall_floor) == (-7.0, 7.0, 3.75, -3.75)
     np.testing.assert_allclose(g.link_lengths, [1.75, 1.25, 0.5])
     np.testing.assert_allclose(g.goal_centre, [4.5, 2.5])
-    # Walls are thick enough that the fastest flight (~25 m/s after a swat) moves less than
-    # their thickness in one physics step.
+    # The walls collide as planes whose normals point into the arena (half-spaces: nothing
+    # passes them at any speed); the drawn boxes lie outside them and collide with nothing.
+    centre = np.zeros(3)
     for wall in ("left_wall", "right_wall", "ceiling", "floor"):
-        assert 2 * m.geom(wall).size.min() > 25 * s.physics.timestep * 2
+        geom = m.geom(wall)
+        assert geom.type[0] == mujoco.mjtGeom.mjGEOM_PLANE
+        normal = np.zeros(9)
+        mujoco.mju_quat2Mat(normal, geom.quat)
+        assert np.dot(normal.reshape(3, 3)[:, 2], centre - geom.pos) > 3.0, wall
+        visual = m.geom(f"{wall}_visual")
+        assert visual.contype[0] == 0 and visual.conaffinity[0] == 0
+    for side in ("goal_top", "goal_bottom", "goal_back"):
+        assert m.geom(side).type[0] == mujoco.mjtGeom.mjGEOM_CAPSULE
+    # The goal region's edges are the sides' inner faces.
+    region, radius = m.site("goal_region").size, m.geom("goal_top").size[0]
+    np.testing.assert_allclose(m.geom("goal_top").pos[2] - radius, region[2], atol=1e-9)
+    np.testing.assert_allclose(m.geom("goal_back").pos[0] - radius, region[0], atol=1e-9)
+
+
+def test_shape_models_differ_only_in_the_polygon_rows():
+    """Each shape's model differs from the first only in the polygon's rows of the shape
+    fields (and the unused bounding volume), so a simulation that copies those rows at a
+    relaunch is that shape's model; and set_shape makes the first model into each other."""
+    s = scene.load()
+    rows = scene._shape_field_rows(s.ids)
+    base = s.model
+    for shaped in s.shape_models[1:]:
+        for name in dir(base):
+            a = getattr(base, name, None)
+            if name.startswith("_") or not isinstance(a, np.ndarray) or name == "bvh_aabb":
+                continue
+            b = getattr(shaped, name)
+            differ = (np.flatnonzero(np.any((a != b).reshape(len(a), -1), axis=1))
+                      if a.ndim and a.size else [])
+            if name in rows:
+                assert set(differ) <= {rows[name]}, name
+            else:
+                assert len(differ) == 0, name
+        copied = copy.copy(base)
+        s.set_shape(copied, s.shape_models.index(shaped))
+        for name in rows:
+            np.testing.assert_array_equal(getattr(copied, name), getattr(shaped, name))
+    assert len({int(m.geom_dataid[s.ids.polygon_geom]) for m in s.shape_models}) == len(scene.SHAPES)
 
 
 def test_links_collide_only_with_the_polygon():
     m = scene.load().model
-    polygon = {m.geom(n).id for n in scene.SHAPES}
+    polygon = {m.geom("polygon").id}
     for i in range(m.ngeom):
         for j in range(i + 1, m.ngeom):
             if m.geom_bodyid[i] == m.geom_bodyid[j]:
@@ -70,13 +106,13 @@ def test_links_collide_only_with_the_polygon():
 @pytest.mark.parametrize("shape", scene.SHAPES)
 def test_touch_sensors_see_the_shape_in_play(shape):
     """One contact sensor per object, matching any geom, reads exactly the contacts between
-    that object and the shape in play (the others parked): every step of flights into the
-    arm and the walls."""
+    that object and the polygon with each shape in play: every step of flights into the arm and
+    the walls."""
     s = scene.load()
-    m, ids = s.model, s.ids
+    m, ids = copy.copy(s.model), s.ids
+    s.set_shape(m, scene.SHAPES.index(shape))
     d = mujoco.MjData(m)
-    shape_id = m.geom(shape).id
-    m.geom_pos[ids.shape_geoms] = s.geometry.shape_offsets()[scene.SHAPES.index(shape)]
+    shape_id = ids.polygon_geom
     objects = {m.geom(o).id: k for k, o in enumerate(scene.OBJECTS)}
     seen = np.zeros(len(scene.OBJECTS), bool)
     rng = np.random.default_rng(0)
@@ -102,8 +138,9 @@ def test_physics_options():
     assert scene.load(scene.Physics(gravity=10.0)).model.opt.gravity[2] == -10.0
     fine = scene.load(scene.Physics().finer(4))
     assert np.isclose(fine.model.opt.timestep * fine.physics.substeps, scene.CONTROL_DT)
-    one = scene.load(shapes=("arrow",))
-    assert one.model.nsensor == len(scene.OBJECTS)
+    one = scene.load(shapes=("square",))
+    assert one.model.nsensor == len(scene.OBJECTS) and one.shapes == ("square",)
+    assert one.model.geom_dataid[one.ids.polygon_geom] == one.model.mesh("square").id
     assert np.all(scene.load(scene.Physics(max_joint_rate=1.2)).model.actuator_ctrlrange == [-1.2, 1.2])
 
 

@@ -21,7 +21,6 @@ arrays it moves.
 
 from __future__ import annotations
 
-import copy
 import functools
 import logging
 import os
@@ -113,7 +112,7 @@ class CpuBackend:
         episode, pool, _, _ = rules.reset_episode(config, self.consts, jax.random.key(0))
         _, self._unravel_episode = ravel_pytree(episode)
         _, self._unravel_launch = ravel_pytree(jax.tree.map(lambda x: x[0], pool))
-        self._shape_offsets = scene.geometry.shape_offsets()
+        self._shape_rows = scene.shape_rows()
         # The model's default state: where every simulation starts.
         self._data0 = mujoco.MjData(scene.model)
 
@@ -133,20 +132,15 @@ class CpuBackend:
             b = mj_batch.Batch(self.scene.model, nsim, nthread=self.threads, persistent=True)
             arrays = {name: b.bind(name) for name in
                       ("qpos", "qvel", "ctrl", "sensordata", "mocap_pos", "mocap_quat", "time")}
-            arrays["geom_pos"] = b.expand("geom_pos")
+            # The polygon's shape fields, per simulation: a relaunch copies its shape's rows.
+            arrays.update({f: b.expand(f) for f in self._shape_rows})
             self._batches[nsim] = (b, arrays)
         return self._batches[nsim]
 
-    @functools.cached_property
+    @property
     def _native_models(self):
-        """The scene as compiled, then the scene with each shape in play (geom_pos)."""
-        m, ids = self.scene.model, self.scene.ids
-        models = [m]
-        for offsets in self._shape_offsets:
-            shaped = copy.copy(m)
-            shaped.geom_pos[ids.shape_geoms] = offsets
-            models.append(shaped)
-        return models
+        """The scene as compiled, then the scene with each shape in play."""
+        return [self.scene.model, *self.scene.shape_models]
 
     def _stepper(self, nsim: int) -> native.Stepper:
         """One native stepper per simulation count, made once and reused across generations."""
@@ -245,7 +239,8 @@ class CpuBackend:
             arrays["qvel"][np.ix_(sims, ids.polygon_dof)] = rows[:, _SLICES["polygon_qvel"]]
             arrays["mocap_quat"][sims, ids.cannon_mocap] = rows[:, _SLICES["cannon_quat"]]
             shape = rows[:, _SLICES["shape"]][:, 0].astype(int)
-            arrays["geom_pos"][np.ix_(sims, ids.shape_geoms)] = self._shape_offsets[shape]
+            for field, (row, values) in self._shape_rows.items():
+                arrays[field][sims, row] = values[shape]
 
     def run(self, policy, params, keys, table, steps: int, record: bool = False):
         """Same contract as MjxBackend.run: E episodes for each of P agents, under one score
@@ -362,7 +357,8 @@ class CpuBackend:
         b, arrays = self._batch(nsim)
         b.reset(stage=0)
         arrays["time"][:] = 0.0
-        arrays["geom_pos"][:] = self.scene.model.geom_pos
+        for field in self._shape_rows:
+            arrays[field][:] = getattr(self.scene.model, field)
         arrays["mocap_pos"][:] = mocap[0]
         arrays["mocap_quat"][:] = mocap[1]
         self._write_back(b, arrays, out)

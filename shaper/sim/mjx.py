@@ -15,6 +15,30 @@ from shaper import scene as scene_lib
 from shaper.sim import episode as episode_lib
 
 
+def _pad_convex(convex, size):
+    """A ConvexMesh padded to `size` (vert, face, face vertices, edge counts) by repeating
+    its last vertex, face, face vertex and edge. MJX's convex tests take the first of equal
+    candidates (argmax), so a repeat never changes a contact."""
+    nv, nf, nfv, ne = size
+    rep = lambda x, n, axis=0: jnp.concatenate(
+        [x, jnp.repeat(jnp.take(x, jnp.array([-1]), axis=axis), n - x.shape[axis], axis=axis)], axis)
+    face = rep(convex.face, nfv, axis=1)
+    return convex.replace(vert=rep(convex.vert, nv), face=rep(face, nf),
+                          face_normal=rep(convex.face_normal, nf), edge=rep(convex.edge, ne),
+                          edge_face_normal=rep(convex.edge_face_normal, ne))
+
+
+def shape_convex(scene: scene_lib.Scene):
+    """MJX's convex data of every shape's mesh, padded to one size and stacked: a ConvexMesh
+    with a leading (S,) axis, for a simulation to pick its launch's shape from."""
+    convex = []
+    for m, mesh in zip(scene.shape_models, scene.ids.shape_meshes):
+        convex.append(mjx.put_model(m)._impl.mesh_convex[int(mesh)])
+    size = tuple(max(getattr(c, f).shape[a] for c in convex)
+                 for f, a in (("vert", 0), ("face", 0), ("face", 1), ("edge", 0)))
+    return jax.tree.map(lambda *x: jnp.stack(x), *[_pad_convex(c, size) for c in convex])
+
+
 def population_mesh(devices=None) -> Mesh:
     """A 1-D mesh named 'population' over `devices` (default: every device of every process;
     after jax.distributed.initialize that spans all hosts)."""
@@ -39,6 +63,12 @@ class MjxBackend:
         self.model = mjx.put_model(scene.model)
         self.ids = scene.ids
         self._data0 = mjx.make_data(scene.model)
+        # Every simulation's polygon is one mesh geom whose data it picks by the shape in play:
+        # the convex data of its mesh and its rows of the model's shape fields.
+        self._convex = shape_convex(scene)
+        self._polygon_mesh = int(scene.model.geom_dataid[scene.ids.polygon_geom])
+        self._shape_rows = {f: (row, jnp.asarray(v)) for f, (row, v) in scene.shape_rows().items()
+                            if f in ("geom_pos", "geom_quat", "geom_size", "geom_rbound", "geom_aabb")}
 
     @property
     def placement(self):
@@ -46,7 +76,15 @@ class MjxBackend:
         return NamedSharding(self.mesh, PartitionSpec())
 
     # ------------------------------------------------------------------ one simulation
-    def _apply_reset(self, model, data, reset: rules.Reset, geom_pos):
+    def _shaped(self, shape):
+        """The model with shape index `shape` (traced) in play on the polygon geom."""
+        convex = list(self.model._impl.mesh_convex)
+        convex[self._polygon_mesh] = jax.tree.map(lambda x: x[shape], self._convex)
+        fields = {f: getattr(self.model, f).at[row].set(values[shape])
+                  for f, (row, values) in self._shape_rows.items()}
+        return self.model.tree_replace({"_impl.mesh_convex": tuple(convex), **fields})
+
+    def _apply_reset(self, data, reset: rules.Reset, shape):
         ids = self.ids
         data = jax.tree.map(lambda fresh, d: jnp.where(reset.revive, fresh, d), self._data0, data)
         pq = jnp.asarray(ids.polygon_qpos)
@@ -55,9 +93,8 @@ class MjxBackend:
         qvel = data.qvel.at[pd].set(jnp.where(reset.relaunch, reset.polygon_qvel, data.qvel[pd]))
         quat = data.mocap_quat.at[ids.cannon_mocap].set(
             jnp.where(reset.relaunch, reset.cannon_quat, data.mocap_quat[ids.cannon_mocap]))
-        geom_pos = geom_pos.at[jnp.asarray(ids.shape_geoms)].set(
-            jnp.where(reset.relaunch, reset.shape_offsets, geom_pos[jnp.asarray(ids.shape_geoms)]))
-        return data.replace(qpos=qpos, qvel=qvel, mocap_quat=quat), geom_pos
+        shape = jnp.where(reset.relaunch, reset.shape, shape)
+        return data.replace(qpos=qpos, qvel=qvel, mocap_quat=quat), shape
 
     def _start(self, key):
         """Episode start, shared by every agent that meets it."""
@@ -68,21 +105,21 @@ class MjxBackend:
             mocap_pos=data.mocap_pos.at[ids.cannon_mocap].set(placement.cannon_pos)
                                     .at[ids.goal_mocap].set(placement.goal_pos),
             mocap_quat=data.mocap_quat.at[ids.goal_mocap].set(placement.goal_quat))
-        data, geom_pos = self._apply_reset(self.model, data, reset, self.model.geom_pos)
+        data, shape = self._apply_reset(data, reset, reset.shape)
         # Kinematics and contacts of the start state, so the first view is current.
-        data = mjx.forward(self.model.replace(geom_pos=geom_pos), data)
-        return (episode, pool, reset, data, geom_pos), placement
+        data = mjx.forward(self._shaped(shape), data)
+        return (episode, pool, reset, data, shape), placement
 
     def _episode(self, policy, steps, record, params, start, table):
-        config, consts, model = self.config, self.consts, self.model
+        config, consts = self.config, self.consts
         substeps = self.scene.physics.substeps
-        episode, pool, reset, data, geom_pos = start
+        episode, pool, reset, data, shape = start
         ctrl, episode = episode_lib.first_command(config, consts, policy, params, episode,
                                                   data.qpos, data.qvel, data.sensordata, reset)
 
         def body(carry, _):
-            data, geom_pos, episode, ctrl = carry
-            m = model.replace(geom_pos=geom_pos)
+            data, shape, episode, ctrl = carry
+            m = self._shaped(shape)
             data = data.replace(ctrl=ctrl)
             data = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), data)
             episode, reset, events, ctrl = episode_lib.control_step(
@@ -92,10 +129,10 @@ class MjxBackend:
             if record:  # the same record as the cpu backend's: qpos before any relaunch
                 trace = {"qpos": data.qpos, "events": events,
                          "shape": episode.launch.shape, "aim": episode.launch.angle}
-            data, geom_pos = self._apply_reset(m, data, reset, geom_pos)
-            return (data, geom_pos, episode, ctrl), trace
+            data, shape = self._apply_reset(data, reset, shape)
+            return (data, shape, episode, ctrl), trace
 
-        (_, _, episode, _), trace = jax.lax.scan(body, (data, geom_pos, episode, ctrl), None,
+        (_, _, episode, _), trace = jax.lax.scan(body, (data, shape, episode, ctrl), None,
                                                  length=steps)
         return episode, trace
 
