@@ -47,6 +47,12 @@ STUDIES = ("shapes", "substeps")
 STUDY_SUBSTEPS = (1, 2, 4)
 STUDY_SHAPES = ("arrow",)
 SCORE_TABLE = "all"
+# Variants of the scene for the bare MJX step, each one choice of the scene undone (or a
+# further one taken), to measure what each choice is worth side by side: walls as 0.5 m boxes
+# instead of planes, the goal box's sides as boxes instead of capsules, Newton 8/8 iterations
+# instead of 4/4, MJX's max_geom_pairs 2, and no contacts at all (the ceiling of everything but
+# contacts).
+MJX_VARIANTS = ("as_is", "box_walls", "box_goal", "newton8", "pairs2", "no_contacts")
 
 
 def log(msg: str):
@@ -108,6 +114,10 @@ def parse_args(argv=None):
     mjx_.add_argument("--mjx-episodes", type=int, default=1,
                       help="episodes per agent in MJX episode runs (agents = size / episodes)")
     mjx_.add_argument("--mjx-kinds", type=name_list(("bare", "episode")), default=("bare", "episode"))
+    mjx_.add_argument("--variants", type=name_list(MJX_VARIANTS), default=("no_contacts",),
+                      help="scene variants whose bare step is measured too, at the smallest "
+                           "of --sizes (see MJX_VARIANTS; 'no_contacts' is the contact-free "
+                           "ceiling)")
     cache = p.add_argument_group("compilation cache")
     cache.add_argument("--cache-dir", default=None,
                        help="JAX persistent cache (default: $JAX_COMPILATION_CACHE_DIR or "
@@ -469,15 +479,46 @@ def _is_oom(error: Exception) -> bool:
     return "resource_exhausted" in text or "out of memory" in text or isinstance(error, MemoryError)
 
 
-def mjx_bare(scene, sims: int, args) -> dict:
-    """jit(scan of K = mjx_steps x substeps steps of vmap(mjx.step)) over `sims` datas."""
+def variant_model(scene, name: str):
+    """The scene's model (its first shape in play) with one MJX_VARIANTS choice changed."""
+    import math
+    import mujoco
+    from shaper import scene as scene_lib
+    spec = scene_lib.load_spec(scene.physics)
+    spec.geom("polygon").meshname = scene.shapes[0]
+    nan = [math.nan] * 6
+    if name == "box_walls":
+        for wall in ("left_wall", "right_wall", "ceiling", "floor"):
+            g, box = spec.geom(wall), spec.geom(f"{wall}_visual")
+            g.type, g.size, g.pos, g.quat = mujoco.mjtGeom.mjGEOM_BOX, box.size, box.pos, [1, 0, 0, 0]
+    elif name == "box_goal":
+        for side, pos, size in (("goal_top", (0, 0, 0.75), (1.0, 0.5, 0.05)),
+                                ("goal_bottom", (0, 0, -0.75), (1.0, 0.5, 0.05)),
+                                ("goal_back", (1.0, 0, 0), (0.05, 0.5, 0.8))):
+            g = spec.geom(side)
+            g.type, g.fromto, g.pos, g.size = mujoco.mjtGeom.mjGEOM_BOX, nan, pos, size
+    elif name == "newton8":
+        spec.option.iterations = spec.option.ls_iterations = 8
+    elif name == "pairs2":
+        spec.add_numeric(name="max_geom_pairs", data=[2])
+    elif name == "no_contacts":
+        spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    elif name != "as_is":
+        raise ValueError(f"variant {name!r}: choose one of {MJX_VARIANTS}")
+    return spec.compile()
+
+
+def mjx_bare(scene, sims: int, args, variant: str = "as_is") -> dict:
+    """jit(scan of K = mjx_steps x substeps steps of vmap(mjx.step)) over `sims` datas of the
+    scene's model, or of one of its MJX_VARIANTS."""
     import jax
     import numpy as np
     from mujoco import mjx
     substeps = scene.physics.substeps
     nstep = args.mjx_steps * substeps
-    model = mjx.put_model(scene.model)
-    data0 = mjx.make_data(scene.model)
+    mj_model = variant_model(scene, variant)
+    model = mjx.put_model(mj_model)
+    data0 = mjx.make_data(mj_model)
     rates = jax.random.uniform(jax.random.key(args.seed), (sims, scene.model.nu), minval=-1.0,
                                maxval=1.0) * scene.physics.max_joint_rate
     # Fixed random joint-rate commands: the arms move, the polygon falls from its XML place.
@@ -583,6 +624,21 @@ def run_mjx(args, cache_dir, report) -> None:
             report["results"].append(record)
             write_report(report, args)
             jax.clear_caches()  # drop this size's executables before the next, larger one
+        for variant in (args.variants if sims == min(sizes) else ()):
+            log(f"mjx bare, variant {variant}: {sims} sims ...")
+            record = {"backend": "mjx", "kind": f"bare:{variant}", "sims": sims,
+                      "device": device.device_kind, "devices": 1,
+                      "substeps": scene.physics.substeps, "steps": args.mjx_steps,
+                      "shapes": [scene.shapes[0]], "compilation_cache": cache_dir is not None}
+            try:
+                record.update(mjx_bare(scene, sims, args, variant))
+                log(f"mjx bare:{variant}: {record['physics_steps_per_second']:,.0f} physics steps/s")
+            except Exception as e:
+                record["error"] = f"{type(e).__name__}: {str(e)[:2000]}"
+                log(f"mjx bare:{variant}: failed: {record['error'][:300]}")
+            report["results"].append(record)
+            write_report(report, args)
+            jax.clear_caches()
 
 
 # ----------------------------------------------------------------------------- report
