@@ -118,3 +118,28 @@ def test_mjx_generations_trace_once():
     assert [int(s.generation) for s in states] == [3, 3, 3]
     assert all(np.isfinite(np.asarray(st["fitness"])).all() for st in stats)
     assert lockstep.traces == 1
+
+
+def test_each_shape_collides_as_its_own_model():
+    """A simulation's polygon picks its shape's convex data (padded to one size) and geom rows:
+    its contacts are bitwise those of that shape's own MJX model, against a link, a wall
+    plane, the floor and the goal box's capsules."""
+    from mujoco import mjx
+    import mujoco
+    full = scene.load()
+    backend = sim_mjx.MjxBackend(full)
+    ids = full.ids
+    spots = [(0.0, -1.0), (-6.95, 0.0), (0.0, -3.72), (4.5, 3.22)]
+    contacts = jax.jit(lambda m, d: mjx.collision(m, mjx.kinematics(m, d))._impl.contact)
+    for s, shaped_model in enumerate(full.shape_models):
+        ref, shaped = mjx.put_model(shaped_model), backend._shaped(jnp.int32(s))
+        d = mujoco.MjData(shaped_model)
+        touching = 0
+        for x, z in spots:
+            d.qpos[ids.polygon_qpos] = [x - full.geometry.polygon_origin[0], z, 0.4 + s]
+            dx = mjx.put_data(shaped_model, d)
+            a, b = contacts(ref, dx), contacts(shaped, dx)
+            for field in ("dist", "pos", "frame"):
+                np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+            touching += int((a.dist < 0).any())
+        assert touching >= 3, full.shapes[s]

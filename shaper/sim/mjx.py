@@ -39,6 +39,11 @@ def shape_convex(scene: scene_lib.Scene):
     return jax.tree.map(lambda *x: jnp.stack(x), *[_pad_convex(c, size) for c in convex])
 
 
+# The fields of mjx.Data that mjx.step reads as state (the rest it computes from them).
+_STATE_FIELDS = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat",
+                 "time")
+
+
 def population_mesh(devices=None) -> Mesh:
     """A 1-D mesh named 'population' over `devices` (default: every device of every process;
     after jax.distributed.initialize that spans all hosts)."""
@@ -86,7 +91,11 @@ class MjxBackend:
 
     def _apply_reset(self, data, reset: rules.Reset, shape):
         ids = self.ids
-        data = jax.tree.map(lambda fresh, d: jnp.where(reset.revive, fresh, d), self._data0, data)
+        # A revived simulation starts over from the model's state; mjx.step derives all else
+        # from these fields, so only they are selected (a select over all of Data, every
+        # control step, cost more than the rules).
+        data = data.replace(**{f: jnp.where(reset.revive, getattr(self._data0, f), getattr(data, f))
+                               for f in _STATE_FIELDS})
         pq = jnp.asarray(ids.polygon_qpos)
         pd = jnp.asarray(ids.polygon_dof)
         qpos = data.qpos.at[pq].set(jnp.where(reset.relaunch, reset.polygon_qpos, data.qpos[pq]))
