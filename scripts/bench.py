@@ -52,6 +52,7 @@ SCORE_TABLE = "all"
 # instead of planes, the goal box's sides as boxes instead of capsules, Newton 8/8 iterations
 # instead of 4/4, MJX's max_geom_pairs 2, and no contacts at all (the ceiling of everything but
 # contacts).
+MJX_KINDS = ("bare", "episode", "episode_one_shape")
 MJX_VARIANTS = ("as_is", "box_walls", "box_goal", "newton8", "pairs2", "no_contacts")
 
 
@@ -113,7 +114,9 @@ def parse_args(argv=None):
     mjx_.add_argument("--mjx-steps", type=int, default=200, help="control steps per MJX call")
     mjx_.add_argument("--mjx-episodes", type=int, default=1,
                       help="episodes per agent in MJX episode runs (agents = size / episodes)")
-    mjx_.add_argument("--mjx-kinds", type=name_list(("bare", "episode")), default=("bare", "episode"))
+    mjx_.add_argument("--mjx-kinds", type=name_list(MJX_KINDS), default=("bare", "episode"),
+                      help="bare: mjx.step alone; episode: MjxBackend.run; episode_one_shape: "
+                           "the same with one shape only (no per-simulation mesh picking)")
     mjx_.add_argument("--variants", type=name_list(MJX_VARIANTS), default=("no_contacts",),
                       help="scene variants whose bare step is measured too, at the smallest "
                            "of --sizes (see MJX_VARIANTS; 'no_contacts' is the contact-free "
@@ -603,8 +606,13 @@ def run_mjx(args, cache_dir, report) -> None:
                       "substeps": scene.physics.substeps, "steps": args.mjx_steps,
                       "shapes": list(scene.shapes), "compilation_cache": cache_dir is not None}
             try:
-                measure = mjx_bare if kind == "bare" else mjx_episode
-                record.update(measure(scene, sims, args))
+                if kind == "bare":
+                    record.update(mjx_bare(scene, sims, args))
+                elif kind == "episode":
+                    record.update(mjx_episode(scene, sims, args))
+                else:
+                    one = scene_lib.load(scene.physics, shapes=scene.shapes[:1])
+                    record.update(mjx_episode(one, sims, args), shapes=list(one.shapes))
                 log(f"mjx {kind}: {record['steps_per_second']:,.0f} steps/s "
                     f"({record['physics_steps_per_second']:,.0f} physics), compile "
                     f"{record['compile_seconds']:.1f} s")

@@ -83,6 +83,8 @@ class MjxBackend:
     # ------------------------------------------------------------------ one simulation
     def _shaped(self, shape):
         """The model with shape index `shape` (traced) in play on the polygon geom."""
+        if len(self.scene.shapes) == 1:
+            return self.model          # one shape: nothing to pick per simulation
         convex = list(self.model._impl.mesh_convex)
         convex[self._polygon_mesh] = jax.tree.map(lambda x: x[shape], self._convex)
         fields = {f: getattr(self.model, f).at[row].set(values[shape])
