@@ -162,7 +162,11 @@ def main(argv=None) -> int:
           f"{c.strategy}, curriculum {c.curriculum}, backend {backend}"
           f"{' (resuming)' if resume else ''} -> {out}", flush=True)
     t0 = time.perf_counter()
-    run.train_runs(runs, progress=not args.no_progress)
+    try:
+        run.train_runs(runs, progress=not args.no_progress)
+    except run.RunFailed as e:
+        print(f"evolve.py: error: {e}", file=sys.stderr)
+        return 1
     for o in outs:
         rows = run.read_metrics(o / "metrics.csv")
         last = rows[-1] if rows else {}

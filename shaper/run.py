@@ -42,6 +42,11 @@ class UsageError(ValueError):
     """Bad settings or a bad run directory: the message names the value and what is valid."""
 
 
+class RunFailed(RuntimeError):
+    """A run that cannot go on (every agent of a generation failed): the message says which
+    run and generation, and what to check."""
+
+
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     """Every setting of a training run. Defaults: the paper's GA at its size."""
@@ -112,7 +117,12 @@ class RunConfig:
              "the interceptor reads the 'intercept' inputs: add --observation intercept")
         need(self.output_scale >= 0, "output_scale", "must be >= 0 rad/s (0: the joint-rate limit)")
         try:
-            self.physics(), self.curriculum_config(), self.policy_config(), self.ga_config()
+            self.physics()
+        except ValueError as e:   # Physics checks its own settings: name them as the flags
+            name, _, rest = str(e).partition("=")
+            raise UsageError(f"--{name.replace('_', '-')}={rest}") from None
+        try:
+            self.curriculum_config(), self.policy_config(), self.ga_config()
         except UsageError:
             raise
         except ValueError as e:
@@ -635,6 +645,8 @@ class RunDir:
             csv.DictWriter(f, fieldnames=self.names).writerow(row)
             f.flush()
             os.fsync(f.fileno())
+        if not np.asarray(stats["finite"]).any():
+            return row   # nothing to keep: train_runs stops, and a resume would redo it
         g, trainer, config = int(state.generation), self.trainer, self.config
         info = {"best": row["best"], "mean": row["mean"]}
         save_checkpoint(self.ckpt_dir / "latest", trainer, state, info, stats)
@@ -707,6 +719,15 @@ def train_runs(runs, progress: bool = True, stop_after: int | None = None):
             for i, b, a, st in zip(active, before, after, stats):
                 rows.append(runs[i].record(b, a, st, seconds, lockstep.steps_per_generation))
                 states[i] = a
+            failed = [(runs[i], int(a.generation)) for i, a, st in zip(active, after, stats)
+                      if not np.asarray(st["finite"]).any()]
+            if failed:
+                raise RunFailed("; ".join(
+                    f"{str(r.out)!r}: every agent of generation {g} scored NaN (its physics blew "
+                    "up in every episode)" for r, g in failed)
+                    + ". Its metrics row is written, no checkpoint. Check the physics settings "
+                    "(--max-joint-rate, --substeps, --gravity) and the policy's output "
+                    "(--output-scale, --base-policy)")
             if bar is not None:
                 bar.set_postfix_str(_progress_text(runs[active[0]].trainer, after[0], rows, len(active)))
                 bar.update(min(int(s.generation) for s in states) - bar.n)

@@ -23,6 +23,9 @@ LINKS = ("link1", "link2", "link3")
 ARM_JOINTS = ("shoulder", "elbow", "wrist")
 POLYGON_JOINTS = ("polygon_x", "polygon_z", "polygon_angle")
 PARKED_OFFSET = np.array([0.0, 0.0, -50.0])  # where shapes not in play sit, in the body frame
+# The fastest joint rate accepted (rad/s). Random policies on 5 s episodes first blow up (NaN)
+# between 500 and 1,000 rad/s; 20 keeps a margin of 25 (measured in the commit that set it).
+MAX_JOINT_RATE = 20.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,8 +42,9 @@ class Physics:
     def __post_init__(self):
         if int(self.substeps) < 1:
             raise ValueError(f"substeps={self.substeps!r}: must be an integer >= 1")
-        if not self.max_joint_rate > 0:
-            raise ValueError(f"max_joint_rate={self.max_joint_rate!r}: must be > 0 rad/s")
+        if not 0 < self.max_joint_rate <= MAX_JOINT_RATE:
+            raise ValueError(f"max_joint_rate={self.max_joint_rate!r}: must be in (0, {MAX_JOINT_RATE:g}] "
+                             "rad/s (faster arms break the physics)")
         if not self.gravity >= 0:
             raise ValueError(f"gravity={self.gravity!r}: give the magnitude, >= 0 m/s^2")
 

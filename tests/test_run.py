@@ -1,5 +1,6 @@
 """The training loop: determinism, resume, bad input, and that it learns."""
 
+import importlib.util
 import json
 import pathlib
 import signal
@@ -120,6 +121,8 @@ def test_kill_9_then_resume(tmp_path):
     (["--strategy", "pso"], "strategy='pso'"),
     (["--schedule", "300,x"], "300,x"),
     (["--backend", "tpu"], "backend='tpu'"),
+    # Every agent of every generation blew up at this rate: refused, with the valid range.
+    (["--max-joint-rate", "1e9"], "--max-joint-rate=1000000000.0: must be in (0, 20]"),
 ])
 def test_bad_input_one_line_exit_2(tmp_path, flags, named):
     out = tmp_path / "run"
@@ -239,3 +242,33 @@ def test_cpu_generations_compile_once():
         assert backend._start._cache_size() == starts + 1
         assert lockstep._ask_jit._cache_size() == 1
         assert lockstep._tell_jit._cache_size() == 1
+
+
+def _evolve_module():
+    """scripts/evolve.py as a module, to run its main() in this process (with a fake backend)."""
+    spec = importlib.util.spec_from_file_location("evolve", ROOT / "scripts" / "evolve.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_generation_of_nan_scores_stops_the_run(tmp_path, monkeypatch, capsys):
+    # A backend whose every episode blew up: the run writes that generation's metrics row,
+    # no checkpoint, and stops with the generation named and what to check; exit status 1.
+    from shaper.sim.cpu import CpuBackend
+    real_run = CpuBackend.run
+
+    def nan_run(self, *args, **kw):
+        result = real_run(self, *args, **kw)
+        return result.replace(score=np.full(np.shape(result.score), np.nan, np.float32))
+
+    monkeypatch.setattr(CpuBackend, "run", nan_run)
+    out = tmp_path / "run"
+    status = _evolve_module().main(["--population", "4", "--parents", "2", "--generations", "3",
+                                    "--episode-steps", "20", "--single", "--backend", "cpu",
+                                    "--no-progress", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert status == 1, err
+    assert "generation 1" in err and "--max-joint-rate" in err, err
+    assert [r["generation"] for r in run.read_metrics(out / "metrics.csv")] == ["1"]
+    assert not (out / "checkpoints" / "latest.json").exists()
