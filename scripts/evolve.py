@@ -4,6 +4,7 @@
     python scripts/evolve.py                      # picks the backend and a preset that fits it
     python scripts/evolve.py --preset paper       # 16 agents, 700 generations of 7,200 steps
     python scripts/evolve.py --resume runs/x      # continue a killed run (or sweep)
+    python scripts/evolve.py --resume runs/x --generations 800   # ... or extend a finished one
     python scripts/evolve.py --preset paper --seeds 5 --vary curriculum=schedule,single --out runs/fig8
                                                   # a sweep: 10 runs stepped together, one
                                                   # directory each under runs/fig8
@@ -62,7 +63,8 @@ def parse_args(argv=None):
     add("--output-scale", type=float, help="rad/s per unit of network output (0: the joint-rate limit)")
     add("--checkpoint-every", type=int)
     add("--out", help="run directory (default runs/<preset>-<time>)")
-    add("--resume", help="continue the run in this directory")
+    add("--resume", help="continue the run (or sweep) in this directory, from its newest intact "
+                         "checkpoint; with --generations, extend it")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -140,15 +142,10 @@ def main(argv=None) -> int:
             else:
                 configs, outs = [config], [out]
             resume = False
-        runs = run.open_runs(configs, outs, resume=resume)   # checks all before writing
+        # Checks and locks all before writing. Flags given with --resume must be the run's
+        # own, but --generations may extend it.
+        runs = run.open_runs(configs, outs, resume=resume, settings=given if resume else None)
         configs = [r.config for r in runs]
-        if resume and given:  # flags given with --resume must match the run
-            for stored in configs:
-                mismatch = {k: v for k, v in given.items() if getattr(stored, k) != v}
-                if mismatch:
-                    k, v = next(iter(mismatch.items()))
-                    raise run.UsageError(f"--resume {str(out)!r}: the run has {k}={getattr(stored, k)!r}, "
-                                         f"not {v!r}; resume with the run's own settings")
         if names and not resume:
             run.write_sweep(out, dict(zip(names, configs)), vary)
     except run.UsageError as e:

@@ -8,19 +8,25 @@ A run directory holds
   checkpoints/switch_NNNNN.{npz,json}    the whole population at each milestone switch
   champion.{npz,json}         the best agent of the last generation, with what replays it
   scores.png                  best and mean score per generation, milestones shaded
+  run.lock                    flock'ed by the one process writing the run (pid, host, since)
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import fcntl
 import functools
 import io
 import json
 import math
 import os
 import pathlib
+import socket
+import sys
 import time
+import zipfile
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -424,7 +430,11 @@ def _unflatten(template, arrays):
     for path, leaf in leaves:
         name = jax.tree_util.keystr(path)
         if "key:" + name in arrays:
-            values.append(jax.random.wrap_key_data(jnp.asarray(arrays["key:" + name])))
+            data = jnp.asarray(arrays["key:" + name])
+            if data.shape != jax.random.key_data(leaf).shape:
+                raise UsageError(f"checkpoint key {name} has shape {data.shape}, "
+                                 f"this run needs {jax.random.key_data(leaf).shape}")
+            values.append(jax.random.wrap_key_data(data))
         elif name in arrays:
             value = jnp.asarray(arrays[name])
             if value.shape != np.shape(leaf):
@@ -578,24 +588,91 @@ def read_metrics(path) -> list:
 
 # ------------------------------------------------------------------------------ run directory
 
-def prepare_run_dir(out: pathlib.Path, config: RunConfig, resume: bool):
-    """Check `out` before anything is written. Returns the config to use."""
+LOCK_NAME = "run.lock"
+
+
+class RunLock:
+    """An exclusive flock on `run.lock` in a run directory, held while one process writes the
+    run. The file says who holds it (pid, host, since when); the kernel drops the lock when its
+    process dies, so a file left by a killed run blocks nothing."""
+
+    def __init__(self, directory: pathlib.Path):
+        self.directory = pathlib.Path(directory)
+        self.path = self.directory / LOCK_NAME
+        self._fd = None
+
+    def acquire(self):
+        """Take the lock, or raise UsageError naming its holder."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = dict(line.partition(" ")[::2] for line in
+                          os.pread(fd, 4096, 0).decode(errors="replace").splitlines())
+            os.close(fd)
+            who = (f"pid {holder['pid']} on {holder.get('host', '?')}, since {holder.get('since', '?')}"
+                   if "pid" in holder else "a process that has not yet written its pid")
+            raise UsageError(f"{str(self.directory)!r} is in use: {who} holds {LOCK_NAME}. One "
+                             "process writes a run at a time: wait for it to end, or stop it") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (f"pid {os.getpid()}\nhost {socket.gethostname()}\n"
+                       f"since {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n").encode(), 0)
+        self._fd = fd
+
+    def release(self):
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+def resumed_config(out: pathlib.Path, stored: RunConfig, asked: dict) -> RunConfig:
+    """The config a resume of the run in `out` goes on with. `asked`: settings given with the
+    resume. Each must be the run's own (UsageError names the first that is not), except
+    `generations`, which may extend the run: in schedule mode the last milestone's entry grows
+    by as many (it is never left, so its entry only says how long the run goes on)."""
+    generations = asked.get("generations", stored.generations)
+    if not (isinstance(generations, int) and generations >= stored.generations):
+        raise UsageError(f"--resume {str(out)!r}: generations={generations!r}: a resume can extend "
+                         f"the run's {stored.generations} generations, not shorten them")
+    config = stored
+    if generations > stored.generations:
+        schedule = tuple(stored.schedule)
+        if stored.curriculum == "schedule":
+            schedule = (*schedule[:-1], schedule[-1] + generations - stored.generations)
+        config = dataclasses.replace(stored, generations=generations, schedule=schedule)
+    for name, value in asked.items():
+        have = getattr(config, name)
+        if isinstance(have, tuple):
+            value = tuple(value)
+        if name == "schedule" and config.curriculum == "schedule":
+            same = len(value) == len(have) and value[:-1] == have[:-1]
+        else:
+            same = name == "generations" or value == have
+        if not same:
+            raise UsageError(f"--resume {str(out)!r}: its config has {name}={have!r} but this run "
+                             f"asks for {value!r}; resume with the run's own settings (only "
+                             "--generations may grow)")
+    return config
+
+
+def prepare_run_dir(out: pathlib.Path, config: RunConfig | None, resume: bool,
+                    settings: dict | None = None):
+    """Check `out` before anything is written. Returns the config to use. On resume the
+    settings asked for are `config`'s, or `settings` (the flags given) where config is None."""
     cfg_path = out / "config.json"
     if resume:
         if not cfg_path.exists():
             raise UsageError(f"--resume {str(out)!r}: no config.json there, so it is not a run")
         stored = RunConfig.from_json(json.loads(cfg_path.read_text()))
-        if config is not None:
-            diff = {k: (v, getattr(config, k)) for k, v in dataclasses.asdict(stored).items()
-                    if getattr(config, k) != v}
-            if diff:
-                k, (was, now) = next(iter(diff.items()))
-                raise UsageError(f"--resume {str(out)!r}: its config has {k}={was!r} but this "
-                                 f"run asks for {now!r}; resume with the run's own settings")
-        if not (out / "checkpoints" / "latest.json").exists():
+        asked = dataclasses.asdict(config) if config is not None else dict(settings or {})
+        config = resumed_config(out, stored, asked)
+        if not _checkpoint_paths(out / "checkpoints"):
             raise UsageError(f"--resume {str(out)!r}: no checkpoint yet (checkpoints/latest.json)")
-        return stored
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        return config
+    # A run.lock alone is what a run killed before its first write leaves.
+    if out.exists() and (not out.is_dir() or any(p.name != LOCK_NAME for p in out.iterdir())):
         if cfg_path.exists():
             raise UsageError(f"--out {str(out)!r} already holds a run: pass --resume {str(out)!r} "
                              "to continue it, or choose a new --out")
@@ -604,29 +681,99 @@ def prepare_run_dir(out: pathlib.Path, config: RunConfig, resume: bool):
     return config
 
 
+def _checkpoint_paths(ckpt_dir: pathlib.Path) -> list:
+    """The checkpoints (paths without suffix) a resume may start from, in the order it tries
+    them: latest, then gen_NNNNN and switch_NNNNN, latest generation first."""
+    stems = {p.stem for p in ckpt_dir.glob("*.npz")} | {p.stem for p in ckpt_dir.glob("*.json")}
+    numbered = sorted((s for s in stems if s.partition("_")[0] in ("gen", "switch")
+                       and s.partition("_")[2].isdigit()),
+                      key=lambda s: (-int(s.partition("_")[2]), s))
+    return [ckpt_dir / s for s in (["latest"] if "latest" in stems else []) + numbered]
+
+
+def _intact_state(path: pathlib.Path, trainer: Trainer) -> tuple:
+    """(state, None) if the checkpoint at `path` is intact: its .json parses, its .npz loads
+    with every field of the state at the right shape, and both name the same generation;
+    else (None, why)."""
+    try:
+        generation = int(json.loads(path.with_suffix(".json").read_text())["generation"])
+    except FileNotFoundError:
+        return None, "no .json"
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return None, f".json: {type(e).__name__}: {e}"
+    npz = path.with_suffix(".npz")
+    if not npz.exists():
+        return None, "no .npz"
+    if not zipfile.is_zipfile(npz):   # np.load would take it for a pickle
+        return None, ".npz: not a zip archive (cut short or overwritten)"
+    try:
+        state = load_checkpoint(path, trainer)
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        return None, f".npz: {type(e).__name__}: {e}"
+    if int(state.generation) != generation:
+        return None, f".json says generation {generation}, .npz holds {int(state.generation)}"
+    return state, None
+
+
 class RunDir:
     """One run's directory: its config, metrics.csv, checkpoints and champion."""
 
-    def __init__(self, out, config: RunConfig | None, resume: bool, backend=None):
+    def __init__(self, out, config: RunConfig | None, resume: bool, backend=None,
+                 settings: dict | None = None):
         self.out = pathlib.Path(out)
-        self.config = prepare_run_dir(self.out, config, resume)
+        self.config = prepare_run_dir(self.out, config, resume, settings)
         self.resume = resume
         self.trainer = Trainer(self.config, backend=backend)
         self.ckpt_dir = self.out / "checkpoints"
         self.names = metric_names(self.trainer)
+        self.lock = RunLock(self.out)
+        self._resumed = None
+
+    def take(self):
+        """Lock the directory; on resume, then find the state to go on from (nothing written
+        but run.lock). Raises UsageError if another process holds it or no checkpoint is intact."""
+        self.lock.acquire()
+        if self.resume:
+            try:
+                self._resumed = self._newest_intact()
+            except BaseException:
+                self.lock.release()
+                raise
+
+    def _newest_intact(self) -> TrainState:
+        """The newest intact checkpoint's state; says on stderr which ones it skipped and why."""
+        skipped = []
+        for path in _checkpoint_paths(self.ckpt_dir):
+            state, why = _intact_state(path, self.trainer)
+            if state is None:
+                skipped.append(f"{path.name} ({why})")
+                continue
+            if skipped:
+                print(f"resume {str(self.out)!r}: skipped damaged checkpoints {'; '.join(skipped)}; "
+                      f"resuming from {path.name} (generation {int(state.generation)})",
+                      file=sys.stderr, flush=True)
+            return state
+        raise UsageError(f"--resume {str(self.out)!r}: no intact checkpoint in {str(self.ckpt_dir)!r}: "
+                         + "; ".join(skipped))
 
     def open(self) -> TrainState:
-        """The state to go on from: the last checkpoint, or a fresh start (written out)."""
+        """The state to go on from: the newest intact checkpoint, or a fresh start (written
+        out). Call after take()."""
         if self.resume:
-            state = load_checkpoint(self.ckpt_dir / "latest", self.trainer)
+            state = self._resumed
             done = int(state.generation)
-            # Rows past the checkpoint (a kill between the two writes) are redone.
+            # Rows past the checkpoint (a kill between the two writes, or a damaged latest
+            # checkpoint) are redone.
             rows = [r for r in read_metrics(self.out / "metrics.csv") if int(r["generation"]) <= done]
             buf = io.StringIO()
             w = csv.DictWriter(buf, fieldnames=self.names)
             w.writeheader()
             w.writerows(rows)
             _atomic_write(self.out / "metrics.csv", buf.getvalue().encode())
+            if json.loads((self.out / "config.json").read_text()) != self.config.to_json():
+                # Extended (--generations): the new count, written whole or not at all.
+                _atomic_write(self.out / "config.json",
+                              json.dumps(self.config.to_json(), indent=1).encode())
             return state
         self.ckpt_dir.mkdir(parents=True, exist_ok=True)
         _atomic_write(self.out / "config.json", json.dumps(self.config.to_json(), indent=1).encode())
@@ -673,14 +820,22 @@ def train(config: RunConfig, out, resume: bool = False, progress: bool = True,
     return run_dir.trainer, state
 
 
-def open_runs(configs, outs, resume: bool = False, backend=None) -> list:
-    """RunDirs of several runs that will be stepped together, all checked before any is
-    written to; the later runs share the first one's backend."""
+def open_runs(configs, outs, resume: bool = False, backend=None, settings: dict | None = None) -> list:
+    """RunDirs of several runs that will be stepped together, all checked and locked before any
+    is written to; the later runs share the first one's backend. settings: on resume with
+    configs of None, the settings given (each must be the run's own; generations may grow)."""
     runs = []
     for config, out in zip(configs, outs, strict=True):
-        runs.append(RunDir(out, config, resume, backend=backend))
+        runs.append(RunDir(out, config, resume, backend=backend, settings=settings))
         backend = runs[0].trainer.backend
     Lockstep([r.trainer for r in runs])   # raises if they cannot share one call
+    try:
+        for r in runs:
+            r.take()
+    except BaseException:
+        for r in runs:
+            r.lock.release()
+        raise
     return runs
 
 
@@ -693,7 +848,15 @@ def train_many(configs, outs, resume: bool = False, progress: bool = True,
 
 
 def train_runs(runs, progress: bool = True, stop_after: int | None = None):
-    """The loop of train_many over RunDirs from open_runs."""
+    """The loop of train_many over RunDirs from open_runs. Releases their locks at the end."""
+    try:
+        return _train_runs(runs, progress, stop_after)
+    finally:
+        for r in runs:
+            r.lock.release()
+
+
+def _train_runs(runs, progress: bool, stop_after: int | None):
     states = [r.open() for r in runs]
     bar = None
     if progress:

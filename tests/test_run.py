@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import os
 import pathlib
 import signal
 import subprocess
@@ -16,6 +17,9 @@ from shaper import run
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 TINY = dict(population=6, parents=2, generations=4, episode_steps=120, curriculum="schedule",
             schedule=(2, 1, 1), window=2, checkpoint_every=2)
+# Smaller still, for the run-directory tests: what they check does not need learning.
+SMALL = dict(population=4, parents=2, generations=5, episode_steps=40, curriculum="single",
+             window=2, checkpoint_every=2, backend="cpu")
 
 
 def rows(path):
@@ -27,6 +31,14 @@ def rows(path):
 def final(path):
     with np.load(path / "checkpoints" / "latest.npz") as z:
         return {k: z[k] for k in z.files}
+
+
+def assert_same_final(a, b):
+    """The same latest checkpoint arrays, every one."""
+    fa, fb = final(a), final(b)
+    assert sorted(fa) == sorted(fb)
+    for k in fa:
+        np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
 
 
 def test_same_seed_same_run(tmp_path):
@@ -272,3 +284,102 @@ def test_generation_of_nan_scores_stops_the_run(tmp_path, monkeypatch, capsys):
     assert "generation 1" in err and "--max-joint-rate" in err, err
     assert [r["generation"] for r in run.read_metrics(out / "metrics.csv")] == ["1"]
     assert not (out / "checkpoints" / "latest.json").exists()
+
+
+def _truncate(path):
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _garble(path):
+    path.write_bytes(np.random.default_rng(0).bytes(max(path.stat().st_size, 64)))
+
+
+def test_damaged_checkpoint_resumes_from_the_newest_intact(tmp_path, capsys):
+    # A run cut after generation 3 (latest: 3, gen_00002 on disk) whose latest checkpoint is
+    # then damaged: the resume starts from gen_00002, says so, redoes generation 3 and ends
+    # as the untouched run does.
+    config = run.RunConfig(**SMALL)
+    run.train(config, tmp_path / "whole", progress=False)
+    for name, damage, file in (("truncated", _truncate, "latest.npz"),
+                               ("garbled", _garble, "latest.npz"),
+                               ("garbled-json", _garble, "latest.json")):
+        cut = tmp_path / name
+        run.train(config, cut, progress=False, stop_after=3)
+        damage(cut / "checkpoints" / file)
+        capsys.readouterr()
+        run.train(config, cut, resume=True, progress=False)
+        err = capsys.readouterr().err
+        assert "latest" in err and "resuming from gen_00002 (generation 2)" in err, err
+        assert rows(cut) == rows(tmp_path / "whole"), name
+        assert_same_final(cut, tmp_path / "whole")
+    # Nothing intact: a UsageError naming the directory, and no file written.
+    for path in (cut / "checkpoints").glob("*.npz"):
+        _garble(path)
+    before = (cut / "metrics.csv").read_bytes()
+    with pytest.raises(run.UsageError, match=f"no intact checkpoint in '{cut / 'checkpoints'}'"):
+        run.train(config, cut, resume=True, progress=False)
+    assert (cut / "metrics.csv").read_bytes() == before
+
+
+def test_one_writer_per_run_dir(tmp_path):
+    config = run.RunConfig(**SMALL)
+    out = tmp_path / "run"
+    run.train(config, out, progress=False, stop_after=2)
+    holder = run.RunLock(out)
+    holder.acquire()
+    with pytest.raises(run.UsageError, match=f"pid {os.getpid()} on"):
+        run.train(config, out, resume=True, progress=False)
+    holder.release()
+    # Another process holds it: evolve.py names it and exits 2. Killed with SIGKILL, it
+    # leaves run.lock behind, which blocks nothing.
+    take = ("import sys, time; from shaper import run; run.RunLock(sys.argv[1]).acquire(); "
+            "print('locked', flush=True); time.sleep(300)")
+    proc = subprocess.Popen([sys.executable, "-c", take, str(out)], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        result = _evolve("--resume", str(out), "--no-progress")
+        assert result.returncode == 2 and f"pid {proc.pid} on" in result.stderr, result.stderr
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert (out / "run.lock").exists()
+    run.train(config, out, resume=True, progress=False)
+    assert rows(out)[-1]["generation"] == "5"
+    # A sweep locks each of its runs: one held refuses them all and leaves none locked.
+    holder = run.RunLock(tmp_path / "b")
+    holder.acquire()
+    with pytest.raises(run.UsageError, match=f"'{tmp_path / 'b'}' is in use"):
+        run.open_runs([config, config], [tmp_path / "a", tmp_path / "b"])
+    holder.release()
+    run.RunLock(tmp_path / "a").acquire()
+
+
+def test_resume_extends_a_finished_run(tmp_path):
+    # A finished 4-generation run resumed to 6 is the 6-generation run of the same seed.
+    short = run.RunConfig(**{**SMALL, "generations": 4})
+    longer = run.RunConfig(**{**SMALL, "generations": 6})
+    run.train(short, tmp_path / "ext", progress=False)
+    run.train(longer, tmp_path / "ext", resume=True, progress=False)
+    run.train(longer, tmp_path / "fresh", progress=False)
+    assert rows(tmp_path / "ext") == rows(tmp_path / "fresh")
+    assert_same_final(tmp_path / "ext", tmp_path / "fresh")
+    assert json.loads((tmp_path / "ext" / "config.json").read_text())["generations"] == 6
+    assert json.loads((tmp_path / "ext" / "champion.json").read_text())["generation"] == 6
+    np.testing.assert_array_equal(run.load_champion(tmp_path / "ext").genome,
+                                  run.load_champion(tmp_path / "fresh").genome)
+    # Shortening, or any other setting, is refused by name.
+    for bad, named in (({"generations": 5}, "generations=5"), ({"generations": 8, "seed": 1}, "seed=0")):
+        with pytest.raises(run.UsageError, match=named):
+            run.train(run.RunConfig(**{**SMALL, **bad}), tmp_path / "ext", resume=True, progress=False)
+    # In schedule mode the last milestone grows: 2,1,1 extended by 2 is the run of 2,1,3.
+    sched = dict(SMALL, curriculum="schedule", schedule=(2, 1, 1), generations=4)
+    run.train(run.RunConfig(**sched), tmp_path / "sched", progress=False)
+    result = _evolve("--resume", str(tmp_path / "sched"), "--generations", "6", "--no-progress")
+    assert result.returncode == 0, result.stderr
+    stored = json.loads((tmp_path / "sched" / "config.json").read_text())
+    assert (stored["generations"], stored["schedule"]) == (6, [2, 1, 3])
+    run.train(run.RunConfig(**{**sched, "schedule": (2, 1, 3), "generations": 6}),
+              tmp_path / "sched-fresh", progress=False)
+    assert rows(tmp_path / "sched") == rows(tmp_path / "sched-fresh")
+    assert_same_final(tmp_path / "sched", tmp_path / "sched-fresh")
