@@ -770,7 +770,7 @@ class RunDir:
             w.writeheader()
             w.writerows(rows)
             _atomic_write(self.out / "metrics.csv", buf.getvalue().encode())
-            if json.loads((self.out / "config.json").read_text()) != self.config.to_json():
+            if RunConfig.from_json(json.loads((self.out / "config.json").read_text())) != self.config:
                 # Extended (--generations): the new count, written whole or not at all.
                 _atomic_write(self.out / "config.json",
                               json.dumps(self.config.to_json(), indent=1).encode())
