@@ -30,6 +30,9 @@ SHAPE_GEOM_FIELDS = ("geom_dataid", "geom_pos", "geom_quat", "geom_size", "geom_
                      "geom_aabb", "geom_sameframe")
 SHAPE_DOF_FIELDS = ("dof_length",)      # of the polygon's hinge
 # The polygon body's bounding volume (bvh_aabb) differs too: unused, as the midphase is off.
+# The fastest joint rate accepted (rad/s). Random policies on 5 s episodes first blow up (NaN)
+# between 500 and 1,000 rad/s; 20 keeps a margin of 25 (measured in the commit that set it).
+MAX_JOINT_RATE = 20.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,8 +51,9 @@ class Physics:
     def __post_init__(self):
         if int(self.substeps) < 1:
             raise ValueError(f"substeps={self.substeps!r}: must be an integer >= 1")
-        if not self.max_joint_rate > 0:
-            raise ValueError(f"max_joint_rate={self.max_joint_rate!r}: must be > 0 rad/s")
+        if not 0 < self.max_joint_rate <= MAX_JOINT_RATE:
+            raise ValueError(f"max_joint_rate={self.max_joint_rate!r}: must be in (0, {MAX_JOINT_RATE:g}] "
+                             "rad/s (faster arms break the physics)")
         if not self.gravity >= 0:
             raise ValueError(f"gravity={self.gravity!r}: give the magnitude, >= 0 m/s^2")
 
