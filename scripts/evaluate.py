@@ -1,14 +1,18 @@
 #!/usr/bin/env python3
 """Evaluate a champion against random weights and a still arm on held-out flights.
 
-    python scripts/evaluate.py --checkpoint runs/x                   # 1,000 flights each
+    python scripts/evaluate.py --checkpoint runs/x                   # ~5,000 flights each
     python scripts/evaluate.py --checkpoint runs/x --substeps 8 --json eval.json   # finer physics
-    python scripts/evaluate.py --flights 200                         # the baselines alone
+    python scripts/evaluate.py --checkpoint runs/x --episode-steps paper   # 60 s episodes
+    python scripts/evaluate.py --flights 200 --markdown eval.md      # the baselines alone
 
-Every policy flies the same flights: held-out episodes (never training's keys) whose launches
-the rules draw up front, the first K flights of each counted. Prints per policy the share of
-flights ending at each outcome, arm contacts per flight and the mean score per flight under
-every score table.
+Every policy flies the same flights: whole held-out episodes (never training's keys), as long
+as the champion's training episodes, half with the cannon on each side, enough of them that
+about --flights flights per agent complete; every flight that ends within its episode counts.
+Prints per policy the share of flights ending at each outcome with the target wall's 95 %
+interval, arm contacts and mean score per flight under every score table; the target-wall
+share per slice (cannon side, cannon height, launch speed, shape, flight index); and which
+policies differ significantly on the same flights (McNemar's mid-p test).
 """
 
 from __future__ import annotations
@@ -22,16 +26,29 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 
+def episode_steps(text: str) -> int:
+    """--episode-steps: an integer, or 'paper'."""
+    from shaper.evaluate import PAPER_EPISODE_STEPS
+    if text == "paper":
+        return PAPER_EPISODE_STEPS
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give an integer or 'paper'") from None
+
+
 def parse_args(argv=None):
-    from shaper.evaluate import BACKENDS, EvalConfig
+    from shaper.evaluate import BACKENDS, PAPER_EPISODE_STEPS, EvalConfig
     d = EvalConfig()
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--checkpoint", help="run directory, champion.json or a checkpoint .json "
                    "(default: none, the baselines alone)")
-    p.add_argument("--flights", type=int, default=d.flights, help="flights per agent")
-    p.add_argument("--flights-per-episode", type=int, default=d.flights_per_episode,
-                   help="the first K flights of each held-out episode are counted")
+    p.add_argument("--flights", type=int, default=d.flights,
+                   help="completed flights aimed at per agent: sets the number of episodes")
+    p.add_argument("--episode-steps", type=episode_steps, default=d.episode_steps,
+                   help="control steps per episode: an integer, or 'paper' (the paper's 60 s, "
+                        f"{PAPER_EPISODE_STEPS}) (default: the checkpoint's training episodes)")
     p.add_argument("--random-genomes", type=int, default=d.random_genomes,
                    help="random-weight agents averaged into the random baseline")
     p.add_argument("--seed", type=int, default=d.seed, help="picks the held-out flights")
@@ -42,6 +59,7 @@ def parse_args(argv=None):
                    help="episodes per backend call (bounds the per-step trace's memory)")
     p.add_argument("--threads", type=int, help="cpu backend threads (default: all cores)")
     p.add_argument("--json", help="also write the report to this file")
+    p.add_argument("--markdown", help="also write the report as markdown tables to this file")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p.parse_args(argv)
 
@@ -54,7 +72,7 @@ def main(argv=None) -> int:
     from shaper.run import UsageError
     try:
         config = evaluate.EvalConfig(
-            flights=args.flights, seed=args.seed, flights_per_episode=args.flights_per_episode,
+            flights=args.flights, seed=args.seed, episode_steps=args.episode_steps,
             random_genomes=args.random_genomes, episodes_per_run=args.episodes_per_run,
             backend=args.backend, threads=args.threads)
         if args.substeps is not None and args.substeps < 1:
@@ -68,13 +86,18 @@ def main(argv=None) -> int:
     report = result.to_json()
     report["wall_seconds"] = round(time.perf_counter() - t0, 1)
     print(evaluate.format_table(report))
+    print()
+    print(evaluate.format_slices(report))
+    print(evaluate.format_comparisons(report))
     for gap in evaluate.missing_coverage(report):
         print(f"note: {gap}: give more --flights")
-    if args.json:
-        path = pathlib.Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(report, indent=1) + "\n")
-        print(f"wrote {path}")
+    for name, text in ((args.json, lambda: json.dumps(report, indent=1)),
+                       (args.markdown, lambda: evaluate.markdown(report))):
+        if name:
+            path = pathlib.Path(name)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text() + "\n")
+            print(f"wrote {path}")
     return 0
 
 

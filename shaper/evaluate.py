@@ -1,13 +1,28 @@
-"""Held-out evaluation: the same fixed flights for a champion and two baselines.
+"""Held-out evaluation: whole episodes, the same for a champion and the baselines.
 
 The rules draw each episode's launches up front from its key (flight n takes launch n of the
 pool), so agents that meet the same episode keys meet the same flights whatever they do. Here
-E held-out episodes are flown by every policy in one batch (champion, R random genomes, a still
-arm and, with the "intercept" observation, a scripted interceptor), each run long enough that
-every agent completes its first K flights, and exactly those K flights are counted (E * K = N;
-the last episode may count fewer). Each flight's outcome and its arm contacts are read off the
-per-step event trace: a flight ends at the step where one outcome event fires, and the arm
-contacts since the previous end belong to it.
+E held-out episodes are flown by every policy in one batch (champions, R random genomes, a
+still arm and, with the "intercept" observation, a scripted interceptor), each exactly as long
+as an episode of training (the champion's RunConfig.episode_steps; PAPER_EPISODE_STEPS for the
+paper's 60 s). Every flight that ends within the episode counts; the one still in the air at
+its end does not. Half the episodes have the cannon on the left, half on the right (each half
+flown with the rules' cannon_side fixed).
+
+How many episodes: enough that the *expected* number of completed flights per agent is at
+least `flights` (EXPECTED_FLIGHT_STEPS a flight, a conservative guess), fixed before anything
+is flown. Not "fly until N flights": that would make the episodes, and so every policy's
+numbers, depend on which other policies share the batch, and evaluate.py and results.py
+would fly different flights. Each policy's report says how many flights it completed.
+
+Each flight's outcome and its arm contacts are read off the per-step event trace: a flight
+ends at the step where one outcome event fires, and the arm contacts since the previous end
+belong to it. Its launch (shape, aim, speed) is the rules' own pool, drawn again from the
+episode's key (rules.reset_episode, rules.flight_launch), and checked against the trace.
+
+Every share comes with its 95 % Wilson interval, over all flights and per slice (cannon side,
+cannon height and launch speed in thirds of their ranges, shape, flight index in the episode);
+two policies are compared by McNemar's mid-p test on the flights both completed.
 
 Held-out keys are split from fold_in(key(seed), HELD_OUT_TAG). Training's episode keys are split
 from split(fold_in(key(seed), generation))[1], a key made by split, never by fold_in alone, so
@@ -18,6 +33,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +43,7 @@ import numpy as np
 from shaper import policy as policy_lib
 from shaper import rules
 from shaper import scene as scene_lib
+from shaper import stats
 from shaper.sim import episode as episode_lib
 
 HELD_OUT_TAG = 0x48454C44  # "HELD"
@@ -33,48 +51,69 @@ BACKENDS = ("cpu", "mjx")
 # Baselines flown beside the champions: random networks, a still arm and, where the observation
 # has the inputs it needs, the scripted interceptor (policy.Interceptor).
 BASELINES = ("random", "still", "interceptor")
-# A flight ends in one of the rules' outcomes, or "nan" where the physics blew up (that flight
-# and the episode's remaining ones are never flown).
+# A flight ends in one of the rules' outcomes, or "nan" where the physics blew up (the
+# episode's later flights are then never flown).
 ENDS = rules.OUTCOMES + ("nan",)
 _END_EVENTS = np.array([rules.EVENTS.index(e) for e in ENDS])
 _ARM = rules.EVENTS.index("arm_contact")
-# First try at the episode length: one timeout plus ~1.7 s per other flight (most flights end
-# within 1.5 s). Episodes that fall short are flown again, twice as long each time, up to the
-# length that guarantees K flights (K timeouts).
-_SPARE_STEPS_PER_FLIGHT = 200
+PAPER_EPISODE_STEPS = 60 * scene_lib.CONTROL_HZ     # the paper's 60 s episodes: 7,200 steps
+# For sizing the evaluation: control steps a completed flight is expected to take. A still arm
+# and random networks complete 5.8-7.5 flights per 10 s episode (1.3-1.7 s a flight, the
+# unfinished last one included); 2 s leaves room for policies that keep polygons up longer.
+EXPECTED_FLIGHT_STEPS = 2 * scene_lib.CONTROL_HZ
+# Cannon sides, each flown by half the episodes: a cannon on the left fires right.
+SIDES = ("left", "right")
+# Flight index groups of the episode (1-based, inclusive; None: no upper end). The first flight
+# starts with the arm at rest, hanging down; later ones find it where the last one left it.
+FLIGHT_INDEX_GROUPS = ((1, 1), (2, 5), (6, 20), (21, None))
+SLICE_FAMILIES = ("cannon_side", "cannon_height", "launch_speed", "shape", "flight_index")
+# The outcome the paired comparisons test: the one the arm is there to prevent.
+COMPARED = "target_wall"
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """Settings of a held-out evaluation."""
 
-    flights: int = 1000              # N: flights counted per policy (per random genome)
+    flights: int = 5000              # N: completed flights aimed at per agent (sets the episodes)
+    episode_steps: int | None = None  # control steps an episode; None: the champion's training's
     seed: int = 0
-    flights_per_episode: int = 5     # K: the first K flights of each episode are counted
-    random_genomes: int = 8          # the random baseline averages this many seeded genomes
-    episodes_per_run: int = 20       # episodes per backend call: bounds the per-step trace's memory
+    random_genomes: int = 8          # the random baseline pools this many seeded genomes
+    # Episodes per backend call: the per-step trace holds agents x episodes x steps rows
+    # (about 70 bytes each: 60 MB for 12 agents x 10 episodes x 7,200 steps).
+    episodes_per_run: int = 10
     backend: str = "cpu"
     threads: int | None = None       # cpu backend; None: all cores
     scripted: bool = True            # fly the scripted interceptor too, where the inputs allow
 
     def __post_init__(self):
-        for name in ("flights", "flights_per_episode", "episodes_per_run"):
+        for name in ("flights", "episodes_per_run"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name}={getattr(self, name)!r}: must be an integer >= 1")
+        if self.episode_steps is not None and not (
+                isinstance(self.episode_steps, int) and self.episode_steps >= 1):
+            raise ValueError(f"episode_steps={self.episode_steps!r}: must be an integer >= 1, "
+                             "or None for the champion's training length")
         if not (isinstance(self.random_genomes, int) and self.random_genomes >= 0):
             raise ValueError(f"random_genomes={self.random_genomes!r}: must be an integer >= 0 "
                              "(0: no random baseline)")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend={self.backend!r}: choose one of {BACKENDS}")
 
-    @property
-    def episodes(self) -> int:
-        return -(-self.flights // self.flights_per_episode)
+    def steps(self, trained_steps: int) -> int:
+        """The episode length: episode_steps, or else the champion's `trained_steps`."""
+        return self.episode_steps or int(trained_steps)
+
+    def episodes(self, steps: int) -> int:
+        """Episodes of `steps` control steps whose expected completed flights reach `flights`,
+        rounded up to an even number (half per cannon side)."""
+        per_episode = steps / EXPECTED_FLIGHT_STEPS
+        return 2 * math.ceil(self.flights / per_episode / 2)
 
 
 # ------------------------------------------------------------------------------ building blocks
 
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=8)  # two cannon sides at two physics steps, and spares
 def cached_backend(name: str, physics: scene_lib.Physics, rules_config: rules.RulesConfig,
                    threads: int | None = None):
     """One backend per setting, reused: its jitted steps are compiled for the instance."""
@@ -133,14 +172,16 @@ def random_genomes(policy_config: policy_lib.PolicyConfig, seed: int, count: int
     return np.asarray(policy_lib.init_population(policy_config, key, count))
 
 
-def split_flights(events, flights: int):
-    """The first `flights` flights of each simulation, from a per-step event trace.
+def split_flights(events, flights: int | None = None):
+    """The completed flights of each simulation, from a per-step event trace.
 
-    events: (..., T, len(EVENTS)) int. Returns a dict of (..., flights) arrays:
-      end:      int index into ENDS, -1 where the flight did not end within T steps
+    events: (..., T, len(EVENTS)) int. flights: slots per simulation (None: as many as the
+    simulation with most completed flights has, at least 1). Returns a dict of
+    (..., flights) arrays:
+      end:      int index into ENDS, -1 where no flight ended (not within T steps, or never
+                flown after a "nan" end: the blown-up simulation is dead)
       contacts: arm contacts of the flight
-      step:     the control step the flight ended at (-1: not ended)
-    After a "nan" end the simulation is dead: its remaining flights are "nan" too."""
+      step:     the control step the flight ended at (-1: not ended)"""
     events = np.asarray(events)
     lead, steps = events.shape[:-2], events.shape[-2]
     ends = events[..., _END_EVENTS]                      # (..., T, len(ENDS))
@@ -149,116 +190,206 @@ def split_flights(events, flights: int):
         raise RuntimeError("a control step ended a flight in more than one way")
     end_kind = np.where(per_step > 0, ends.argmax(-1), -1).reshape(-1, steps)
     cum_contacts = np.cumsum(events[..., _ARM], axis=-1).reshape(-1, steps)
+    if flights is None:
+        flights = max(1, int((end_kind >= 0).sum(-1).max(initial=0)))
     out = {k: np.full((end_kind.shape[0], flights), -1, np.int64) for k in ("end", "step")}
     out["contacts"] = np.zeros((end_kind.shape[0], flights), np.int64)
-    nan = ENDS.index("nan")
     for i in range(end_kind.shape[0]):
         at = np.flatnonzero(end_kind[i] >= 0)[:flights]
         n = len(at)
         out["end"][i, :n] = end_kind[i, at]
         out["step"][i, :n] = at
         out["contacts"][i, :n] = np.diff(np.r_[0, cum_contacts[i, at]])
-        if n and end_kind[i, at[-1]] == nan:
-            out["end"][i, n:] = nan
     return {k: v.reshape(lead + (flights,)) for k, v in out.items()}
+
+
+@functools.lru_cache(maxsize=8)
+def _episode_starts(rules_config: rules.RulesConfig):
+    """jit(keys (n,) -> (Episode, pool)) of the rules' reset, batched over episodes."""
+    def start(consts, keys):
+        episode, pool, _, _ = jax.vmap(lambda k: rules.reset_episode(rules_config, consts, k))(keys)
+        return episode, pool
+    return jax.jit(start)
+
+
+def flight_launches(rules_config: rules.RulesConfig, consts: rules.Consts, keys, flights: int):
+    """What the rules launch in each episode: the cannon's side and height (n,) and the launch
+    of each of the first `flights` flights (a Launch of numpy arrays (n, flights)), drawn again
+    from the episode keys (n,) as every backend draws them."""
+    episode, pool = jax.tree.map(np.asarray, _episode_starts(rules_config)(consts, keys))
+    per_episode = [rules.flight_launch(rules_config, jax.tree.map(lambda x: x[i], pool),
+                                       np.arange(flights)) for i in range(len(keys))]
+    launch = jax.tree.map(lambda *x: np.stack(x), *per_episode)
+    return episode.fires_right, episode.cannon_pos[:, 1], launch
+
+
+def outcome_summary(ends) -> dict:
+    """Flights, the share of each of ENDS and its 95 % Wilson interval, of ends (N,) (indices
+    into ENDS). No flights: shares None, intervals [0, 1]."""
+    ends = np.asarray(ends).reshape(-1)
+    n = len(ends)
+    counts = {e: int(np.sum(ends == i)) for i, e in enumerate(ENDS)}
+    return {"flights": n,
+            "outcomes": {e: (k / n if n else None) for e, k in counts.items()},
+            "intervals": {e: list(stats.wilson_interval(k, n)) for e, k in counts.items()}}
+
+
+def _thirds(values, bounds, unit: str):
+    """(labels (3,), codes of `values` 0..2): thirds of the range `bounds` (lo, hi)."""
+    lo, hi = bounds
+    edges = lo + (hi - lo) * np.array([0.0, 1 / 3, 2 / 3, 1.0])
+    labels = tuple(f"{a:.2f}..{b:.2f} {unit}" for a, b in zip(edges[:-1], edges[1:]))
+    # A degenerate range (lo == hi) puts everything in the first third.
+    codes = np.clip(np.searchsorted(edges[1:-1], values, side="right"), 0, 2) if hi > lo else \
+        np.zeros(np.shape(values), int)
+    return labels, codes
+
+
+def flight_index_labels() -> tuple:
+    return tuple(f"{a}" if a == b else (f"{a}+" if b is None else f"{a}-{b}")
+                 for a, b in FLIGHT_INDEX_GROUPS)
 
 
 # ------------------------------------------------------------------------------ the evaluation
 
 @dataclasses.dataclass
 class Evaluation:
-    """Per-flight results of every agent: arrays (A, E, K) over agents, episodes and flights.
+    """Per-flight results of every agent over A agents, E episodes and F flight slots (the
+    most flights any agent completed in an episode).
 
     agents: the policy name of each agent row (random genomes share "random")."""
 
-    config: EvalConfig
+    config: EvalConfig        # episode_steps resolved
     agents: list
-    end: np.ndarray           # index into ENDS
-    contacts: np.ndarray      # arm contacts
-    shape: np.ndarray         # the launch each agent met: shape index
-    aim: np.ndarray           # and launch angle, radians
-    counted: np.ndarray       # (E, K) bool: the flight is one of the N counted
+    end: np.ndarray           # (A, E, F) index into ENDS; -1: no flight ended in this slot
+    contacts: np.ndarray      # (A, E, F) arm contacts of the flight
+    shape: np.ndarray         # (E, F) the launch of flight f of episode e: shape index,
+    aim: np.ndarray           # (E, F) direction, radians,
+    speed: np.ndarray         # (E, F) and speed, m/s (the same for every agent)
     fires_right: np.ndarray   # (E,) the cannon stood on the left
-    cannon_height: np.ndarray  # (E,)
+    cannon_height: np.ndarray  # (E,) m
     physics: scene_lib.Physics
+    rules_config: rules.RulesConfig
     shapes: tuple
     checkpoint: str | None = None
 
-    def policy_stats(self, name: str) -> dict:
-        """Outcome shares, arm contacts per flight and mean score per flight under each table,
-        over the counted flights of every agent of `name`."""
+    @property
+    def completed(self) -> np.ndarray:
+        """(A, E, F) bool: the agent completed this flight (it counts)."""
+        return self.end >= 0
+
+    def rows(self, name: str) -> list:
         rows = [i for i, a in enumerate(self.agents) if a == name]
-        end = self.end[rows][:, self.counted]           # (agents, N)
-        contacts = self.contacts[rows][:, self.counted]
-        flights = end.size
-        shares = {e: float(np.sum(end == i) / flights) for i, e in enumerate(ENDS)}
+        if not rows:
+            raise KeyError(f"no policy {name!r}: the evaluation has {list(dict.fromkeys(self.agents))}")
+        return rows
+
+    def slice_codes(self) -> dict:
+        """{family: (labels, codes (E, F) int index into labels)} for SLICE_FAMILIES."""
+        E, F = self.shape.shape
+        per_episode = lambda x: np.broadcast_to(np.asarray(x)[:, None], (E, F))
+        rc = self.rules_config
+        index = np.arange(1, F + 1)
+        group = np.zeros(F, int)
+        for g, (lo, _) in enumerate(FLIGHT_INDEX_GROUPS):
+            group[index >= lo] = g
+        return {
+            "cannon_side": (SIDES, per_episode(np.where(self.fires_right, 0, 1))),
+            "cannon_height": _thirds(per_episode(self.cannon_height), rc.cannon_height, "m"),
+            "launch_speed": _thirds(self.speed, rc.speed, "m/s"),
+            "shape": (tuple(self.shapes), self.shape),
+            "flight_index": (flight_index_labels(), np.broadcast_to(group, (E, F))),
+        }
+
+    def policy_stats(self, name: str) -> dict:
+        """Over the completed flights of every agent of `name` (pooled): flights, outcome
+        shares with 95 % intervals, arm contacts and mean score per flight under each table,
+        and the same shares per slice of the flights."""
+        rows = self.rows(name)
+        end, done = self.end[rows], self.completed[rows]            # (agents, E, F)
+        summary = outcome_summary(end[done])
+        flights = summary["flights"]
         counts = np.zeros(len(rules.EVENTS))
         for i, e in enumerate(ENDS):
-            counts[rules.EVENTS.index(e)] = np.sum(end == i)
-        counts[_ARM] = contacts.sum()
-        scores = {t: float(counts @ rules.table_weights(t) / flights) for t in rules.TABLES}
-        # The first flight of an episode starts with the arm at rest, hanging down; later ones
-        # find it wherever the last flight left it.
-        target = self.end[rows] == ENDS.index("target_wall")           # (agents, E, K)
-        by_flight = [float(target[:, self.counted[:, k], k].mean())
-                     for k in range(self.counted.shape[1]) if self.counted[:, k].any()]
-        return {"agents": len(rows), "outcomes": shares,
-                "arm_contacts_per_flight": float(contacts.sum() / flights), "mean_score": scores,
-                "target_wall_by_flight": by_flight}
+            counts[rules.EVENTS.index(e)] = np.sum(end[done] == i)
+        counts[_ARM] = self.contacts[rows][done].sum()
+        per_flight = lambda x: float(x / flights) if flights else None
+        slices = {family: [dict(slice=label, **outcome_summary(end[done & (codes == i)]))
+                           for i, label in enumerate(labels)]
+                  for family, (labels, codes) in self.slice_codes().items()}
+        return {"agents": len(rows), **summary,
+                "arm_contacts_per_flight": per_flight(counts[_ARM]),
+                "mean_score": {t: per_flight(counts @ rules.table_weights(t)) for t in rules.TABLES},
+                "slices": slices}
 
-    def launch_of_flight(self):
-        """(shape, aim), each (E, K): the launch of each flight, read from an agent that flew it;
-        raises RuntimeError unless every agent that flew a counted flight met that launch."""
-        flown = self.end != ENDS.index("nan")
-        who = np.argmax(flown, axis=0)                      # (E, K) the first agent that flew it
-        pick = lambda x: np.take_along_axis(x, who[None], axis=0)[0]
-        shape, aim = pick(self.shape), pick(self.aim)
-        same = (self.shape == shape) & np.isclose(self.aim, aim)
-        if not (same | ~flown)[:, self.counted].all():
-            raise RuntimeError("agents met different launches in the same held-out flight")
-        return shape, aim
+    def compare(self, a: str, b: str, outcome: str = COMPARED) -> dict:
+        """McNemar's mid-p test of policies `a` and `b` on `outcome`, on the flights both
+        completed. A policy of several agents (the random genomes) is tested agent against
+        agent and the weakest result (largest p) is kept: the claim must hold against each."""
+        k = ENDS.index(outcome)
+        tests = []
+        for i, j in itertools.product(self.rows(a), self.rows(b)):
+            both = self.completed[i] & self.completed[j]
+            tests.append(stats.paired_test(self.end[i][both] == k, self.end[j][both] == k))
+        worst = max(tests, key=lambda t: t["p_value"])
+        fewer = None
+        if worst["significant"]:
+            fewer = a if worst["share_a"] < worst["share_b"] else b
+        return {"a": a, "b": b, "outcome": outcome, "tests": len(tests), **worst,
+                "fewer": fewer}
+
+    def comparisons(self, outcome: str = COMPARED) -> list:
+        """`compare` of every pair of policies, in the report's order."""
+        names = list(dict.fromkeys(self.agents))
+        return [self.compare(a, b, outcome) for a, b in itertools.combinations(names, 2)]
 
     def launches(self) -> dict:
-        """What the counted flights were: sides, shapes, angle and height ranges."""
-        shape, aim = self.launch_of_flight()
-        shape, aim = shape[self.counted], np.rad2deg(aim[self.counted])
-        right = np.broadcast_to(self.fires_right[:, None], self.counted.shape)[self.counted]
+        """What the flights completed by any agent were: sides, shapes, angle, speed and
+        height ranges."""
+        flown = self.completed.any(axis=0)                          # (E, F)
+        E, F = flown.shape
+        right = np.broadcast_to(self.fires_right[:, None], (E, F))[flown]
+        aim = np.rad2deg(self.aim[flown])
         # Elevation above horizontal, whichever way the cannon fires.
-        elevation = np.where(right, aim, 180.0 - aim)
-        elevation = (elevation + 180.0) % 360.0 - 180.0
-        return {"fires_right": float(right.mean()),
+        elevation = (np.where(right, aim, 180.0 - aim) + 180.0) % 360.0 - 180.0
+        shape, speed = self.shape[flown], self.speed[flown]
+        span = lambda x: [float(x.min()), float(x.max())] if x.size else None
+        return {"flights": int(flown.sum()), "fires_right": float(right.mean()) if right.size else 0.0,
                 "shapes": {s: int(np.sum(shape == i)) for i, s in enumerate(self.shapes)},
-                "elevation_deg": [float(elevation.min()), float(elevation.max())],
-                "cannon_height": [float(self.cannon_height.min()), float(self.cannon_height.max())]}
+                "elevation_deg": span(elevation), "speed": span(speed),
+                "cannon_height": span(self.cannon_height)}
 
     def to_json(self) -> dict:
         names = list(dict.fromkeys(self.agents))   # champions first, then the baselines
         c = self.config
-        return {"flights": int(self.counted.sum()), "seed": c.seed,
-                "episodes": int(self.counted.shape[0]), "flights_per_episode": c.flights_per_episode,
-                "checkpoint": self.checkpoint, "backend": c.backend,
-                "physics": dataclasses.asdict(self.physics),
+        return {"flights_aimed": c.flights, "seed": c.seed, "episodes": int(self.end.shape[1]),
+                "episode_steps": c.episode_steps, "checkpoint": self.checkpoint,
+                "backend": c.backend, "physics": dataclasses.asdict(self.physics),
                 "launches": self.launches(),
-                "policies": {p: self.policy_stats(p) for p in names}}
+                "slices": {f: list(labels) for f, (labels, _) in self.slice_codes().items()},
+                "policies": {p: self.policy_stats(p) for p in names},
+                "comparisons": self.comparisons()}
 
 
 def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | None = None,
              rules_config: rules.RulesConfig | None = None,
              policy_config: policy_lib.PolicyConfig | None = None,
              checkpoint: str | None = None, log=None, champions: dict | None = None) -> Evaluation:
-    """Fly the held-out flights with `champion` (a genome (G,), or None), `config.random_genomes`
+    """Fly the held-out episodes with `champion` (a genome (G,), or None), `config.random_genomes`
     random genomes and a still arm, all in the same batches.
 
     champions: instead of `champion`, several named genomes {name: (G,)} (a sweep's champions,
     which share one network), each reported under its name.
     physics / rules_config / policy_config: the scene, rules and network (default: RunConfig's
-    defaults; pass the champion's own). log: called with progress lines, if given."""
+    defaults; pass the champion's own). config.episode_steps None: RunConfig's default length
+    (evaluate_checkpoint and report.evaluate_runs pass the champion's). log: called with
+    progress lines, if given."""
     from shaper.run import RunConfig
     defaults = RunConfig()
     physics = physics or defaults.physics()
     rules_config = rules_config or defaults.rules_config()
     policy_config = policy_config or defaults.policy_config()
-    backend = cached_backend(config.backend, physics, rules_config, config.threads)
+    config = dataclasses.replace(config, episode_steps=config.steps(defaults.episode_steps))
     policy = mixed_policy(policy_config, rules_config)
 
     if champion is not None and champions:
@@ -280,96 +411,195 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
               "still": jnp.asarray(np.array(agents) == "still"),
               "scripted": jnp.asarray(np.array(agents) == "interceptor")}
 
-    K, E = config.flights_per_episode, config.episodes
+    steps, E = config.episode_steps, config.episodes(config.episode_steps)
     keys = held_out_keys(config.seed, E)
     table = rules.table_weights("all")  # the trace's events do not depend on it
-    longest = K * rules_config.timeout_steps
-    first_try = min(longest, rules_config.timeout_steps + (K - 1) * _SPARE_STEPS_PER_FLIGHT)
-    chunk = min(config.episodes_per_run, E)
-
-    A = len(agents)
-    out = {"end": np.full((A, E, K), -1), "contacts": np.zeros((A, E, K), np.int64),
-           "shape": np.zeros((A, E, K), np.int64), "aim": np.zeros((A, E, K))}
-    fires_right, height = np.zeros(E, bool), np.zeros(E)
-    todo, steps = np.arange(E), first_try
-    while len(todo):
-        for at in range(0, len(todo), chunk):
-            episodes = todo[at: at + chunk]
+    chunks = []   # per backend call: (episodes, flights dict, fires_right, height, launch)
+    for side, episodes in zip(SIDES, np.split(np.arange(E), 2)):
+        side_rules = dataclasses.replace(rules_config, cannon_side=side)
+        backend = cached_backend(config.backend, physics, side_rules, config.threads)
+        consts = rules.make_consts(backend.scene)
+        chunk = min(config.episodes_per_run, len(episodes))
+        for at in range(0, len(episodes), chunk):
+            these = episodes[at: at + chunk]
+            n = len(these)
             # Pad to the chunk size with repeats: one batch shape, one compile.
-            padded = np.resize(episodes, chunk)
-            _, trace = backend.run(policy, params, keys[padded], table, steps, record=True)
-            n = len(episodes)
-            flights = split_flights(trace["events"][:, :n], K)
-            # The launch in play during the step a flight ended (shape/aim are recorded after
-            # any relaunch, so the previous step's).
-            step = np.maximum(flights["step"] - 1, 0)
-            take = lambda x: np.take_along_axis(x[:, :n], step, axis=2)
-            for name, value in (("end", flights["end"]), ("contacts", flights["contacts"]),
-                                ("shape", take(trace["shape"])), ("aim", take(trace["aim"]))):
-                out[name][:, episodes] = value
-            fires_right[episodes] = trace["placement"].cannon_pos[:n, 0] < 0
-            height[episodes] = trace["placement"].cannon_pos[:n, 2]
+            _, trace = backend.run(policy, params, keys[np.resize(these, chunk)], table, steps,
+                                   record=True)
+            flights = split_flights(trace["events"][:, :n])          # (A, n, F)
+            fires_right, height, launch = flight_launches(side_rules, consts, keys[these],
+                                                          flights["end"].shape[-1])
+            _check_launches(trace, n, flights, fires_right, height, launch)
+            chunks.append((these, flights, fires_right, height, launch))
             if log:
-                log(f"  episodes {episodes[0]}..{episodes[-1]} of {E}, {steps} steps")
-        short = (out["end"] < 0).any(axis=(0, 2))
-        if steps >= longest and short.any():
-            raise RuntimeError(f"{int(short.sum())} episodes completed fewer than {K} flights "
-                               f"in {steps} steps, which K timeouts guarantee")
-        todo, steps = np.flatnonzero(short), min(longest, 2 * steps)
-        if len(todo) and log:
-            log(f"  {len(todo)} episodes ended fewer than {K} flights: flying them {steps} steps")
+                log(f"  episodes {these[0]}..{these[-1]} of {E} (cannon {side}), {steps} steps")
 
-    counted = np.arange(E * K).reshape(E, K) < config.flights
-    result = Evaluation(config=config, agents=agents, counted=counted, fires_right=fires_right,
-                        cannon_height=height, physics=physics, shapes=backend.scene.shapes,
-                        checkpoint=checkpoint, **out)
-    result.launch_of_flight()  # every policy faced the same flights
-    return result
+    A, F = len(agents), max(f["end"].shape[-1] for _, f, *_ in chunks)
+    out = {"end": np.full((A, E, F), -1), "contacts": np.zeros((A, E, F), np.int64)}
+    launch_out = {k: np.zeros((E, F), dtype) for k, dtype in
+                  (("shape", np.int64), ("aim", np.float64), ("speed", np.float64))}
+    fires_right, height = np.zeros(E, bool), np.zeros(E)
+    for these, flights, right, h, launch in chunks:
+        f = flights["end"].shape[-1]
+        out["end"][:, these, :f] = flights["end"]
+        out["contacts"][:, these, :f] = flights["contacts"]
+        fires_right[these], height[these] = right, h
+        # Slots beyond this chunk's most flights stay unflown; their launches are not needed.
+        for k, x in (("shape", launch.shape), ("aim", launch.angle), ("speed", launch.speed)):
+            launch_out[k][these, :f] = x
+    return Evaluation(config=config, agents=agents, fires_right=fires_right,
+                      cannon_height=height, physics=physics, rules_config=rules_config,
+                      shapes=backend.scene.shapes, checkpoint=checkpoint, **out, **launch_out)
+
+
+def _check_launches(trace, n: int, flights: dict, fires_right, height, launch):
+    """Raise RuntimeError unless the backend flew what the rules' redrawn pool says: the
+    cannon's place, and each completed flight's shape and aim (the trace records them after
+    any relaunch, so the launch of a flight ending at step s is the one recorded at s - 1)."""
+    placed = trace["placement"].cannon_pos[:n]
+    if not (np.array_equal(placed[:, 0] < 0, fires_right) and np.allclose(placed[:, 2], height)):
+        raise RuntimeError("the backend placed the cannon elsewhere than the rules' reset")
+    step = flights["step"]
+    seen = (flights["end"] >= 0) & (step >= 1)
+    at = np.maximum(step - 1, 0)
+    shape = np.take_along_axis(np.asarray(trace["shape"])[:, :n], at, axis=2)
+    aim = np.take_along_axis(np.asarray(trace["aim"])[:, :n], at, axis=2)
+    same = (shape == launch.shape[None]) & np.isclose(aim, launch.angle[None], atol=1e-5)
+    if not (same | ~seen).all():
+        raise RuntimeError("a flight's launch differs from the rules' pool for its episode key")
 
 
 def format_table(report: dict) -> str:
-    """The JSON report as a terminal table."""
+    """The JSON report as a terminal table: outcome shares, the target wall's 95 % interval,
+    contacts and scores per flight."""
     policies = report["policies"]
     tables = list(rules.TABLES)
-    head = (["policy"] + [e.replace("_wall", "").replace("_box", "") for e in ENDS]
-            + ["contacts"] + [f"score:{t}" for t in tables])
+    head = (["policy", "flights"] + [e.replace("_wall", "").replace("_box", "") for e in ENDS]
+            + ["target 95% CI", "contacts"] + [f"score:{t}" for t in tables])
     rows = []
     for name, p in policies.items():
         label = name if p["agents"] == 1 else f"{name} (x{p['agents']})"
-        rows.append([label] + [f"{100 * p['outcomes'][e]:.1f}%" for e in ENDS]
+        rows.append([label, str(p["flights"])] + [_percent(p["outcomes"][e]) for e in ENDS]
+                    + [_interval(p["intervals"][COMPARED])]
                     + [f"{p['arm_contacts_per_flight']:.2f}"]
                     + [f"{p['mean_score'][t]:.1f}" for t in tables])
-    widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
-    line = lambda r: "  ".join(c.ljust(w) if i == 0 else c.rjust(w)
-                               for i, (c, w) in enumerate(zip(r, widths)))
     l = report["launches"]
     shapes = ", ".join(f"{k} {v}" for k, v in l["shapes"].items())
     ph = report["physics"]
-    notes = [f"{report['flights']} held-out flights per agent ({report['episodes']} episodes x "
-             f"{report['flights_per_episode']}), seed {report['seed']}, {ph['substeps']} substeps, "
-             f"backend {report['backend']}",
+    notes = [f"held-out episodes: {report['episodes']} of {report['episode_steps']} steps "
+             f"(half per cannon side), aimed at {report['flights_aimed']} completed flights per "
+             f"agent; seed {report['seed']}, {ph['substeps']} substeps, backend {report['backend']}",
              f"launches: {100 * l['fires_right']:.0f}% firing right; {shapes}; elevation "
-             f"{l['elevation_deg'][0]:.0f}..{l['elevation_deg'][1]:.0f} deg; cannon height "
-             f"{l['cannon_height'][0]:.2f}..{l['cannon_height'][1]:.2f} m",
-             "outcome shares per flight; contacts: arm contacts per flight; score: mean points per "
-             "flight under each table", ""]
-    return "\n".join(notes + [line(head)] + [line(r) for r in rows])
+             f"{_span(l['elevation_deg'], '.0f')} deg; speed {_span(l['speed'], '.1f')} m/s; "
+             f"cannon height {_span(l['cannon_height'], '.2f')} m",
+             "outcome shares of completed flights (a random baseline pools its agents); "
+             "contacts: arm contacts per flight; score: mean points per flight under each table",
+             ""]
+    return "\n".join(notes + _columns(head, rows))
+
+
+def format_slices(report: dict, outcome: str = COMPARED) -> str:
+    """Per slice family, a table of `outcome`'s share [95 % interval] (flights) per policy."""
+    names = list(report["policies"])
+    lines = []
+    for family, labels in report["slices"].items():
+        head = [f"{outcome} by {family}"] + names
+        rows = [[label] + [_cell(report["policies"][p]["slices"][family][i], outcome) for p in names]
+                for i, label in enumerate(labels)]
+        lines += _columns(head, rows) + [""]
+    return "\n".join(lines)
+
+
+def format_comparisons(report: dict) -> str:
+    """One line per pair of policies: their shares of the compared outcome and McNemar's p."""
+    lines = [f"paired tests (McNemar mid-p, the flights both completed) on the {COMPARED} share; "
+             f"significant: p < {stats.ALPHA} for that one comparison"]
+    for c in report["comparisons"]:
+        verdict = (f"{c['fewer']} fewer" if c["significant"] else "no significant difference")
+        lines.append(f"  {c['a']} {_percent(c['share_a'])} vs {c['b']} {_percent(c['share_b'])} "
+                     f"on {c['flights']} flights: p = {c['p_value']:.2g}, {verdict}"
+                     + (f" (weakest of {c['tests']} agent pairs)" if c["tests"] > 1 else ""))
+    return "\n".join(lines)
+
+
+def markdown(report: dict) -> str:
+    """The report as markdown: every policy's outcome shares with 95 % intervals, a table per
+    slice family, and the paired comparisons."""
+    names = list(report["policies"])
+    ends = [e for e in ENDS if e != "nan" or any(report["policies"][p]["outcomes"]["nan"]
+                                                 for p in names)]
+    md_row = lambda cells: "| " + " | ".join(cells) + " |"
+    head = lambda first: [md_row(first + ["flights"] + ends),
+                          md_row(["---"] * len(first) + ["---:"] * (1 + len(ends)))]
+    share = lambda s, e: (f"{_percent(s['outcomes'][e])} ({_interval(s['intervals'][e])})"
+                          if s["flights"] else "-")
+    lines = [f"Held-out flights: {report['episodes']} episodes of {report['episode_steps']} "
+             f"control steps, {report['physics']['substeps']} substeps, seed {report['seed']}; "
+             "each share with its 95 % Wilson interval.", ""] + head(["policy"])
+    for p in names:
+        s = report["policies"][p]
+        lines.append(md_row([p, str(s["flights"])] + [share(s, e) for e in ends]))
+    for family, labels in report["slices"].items():
+        lines += ["", f"By {family.replace('_', ' ')}:", ""] + head([family, "policy"])
+        for i, label in enumerate(labels):
+            for p in names:
+                s = report["policies"][p]["slices"][family][i]
+                lines.append(md_row([label, p, str(s["flights"])] + [share(s, e) for e in ends]))
+    lines += ["", f"Paired tests on the {COMPARED} share (McNemar mid-p on the flights both "
+              f"completed; significant at {stats.ALPHA} per comparison):", "",
+              md_row(["a", "b", "flights", "a", "b", "p", "fewer"]),
+              md_row(["---", "---"] + ["---:"] * 4 + ["---"])]
+    for c in report["comparisons"]:
+        lines.append(md_row([c["a"], c["b"], str(c["flights"]), _percent(c["share_a"]),
+                             _percent(c["share_b"]), f"{c['p_value']:.2g}",
+                             c["fewer"] or "not significant"]))
+    return "\n".join(lines)
 
 
 def missing_coverage(report: dict) -> list:
-    """What the held-out flights lack (a side, a shape): empty for any sizeable N."""
+    """What the held-out flights lack (a side, a shape), and the policies that completed
+    fewer flights than aimed at: empty for a sizeable evaluation."""
     l = report["launches"]
     gaps = [f"no flights from the {side} cannon" for side, share in
-            (("left", l["fires_right"]), ("right", 1 - l["fires_right"])) if share == 0]
+            (("right", l["fires_right"]), ("left", 1 - l["fires_right"])) if share == 0]
     gaps += [f"no {s} flights" for s, n in l["shapes"].items() if n == 0]
+    gaps += [f"{name} completed {p['flights']} flights per agent, fewer than the "
+             f"{report['flights_aimed']} aimed at" for name, p in report["policies"].items()
+             if p["flights"] < report["flights_aimed"] * p["agents"]]
     return gaps
 
+
+def _percent(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f}%"
+
+
+def _interval(bounds) -> str:
+    return f"{100 * bounds[0]:.1f}-{100 * bounds[1]:.1f}%"
+
+
+def _span(bounds, fmt: str) -> str:
+    return "-" if bounds is None else f"{bounds[0]:{fmt}}..{bounds[1]:{fmt}}"
+
+
+def _cell(summary: dict, outcome: str) -> str:
+    if not summary["flights"]:
+        return "- (0)"
+    return (f"{_percent(summary['outcomes'][outcome])} [{_interval(summary['intervals'][outcome])}] "
+            f"({summary['flights']})")
+
+
+def _columns(head, rows) -> list:
+    widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
+    line = lambda r: "  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                               for i, (c, w) in enumerate(zip(r, widths)))
+    return [line(head)] + [line(r) for r in rows]
 
 
 def evaluate_checkpoint(checkpoint, config: EvalConfig = EvalConfig(), substeps: int | None = None,
                         log=None) -> Evaluation:
     """Evaluate a checkpoint's champion (None: only the baselines) under its own RunConfig's
-    physics, rules and network; `substeps` overrides the physics step (a finer re-check)."""
+    physics, rules, network and episode length; `substeps` overrides the physics step (a
+    finer re-check), config.episode_steps the episode length."""
     from shaper.run import RunConfig, load_champion
     champion, run_config = None, RunConfig()
     if checkpoint is not None:
@@ -378,6 +608,7 @@ def evaluate_checkpoint(checkpoint, config: EvalConfig = EvalConfig(), substeps:
     physics = run_config.physics()
     if substeps is not None:
         physics = dataclasses.replace(physics, substeps=int(substeps))
+    config = dataclasses.replace(config, episode_steps=config.steps(run_config.episode_steps))
     return evaluate(config, champion, physics=physics, rules_config=run_config.rules_config(),
                     policy_config=run_config.policy_config(),
                     checkpoint=None if checkpoint is None else str(checkpoint), log=log)

@@ -313,6 +313,12 @@ def draw_launch(config: RulesConfig, consts: Consts, key, fires_right, cannon_po
                   position=start[pick], velocity=velocity[pick])
 
 
+def flight_launch(config: RulesConfig, pool: Launch, flight):
+    """The launch of flight number `flight` (0: the episode's first; an int or an (F,) array)
+    of an episode's `pool` (leading axis config.launch_pool): the pool is reused in turn."""
+    return jax.tree.map(lambda x: x[flight % config.launch_pool], pool)
+
+
 def aim_quat(angle):
     """mocap_quat that turns the cannon's barrel (local +x) to `angle` about the hinge axis -y."""
     return jnp.stack([jnp.cos(angle / 2), 0.0, -jnp.sin(angle / 2), 0.0])
@@ -547,7 +553,7 @@ def advance(config: RulesConfig, consts: Consts, table, episode: Episode, view: 
     alive = episode.alive & view.finite
     relaunch = ended | ~alive
     flight = episode.flight + ended.astype(jnp.int32)
-    new_launch = jax.tree.map(lambda x: x[flight % config.launch_pool], pool)
+    new_launch = flight_launch(config, pool, flight)
     relaunched = relaunch & alive
     events = events + jnp.asarray(_LAUNCHES_ONE_HOT) * relaunched.astype(jnp.int32)
     score = jnp.where(alive, episode.score + jnp.dot(events.astype(jnp.float32), table), NAN_SCORE)

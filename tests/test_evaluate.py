@@ -1,6 +1,5 @@
 """shaper.evaluate and scripts/evaluate.py: held-out flights, the same for every policy."""
 
-import dataclasses
 import json
 import pathlib
 import sys
@@ -16,7 +15,9 @@ from shaper.run import RunConfig, Trainer
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
 import evaluate as evaluate_script  # noqa: E402
 
-SMALL = dict(flights=60, random_genomes=2)  # 12 episodes x 5 flights; one compile for the file
+# 6 episodes of 2 s (3 per cannon side, one backend call each): one compile per side for the file.
+SMALL = dict(flights=6, episode_steps=240, random_genomes=2)
+SMALL_ARGS = ["--flights", "6", "--episode-steps", "240", "--random-genomes", "2"]
 
 
 def a_genome():
@@ -41,57 +42,95 @@ def test_split_flights_reads_outcomes_and_contacts():
                        (5, "arm_contact"), (6, "cannon"), (6, "arm_contact"), (8, "nan")):
         events[0, step, E[name]] = 1
     f = evaluate.split_flights(events, 4)
-    ends = [evaluate.ENDS[i] for i in f["end"][0]]
-    assert ends == ["target_wall", "cannon", "nan", "nan"]     # dead after the blow-up
+    ends = [evaluate.ENDS[i] if i >= 0 else None for i in f["end"][0]]
+    assert ends == ["target_wall", "cannon", "nan", None]      # dead after the blow-up
     assert f["contacts"][0].tolist() == [2, 2, 0, 0]           # contacts up to and at the end
     assert f["step"][0].tolist() == [3, 6, 8, -1]
-    unfinished = evaluate.split_flights(events[:, :5], 3)
-    assert unfinished["end"][0].tolist() == [rules.OUTCOMES.index("target_wall"), -1, -1]
+    # By default as many slots as the most flights any simulation completed.
+    assert evaluate.split_flights(events)["end"].shape == (1, 3)
+    # The flight still in the air at the episode's end is not counted.
+    unfinished = evaluate.split_flights(events[:, :5])
+    assert unfinished["end"][0].tolist() == [rules.OUTCOMES.index("target_wall")]
+
+
+def test_episodes_expect_the_flights_aimed_at():
+    config = evaluate.EvalConfig()
+    assert config.flights >= 5000
+    for steps in (1200, evaluate.PAPER_EPISODE_STEPS):
+        episodes = config.episodes(steps)
+        assert episodes % 2 == 0            # half per cannon side
+        assert episodes * steps / evaluate.EXPECTED_FLIGHT_STEPS >= config.flights
+        assert (episodes - 2) * steps / evaluate.EXPECTED_FLIGHT_STEPS < config.flights
+    assert config.steps(1200) == 1200 and evaluate.EvalConfig(episode_steps=7200).steps(1200) == 7200
 
 
 def test_script_report_and_json(checkpoint, tmp_path, capsys):
-    out = tmp_path / "eval.json"
-    argv = ["--checkpoint", str(checkpoint), "--flights", "60", "--random-genomes", "2",
-            "--json", str(out), "--quiet"]
+    out, md = tmp_path / "eval.json", tmp_path / "eval.md"
+    argv = ["--checkpoint", str(checkpoint), *SMALL_ARGS, "--json", str(out),
+            "--markdown", str(md), "--quiet"]
     assert evaluate_script.main(argv) == 0
     printed = capsys.readouterr().out
     assert "champion" in printed and "still" in printed and "score:all" in printed
+    assert "target_wall by flight_index" in printed and "McNemar" in printed
     report = json.loads(out.read_text())
-    assert report["flights"] == 60 and report["seed"] == 0
+    assert report["flights_aimed"] == 6 and report["seed"] == 0
+    assert report["episodes"] == 6 and report["episode_steps"] == 240
     assert set(report["policies"]) == {"champion", "random", "still"}
     for name, p in report["policies"].items():
+        assert p["flights"] > 0
         assert set(p["outcomes"]) == set(rules.OUTCOMES) | {"nan"}
         assert sum(p["outcomes"].values()) == pytest.approx(1.0)
+        for e, share in p["outcomes"].items():     # every share with its interval
+            lo, hi = p["intervals"][e]
+            assert 0 <= lo <= share <= hi <= 1
         assert p["arm_contacts_per_flight"] >= 0
         assert set(p["mean_score"]) == set(rules.TABLES)
         o = p["outcomes"]
         expected = (10 * p["arm_contacts_per_flight"] - 250 * o["target_wall"] + 50 * o["safe_wall"]
                     + 300 * o["goal_box"] + 250 * o["cannon"])
         assert p["mean_score"]["all"] == pytest.approx(expected)
+        # The slices of each family partition the policy's flights, outcome by outcome.
+        assert set(p["slices"]) == set(evaluate.SLICE_FAMILIES)
+        for family, rows in p["slices"].items():
+            assert [r["slice"] for r in rows] == report["slices"][family]
+            assert sum(r["flights"] for r in rows) == p["flights"]
+            for e in evaluate.ENDS:
+                assert sum(r["flights"] * (r["outcomes"][e] or 0) for r in rows) == \
+                    pytest.approx(p["flights"] * o[e])
+    assert report["slices"]["cannon_side"] == ["left", "right"]
+    assert report["slices"]["flight_index"] == ["1", "2-5", "6-20", "21+"]
     assert report["policies"]["random"]["agents"] == 2
     # The hanging arm deflects some flights; most still reach the target wall.
     assert report["policies"]["still"]["outcomes"]["target_wall"] > 0.5
     assert report["policies"]["still"]["outcomes"]["cannon"] == 0.0
     assert 0 < report["launches"]["fires_right"] < 1        # both cannon sides
+    pairs = {(c["a"], c["b"]) for c in report["comparisons"]}
+    assert pairs == {("champion", "random"), ("champion", "still"), ("random", "still")}
+    for c in report["comparisons"]:
+        assert 0 < c["p_value"] <= 1 and c["significant"] == (c["p_value"] < 0.05)
+        assert c["tests"] == (2 if "random" in (c["a"], c["b"]) else 1)
+    assert "| still |" in md.read_text() and "By flight index" in md.read_text()
 
 
-def test_same_seed_same_numbers_and_same_flights_for_everyone():
+def test_same_seed_same_numbers_and_same_flights_for_everyone(monkeypatch):
     genome = a_genome()
     first = evaluate.evaluate(evaluate.EvalConfig(**SMALL), genome)
     again = evaluate.evaluate(evaluate.EvalConfig(**SMALL), genome)
     assert first.to_json() == again.to_json()
     assert first.agents == ["champion", "random", "random", "still"]
-    # Every agent met the same launch in every counted flight...
-    for x in (first.shape, first.aim):
-        assert (x[:, first.counted] == x[:1, first.counted]).all()
-    # ...although they fared differently; and the check of that would catch a difference.
+    # Half the episodes per cannon side; the episodes are whole, so agents complete
+    # different numbers of flights of the same launches, and fare differently.
+    assert first.fires_right.tolist() == [True] * 3 + [False] * 3
     assert not (first.end == first.end[:1]).all()
-    tampered = dataclasses.replace(first, aim=first.aim.copy())
-    tampered.aim[1, 0, 0] += 0.1
-    with pytest.raises(RuntimeError, match="different launches"):
-        tampered.launch_of_flight()
+    assert (first.speed[first.completed.any(0)] >= rules.RulesConfig().speed[0]).all()
     other = evaluate.evaluate(evaluate.EvalConfig(seed=1, **SMALL), genome)
-    assert not np.allclose(other.aim[0], first.aim[0])
+    assert not np.allclose(other.aim[:, 0], first.aim[:, 0])
+    # Each flight's launch is checked against the trace: the check would catch a pool read
+    # one flight off.
+    real = rules.flight_launch
+    monkeypatch.setattr(rules, "flight_launch", lambda c, pool, f: real(c, pool, f + 1))
+    with pytest.raises(RuntimeError, match="rules' pool"):
+        evaluate.evaluate(evaluate.EvalConfig(**SMALL), genome)
 
 
 def test_held_out_keys_are_not_training_keys():
@@ -105,5 +144,9 @@ def test_held_out_keys_are_not_training_keys():
 
 def test_bad_settings_exit_2(tmp_path, capsys):
     assert evaluate_script.main(["--flights", "0"]) == 2
+    assert evaluate_script.main(["--episode-steps", "0"]) == 2
+    with pytest.raises(SystemExit):
+        evaluate_script.main(["--episode-steps", "long"])
+    assert evaluate_script.parse_args(["--episode-steps", "paper"]).episode_steps == 7200
     assert evaluate_script.main(["--checkpoint", str(tmp_path / "none")]) == 2
     assert "does not exist" in capsys.readouterr().err
