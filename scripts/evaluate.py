@@ -27,14 +27,12 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 
 def episode_steps(text: str) -> int:
-    """--episode-steps: an integer, or 'paper'."""
-    from shaper.evaluate import PAPER_EPISODE_STEPS
-    if text == "paper":
-        return PAPER_EPISODE_STEPS
+    """--episode-steps as argparse reads it (shaper.evaluate.parse_episode_steps)."""
+    from shaper.evaluate import parse_episode_steps
     try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give an integer or 'paper'") from None
+        return parse_episode_steps(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def parse_args(argv=None):

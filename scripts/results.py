@@ -4,11 +4,17 @@
     python scripts/results.py runs/fig8 --json results/fig8.json     # a sweep (sweep.json)
     python scripts/results.py runs/a runs/b --fine-substeps 8        # runs, or several sweeps
 
-All champions, 8 random genomes and a still arm fly the same held-out flights in one batch,
-once with the physics they trained under and once with `--fine-substeps` physics steps per
-control step (default: 4x the training's). Prints markdown tables: per group of seeds, the mean
-and [min-max] share of flights ending at the target wall, a safe wall, a neutral wall, the goal
-box or cannon, or timing out; then one row per run with its training wall-clock seconds.
+All champions, 8 random genomes and a still arm fly the same held-out flights in one batch:
+whole episodes as long as the runs' training episodes (or --episode-steps), half with the
+cannon on each side, enough that about --flights flights per agent complete; once with the
+physics they trained under and once with `--fine-substeps` physics steps per control step
+(default: 4x the training's). Prints markdown tables: per group of seeds, the mean and
+[min-max] share of flights ending at the target wall, a safe wall, a neutral wall, the goal
+box or cannon, or timing out; one row per run with its training wall-clock seconds; the
+largest change of any share at the finer step; and which policies (each champion, each
+baseline) differ significantly in their target-wall share on the same flights (McNemar's
+mid-p test, 5 % per comparison). --markdown adds every policy's shares with 95 % intervals
+and a table per slice (cannon side, height, launch speed, shape, flight index).
 """
 
 from __future__ import annotations
@@ -22,14 +28,27 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 
+def episode_steps(text: str) -> int:
+    """--episode-steps as argparse reads it (shaper.evaluate.parse_episode_steps)."""
+    from shaper.evaluate import parse_episode_steps
+    try:
+        return parse_episode_steps(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def parse_args(argv=None):
-    from shaper.evaluate import EvalConfig
+    from shaper.evaluate import PAPER_EPISODE_STEPS, EvalConfig
     from shaper.report import CHAMPION_FILES
     d = EvalConfig()
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("dirs", nargs="+", help="sweep or run directories")
-    p.add_argument("--flights", type=int, default=d.flights, help="held-out flights per agent")
+    p.add_argument("--flights", type=int, default=d.flights,
+                   help="completed held-out flights aimed at per agent: sets the number of episodes")
+    p.add_argument("--episode-steps", type=episode_steps, default=d.episode_steps,
+                   help="control steps per episode: an integer, or 'paper' (the paper's 60 s, "
+                        f"{PAPER_EPISODE_STEPS}) (default: the runs' training episodes)")
     p.add_argument("--seed", type=int, default=d.seed, help="picks the held-out flights")
     p.add_argument("--fine-substeps", type=int,
                    help="physics steps per control step of the re-check (default: 4x training's; "
@@ -43,6 +62,8 @@ def parse_args(argv=None):
                         "cut short)")
     p.add_argument("--threads", type=int, help="cpu backend threads (default: all cores)")
     p.add_argument("--json", help="also write every report to this file")
+    p.add_argument("--markdown", help="also write the tables, every policy's intervals, slices "
+                   "and paired tests to this markdown file")
     p.add_argument("--quiet", action="store_true")
     return p.parse_args(argv)
 
@@ -55,7 +76,8 @@ def main(argv=None) -> int:
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     try:
         config = evaluate.EvalConfig(flights=args.flights, seed=args.seed, threads=args.threads,
-                                     random_genomes=args.random_genomes)
+                                     random_genomes=args.random_genomes,
+                                     episode_steps=args.episode_steps)
         runs = report.run_dirs(args.dirs)
         champions = report.load_champions(runs, args.agents)
         trained = next(iter(champions.values())).config.substeps
@@ -68,19 +90,28 @@ def main(argv=None) -> int:
             label = f"{substeps} substeps"
             if log:
                 log(f"{len(runs)} champions at {label}")
-            reports[label] = report.evaluate_runs(champions, config, substeps, log=log)
+            reports[label] = report.evaluate_runs(champions, config, substeps, log=log).to_json()
             reports[label]["wall_seconds"] = round(time.perf_counter() - t0, 1)
     except (run.UsageError, ValueError) as e:
         print(f"results.py: error: {e}", file=sys.stderr)
         return 2
     summary = report.summarise(runs, reports)
-    print(report.markdown(summary, runs, reports))
+    tables = report.markdown(summary, runs, reports)
+    print(tables)
     shifts = report.largest_shifts(summary, reports) if len(reports) == 2 else None
-    if shifts:
-        g, r = shifts["group_mean"], shifts["single_run"]
-        print(f"\nlargest change from {' to '.join(reports)}: {g['points']:.1f} points in a group's "
-              f"mean ({g['group']}, {g['share']}), {r['points']:.1f} in a single run ({r['run']}, "
-              f"{r['share']})")
+    notes = []
+    if shifts and shifts["any_outcome"]["policy"]:
+        g, r, o = shifts["group_mean"], shifts["single_run"], shifts["any_outcome"]
+        notes.append(
+            f"largest change from {' to '.join(reports)}: {g['points']:.1f} points in a group's "
+            f"mean ({g['group']}, {g['share']}), {r['points']:.1f} in a single run ({r['run']}, "
+            f"{r['share']}); of any outcome of any policy {o['points']:.1f} points ({o['policy']}, "
+            f"{o['outcome']}: {100 * o['coarse']:.1f} % [{interval(o['coarse_interval'])}] to "
+            f"{100 * o['fine']:.1f} % [{interval(o['fine_interval'])}])")
+    for label, rep in reports.items():
+        notes.append(f"{label}: " + evaluate.format_comparisons(rep))
+        notes += [f"{label}: note: {gap}" for gap in evaluate.missing_coverage(rep)]
+    print("\n" + "\n\n".join(notes))
     if args.json:
         path = pathlib.Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -89,7 +120,18 @@ def main(argv=None) -> int:
                "training_seconds": {n: report.training_seconds(d) for n, d in runs.items()}}
         path.write_text(json.dumps(out, indent=1) + "\n")
         print(f"wrote {path}")
+    if args.markdown:
+        path = pathlib.Path(args.markdown)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sections = [tables] + notes[:1] + [f"## {label}\n\n{evaluate.markdown(rep)}"
+                                           for label, rep in reports.items()]
+        path.write_text("\n\n".join(sections) + "\n")
+        print(f"wrote {path}")
     return 0
+
+
+def interval(bounds) -> str:
+    return f"{100 * bounds[0]:.1f}-{100 * bounds[1]:.1f} %"
 
 
 if __name__ == "__main__":

@@ -111,6 +111,16 @@ class EvalConfig:
         return 2 * math.ceil(self.flights / per_episode / 2)
 
 
+def parse_episode_steps(text: str) -> int:
+    """An episode length as the scripts take it: an integer, or "paper" (PAPER_EPISODE_STEPS)."""
+    if text == "paper":
+        return PAPER_EPISODE_STEPS
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"episode steps {text!r}: give an integer or 'paper'") from None
+
+
 # ------------------------------------------------------------------------------ building blocks
 
 @functools.lru_cache(maxsize=8)  # two cannon sides at two physics steps, and spares

@@ -1,5 +1,6 @@
 """Results over many runs: every champion of a sweep on the same held-out flights, at the
-training physics and at a finer step, summarised per group of seeds.
+training physics and at a finer step, summarised per group of seeds (each run's shares and
+their intervals, slices and paired tests are shaper.evaluate's report of the batch).
 
 A run's group is its name without its seed ('curriculum=single-seed=3' -> 'curriculum=single');
 a run outside a sweep is its own group.
@@ -8,6 +9,7 @@ a run outside a sweep is its own group.
 from __future__ import annotations
 
 import dataclasses
+import math
 import pathlib
 import re
 
@@ -67,22 +69,32 @@ def load_champions(runs: dict, which: str = "champion") -> dict:
 
 
 def evaluate_runs(champions: dict, config: evaluate_lib.EvalConfig, substeps: int | None = None,
-                  log=None) -> dict:
+                  log=None) -> evaluate_lib.Evaluation:
     """Every champion ({run name: Champion}, from load_champions), the random genomes and a
-    still arm on the same held-out flights, in one batch; `substeps` overrides the physics
-    step. Returns the evaluation's JSON report with a policy per run name."""
-    first = next(iter(champions.values())).config
+    still arm on the same held-out episodes, in one batch; `substeps` overrides the physics
+    step, config.episode_steps the episodes' length (None: the runs' training length, which
+    they must then share). Returns the Evaluation, with a policy per run name."""
+    configs = [c.config for c in champions.values()]
+    first = configs[0]
+    if config.episode_steps is None:
+        differ = run_lib.first_difference(configs, ("episode_steps",))
+        if differ:
+            raise run_lib.UsageError(f"the runs trained on episodes of {differ[1]!r} and "
+                                     f"{differ[2]!r} steps: give the held-out length "
+                                     "(--episode-steps)")
+    config = dataclasses.replace(config, episode_steps=config.steps(first.episode_steps))
     physics = first.physics()
     if substeps is not None:
         physics = dataclasses.replace(physics, substeps=int(substeps))
-    result = evaluate_lib.evaluate(config, physics=physics, rules_config=first.rules_config(),
-                                   policy_config=first.policy_config(), log=log,
-                                   champions={n: c.genome for n, c in champions.items()})
-    return result.to_json()
+    return evaluate_lib.evaluate(config, physics=physics, rules_config=first.rules_config(),
+                                 policy_config=first.policy_config(), log=log,
+                                 champions={n: c.genome for n, c in champions.items()})
 
 
 def shares(policy: dict) -> dict:
-    """A policy's outcome shares grouped as in SHARES."""
+    """A policy's outcome shares grouped as in SHARES (NaN if it completed no flight)."""
+    if not policy["flights"]:
+        return {k: math.nan for k in SHARES}
     return {k: sum(policy["outcomes"][e] for e in ends) for k, ends in SHARES.items()}
 
 
@@ -111,14 +123,27 @@ def summarise(runs: dict, reports: dict) -> dict:
 
 def largest_shifts(summary: dict, reports: dict) -> dict:
     """How far the finer physics moved the shares: the largest change, in share points, of a
-    group's mean and of a single run, each with where it was. Needs exactly two physics."""
+    group's mean and of a single run (grouped shares, SHARES), and of any outcome of any
+    policy, baselines included (with both values and their 95 % intervals). Needs exactly
+    two physics: reports {coarse label: report, fine label: report}."""
     coarse, fine = list(reports)
-    group = max((abs(np.mean(by[coarse][k]) - np.mean(by[fine][k])), g, k)
-                for g, by in summary.items() for k in SHARES)
+    # NaN (a policy without completed flights) is no change to report.
+    largest = lambda changes: max((c for c in changes if np.isfinite(c[0])),
+                                  default=(math.nan, None, None))
+    group = largest((abs(np.mean(by[coarse][k]) - np.mean(by[fine][k])), g, k)
+                    for g, by in summary.items() for k in SHARES)
     a, b = reports[coarse]["policies"], reports[fine]["policies"]
-    single = max((abs(shares(a[n])[k] - shares(b[n])[k]), n, k) for n in a for k in SHARES)
+    single = largest((abs(shares(a[n])[k] - shares(b[n])[k]), n, k) for n in a for k in SHARES)
+    change, policy, outcome = largest((abs(a[n]["outcomes"][e] - b[n]["outcomes"][e]), n, e)
+                                      for n in a for e in evaluate_lib.ENDS
+                                      if a[n]["flights"] and b[n]["flights"])
     return {"group_mean": {"points": 100 * group[0], "group": group[1], "share": group[2]},
-            "single_run": {"points": 100 * single[0], "run": single[1], "share": single[2]}}
+            "single_run": {"points": 100 * single[0], "run": single[1], "share": single[2]},
+            "any_outcome": {"points": 100 * change, "policy": policy, "outcome": outcome,
+                            "coarse": a[policy]["outcomes"][outcome] if policy else None,
+                            "fine": b[policy]["outcomes"][outcome] if policy else None,
+                            "coarse_interval": a[policy]["intervals"][outcome] if policy else None,
+                            "fine_interval": b[policy]["intervals"][outcome] if policy else None}}
 
 
 def markdown(summary: dict, runs: dict | None = None, reports: dict | None = None) -> str:

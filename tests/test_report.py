@@ -1,5 +1,6 @@
 """Results over a sweep: every champion on the same held-out flights, coarse and finer."""
 
+import dataclasses
 import json
 import pathlib
 import subprocess
@@ -33,9 +34,10 @@ def test_group_is_the_name_without_its_seed():
 
 
 def test_results_of_a_sweep(sweep, tmp_path):
-    out = tmp_path / "r.json"
+    out, md = tmp_path / "r.json", tmp_path / "r.md"
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(sweep),
-                             "--flights", "10", "--fine-substeps", "4", "--json", str(out), "--quiet",
+                             "--flights", "4", "--episode-steps", "240", "--fine-substeps", "4",
+                             "--json", str(out), "--markdown", str(md), "--quiet",
                              "--random-genomes", "2"],
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
@@ -58,6 +60,21 @@ def test_results_of_a_sweep(sweep, tmp_path):
     shifts = data["largest_shifts"]
     assert shifts["single_run"]["points"] >= shifts["group_mean"]["points"] - 1e-9
     assert "largest change from 2 substeps to 4 substeps" in result.stdout
+    # The largest change of any outcome of any policy, with both values.
+    o = shifts["any_outcome"]
+    coarse, fine = (data["reports"][label]["policies"][o["policy"]]["outcomes"][o["outcome"]]
+                    for label in ("2 substeps", "4 substeps"))
+    assert (o["coarse"], o["fine"]) == (coarse, fine)
+    assert o["points"] == pytest.approx(100 * abs(fine - coarse))
+    for rep in data["reports"].values():
+        every = [(p, e) for p in rep["policies"] for e in evaluate.ENDS]
+        assert max(abs(rep["policies"][p]["outcomes"][e] - data["reports"]["2 substeps"]["policies"][p]["outcomes"][e])
+                   for p, e in every) <= o["points"] / 100 + 1e-12
+        # Every pair of policies tested on the same flights: champions against each other
+        # and against each baseline.
+        n = len(rep["policies"])                  # 4 champions, random, still
+        assert n == 6 and len(rep["comparisons"]) == n * (n - 1) // 2
+    assert "McNemar" in result.stdout and "episodes of 240 control steps" in md.read_text()
 
 
 def test_results_refuse_an_unfinished_run(tmp_path):
@@ -70,7 +87,8 @@ def test_results_refuse_an_unfinished_run(tmp_path):
     # Asked to, it flies the best agent of the latest checkpoint instead.
     out = tmp_path / "cut.json"
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(tmp_path / "cut"),
-                             "--agents", "latest", "--flights", "10", "--fine-substeps", "0",
+                             "--agents", "latest", "--flights", "4", "--episode-steps", "240",
+                             "--fine-substeps", "0",
                              "--random-genomes", "0", "--quiet", "--json", str(out)],
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
@@ -89,3 +107,27 @@ def test_plot_groups_a_sweep_by_seeds(sweep, tmp_path):
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "plot.py"), "--sweep", str(sweep),
                              str(sweep), "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2 and "--sweep alone" in result.stderr
+
+
+def test_a_champion_flies_the_same_flights_through_evaluate_and_results(sweep):
+    """evaluate.py's path (one checkpoint) and results.py's (a sweep in one batch) fly the
+    same held-out episodes: the same per-flight outcomes for the same champion."""
+    config = evaluate.EvalConfig(flights=4, episode_steps=240, random_genomes=0)
+    runs = report.run_dirs([sweep])
+    together = report.evaluate_runs(report.load_champions(runs), config)
+    for name in list(runs)[:1]:
+        alone = evaluate.evaluate_checkpoint(runs[name], config)
+        a, b = alone.end[alone.agents.index("champion")], together.end[together.agents.index(name)]
+        F = max(a.shape[-1], b.shape[-1])
+        pad = lambda x: np.pad(x, ((0, 0), (0, F - x.shape[-1])), constant_values=-1)
+        np.testing.assert_array_equal(pad(a), pad(b))
+        assert (a >= 0).sum() > 0
+        for field in ("fires_right", "cannon_height"):
+            np.testing.assert_array_equal(getattr(alone, field), getattr(together, field))
+    # Runs trained on different episode lengths need the held-out length given.
+    champions = report.load_champions(runs)
+    first = next(iter(champions))
+    champions[first] = dataclasses.replace(champions[first], config=dataclasses.replace(
+        champions[first].config, episode_steps=120))
+    with pytest.raises(run.UsageError, match="--episode-steps"):
+        report.evaluate_runs(champions, evaluate.EvalConfig(flights=2))
