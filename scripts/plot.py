@@ -6,6 +6,7 @@
     python scripts/plot.py --compare curriculum:runs/c0,runs/c1 single:runs/s0,runs/s1 \\
         --out fig8.png                                            # mean and spread over seeds (Fig 8)
     python scripts/plot.py --sweep runs/fig8 --out fig8.png       # the same, grouped by a sweep's runs
+    python scripts/plot.py --slices eval.json --out slices.png    # target-wall share per slice
 
 --compare plots --metric per generation: by default "all", the population's mean episode score
 under the 'all' table recomputed from the logged event counts, which compares runs trained under
@@ -32,6 +33,10 @@ def parse_args(argv=None):
     p.add_argument("--heldout", nargs="+", metavar="REPORT.json",
                    help="results.py reports: held-out target and goal+cannon shares per group, "
                         "both physics steps, seed ranges as error bars")
+    p.add_argument("--slices", metavar="REPORT.json",
+                   help="an evaluate.py or results.py report (its training physics): the "
+                        "target-wall share per slice of the flights, one series per policy, "
+                        "95 %% intervals as error bars")
     p.add_argument("--metric", default="all",
                    help="--compare: best, mean, or a score table (contact, safe_wall, goal_box, all)")
     p.add_argument("--band", choices=("minmax", "std"), default="minmax", help="--compare spread")
@@ -60,6 +65,19 @@ def main(argv=None) -> int:
     try:
         if pathlib.Path(args.out).suffix.lower() != ".png":
             raise ValueError(f"--out {args.out!r}: plots are PNG files")
+        if args.slices:
+            if args.runs or args.compare or args.sweep or args.heldout:
+                raise ValueError("give --slices alone, without runs, --compare, --sweep or --heldout")
+            try:
+                data = json.loads(pathlib.Path(args.slices).read_text())
+            except (OSError, ValueError) as e:
+                raise ValueError(f"--slices {args.slices!r}: not a readable report ({e})") from None
+            try:
+                plots.slices_png(data, args.out, title=args.title)
+            except ValueError as e:
+                raise ValueError(f"--slices {args.slices!r}: {e}") from None
+            print(f"wrote {args.out}")
+            return 0
         if args.heldout:
             if args.runs or args.compare or args.sweep:
                 raise ValueError("give --heldout alone, without runs, --compare or --sweep")

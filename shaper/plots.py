@@ -212,3 +212,51 @@ def heldout_png(reports: dict, path, shares=("target", "goal+cannon"), title: st
     if title:
         fig.suptitle(title)
     _save(fig, path)
+
+
+def slice_report(data: dict) -> tuple:
+    """(report, label) of a held-out JSON: evaluate.py's report itself, or the first (the
+    training physics') report of a results.py file."""
+    if "reports" in data:
+        label, report = next(iter(data["reports"].items()))
+        return report, label
+    if "policies" in data and "slices" in data:
+        return data, f"{data['physics']['substeps']} substeps"
+    raise ValueError("neither an evaluate.py nor a results.py report (no 'policies' with "
+                     "'slices', no 'reports'): write it with --json")
+
+
+def slices_png(data: dict, path, outcome: str = "target_wall", title: str | None = None):
+    """The share of held-out flights ending at `outcome` per slice (cannon side, cannon height,
+    launch speed, shape, flight index), one panel per slice family and one series per policy,
+    with the 95 % Wilson intervals as error bars. data: an evaluate.py or results.py JSON."""
+    report, label = slice_report(data)
+    plt = _pyplot()
+    families = list(report["slices"])
+    names = list(report["policies"])
+    fig, axes = plt.subplots(1, len(families), figsize=(3.2 * len(families), 4.2), sharey=True,
+                             squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    width = 0.8 / len(names)
+    for ax, family in zip(axes[0], families):
+        labels = report["slices"][family]
+        x = np.arange(len(labels))
+        for k, name in enumerate(names):
+            rows = report["policies"][name]["slices"][family]
+            share = np.array([np.nan if r["outcomes"][outcome] is None else 100 * r["outcomes"][outcome]
+                              for r in rows])
+            lo = np.array([100 * r["intervals"][outcome][0] for r in rows])
+            hi = np.array([100 * r["intervals"][outcome][1] for r in rows])
+            has = np.isfinite(share)
+            err = np.stack([share - lo, hi - share])[:, has]
+            ax.errorbar(x[has] + (k - (len(names) - 1) / 2) * width, share[has], yerr=err,
+                        fmt="o", ms=4, capsize=2, color=colours[k % len(colours)],
+                        label=name)
+        ax.set_xticks(x)
+        ax.set_xticklabels(labels, rotation=30, ha="right", fontsize=8)
+        ax.set_title(family.replace("_", " "), fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0, 0].set_ylabel(f"{outcome.replace('_', ' ')} share of held-out flights, %")
+    axes[0, -1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)
+    fig.suptitle(title or f"held out, {label}: 95 % Wilson intervals", fontsize=10)
+    _save(fig, path)

@@ -137,3 +137,40 @@ def test_heldout_plot_refuses_what_is_not_a_report(tmp_path, capsys):
     assert plot_script.main(["--heldout", str(bad), "--out", str(out)]) == 2
     assert "bad.json" in capsys.readouterr().err and not out.exists()
     assert plot_script.main(["--heldout", str(tmp_path / "none.json"), "--out", str(out)]) == 2
+
+
+def fake_eval_report(policies=("champion", "random", "still")):
+    """An evaluate.py report's slices, from made-up per-flight outcomes."""
+    from shaper import evaluate
+    rng = np.random.default_rng(0)
+    families = {"cannon_side": ["left", "right"], "shape": ["arrow", "square"],
+                "flight_index": ["1", "2-5", "6-20", "21+"]}
+    report = {"physics": {"substeps": 2}, "slices": families, "policies": {}}
+    for name in policies:
+        slices = {f: [dict(slice=label, **evaluate.outcome_summary(
+                      rng.integers(0, 3, size=0 if label == "21+" else 40)))
+                      for label in labels] for f, labels in families.items()}
+        report["policies"][name] = {"slices": slices}
+    return report
+
+
+def test_slices_plot_of_evaluate_and_results_reports(tmp_path, capsys):
+    one = tmp_path / "eval.json"
+    one.write_text(json.dumps(fake_eval_report()))
+    many = tmp_path / "results.json"
+    many.write_text(json.dumps({"summary": {}, "reports": {"2 substeps": fake_eval_report(),
+                                                            "8 substeps": fake_eval_report()}}))
+    for source in (one, many):
+        out = tmp_path / f"{source.stem}.png"
+        assert plot_script.main(["--slices", str(source), "--out", str(out)]) == 0
+        w, h = png_size(out)
+        assert w > 800 and h > 300
+    # The training physics' report of a results.py file.
+    report, label = plots.slice_report(json.loads(many.read_text()))
+    assert label == "2 substeps"
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"summary": {}}))
+    assert plot_script.main(["--slices", str(bad), "--out", str(tmp_path / "x.png")]) == 2
+    assert "bad.json" in capsys.readouterr().err
+    assert plot_script.main(["--slices", str(one), str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
+    assert not (tmp_path / "x.png").exists()
