@@ -47,6 +47,8 @@ STUDIES = ("shapes", "substeps")
 STUDY_SUBSTEPS = (1, 2, 4)
 STUDY_SHAPES = ("arrow",)
 SCORE_TABLE = "all"
+# The paper's inputs (28-100-3), as BENCHMARKS.md measured them, whatever new runs default to.
+BENCH_OBSERVATION = "paper"
 
 
 def log(msg: str):
@@ -203,7 +205,8 @@ def make_agents(population: int, episodes: int, seed: int):
     """The paper's network, `population` random genomes (P, G) and `episodes` keys (E,)."""
     import jax
     from shaper import policy as policy_lib
-    config = policy_lib.PolicyConfig()
+    from shaper import rules
+    config = policy_lib.PolicyConfig(inputs=len(rules.OBSERVATIONS[BENCH_OBSERVATION]))
     k_pop, k_eps = jax.random.split(jax.random.key(seed))
     params = policy_lib.init_population(config, k_pop, population)
     keys = jax.random.split(k_eps, episodes)
@@ -335,7 +338,8 @@ def measure_cpu(scene, threads: int, population: int, args) -> list:
         table = rules.table_weights(SCORE_TABLE)
         for loop in args.loops:
             t0 = time.perf_counter()
-            backends[loop] = CpuBackend(scene, rules.RulesConfig(), threads=threads, loop=loop)
+            backends[loop] = CpuBackend(scene, rules.RulesConfig(observation=BENCH_OBSERVATION),
+                                        threads=threads, loop=loop)
             jax.block_until_ready(backends[loop].run(policy, params, keys, table,
                                                      min(args.steps, 10)))
             warmup[loop] = time.perf_counter() - t0
@@ -343,7 +347,8 @@ def measure_cpu(scene, threads: int, population: int, args) -> list:
     b, arrays = any_backend._batch(population)
     native_backend = None
     if "native" in args.ceiling_paths:
-        native_backend = backends.get("native") or CpuBackend(scene, threads=threads, loop="native")
+        native_backend = backends.get("native") or CpuBackend(
+            scene, rules.RulesConfig(observation=BENCH_OBSERVATION), threads=threads, loop="native")
 
     def ceiling(path):
         if path == "batch.step":
@@ -525,7 +530,7 @@ def mjx_episode(scene, sims: int, args) -> dict:
     if sims % episodes:
         raise ValueError(f"size {sims} is not a multiple of --mjx-episodes={episodes}")
     policy, params, keys = make_agents(sims // episodes, episodes, args.seed)
-    backend = MjxBackend(scene, rules.RulesConfig())
+    backend = MjxBackend(scene, rules.RulesConfig(observation=BENCH_OBSERVATION))
     table = jax.numpy.asarray(rules.table_weights(SCORE_TABLE))
     record = _time_first_and_steady(
         lambda: backend.run(policy, params, keys, table, args.mjx_steps),

@@ -52,8 +52,9 @@ def parse_args(argv=None):
     add("--substeps", type=int, help="physics steps per 1/120 s control step")
     add("--gravity", type=float, help="m/s^2 (the original 5, the paper 10)")
     add("--max-joint-rate", type=float, help="rad/s")
-    add("--observation", help="the policy's inputs: paper (the original's 28) or intercept "
-                              "(+5: where and when the flight crosses the arm's vertical, the direction where it "
+    add("--observation", help="the policy's inputs: sincos (the default: the original's 28 with "
+                              "each angle as sine and cosine, 32), paper (the original's 28) or intercept "
+                              "(paper +5: where and when the flight crosses the arm's vertical, the direction where it "
                               "comes within reach, its age)")
     add("--activation", help="hidden-layer activation: linear (the paper's), tanh or relu")
     add("--hidden", help="hidden layer sizes, e.g. 100 or 64/64")

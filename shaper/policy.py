@@ -1,6 +1,6 @@
 """The controller: a feedforward network 28 -> 100 -> 3, one flat genome per agent.
 
-(28 inputs with the paper's observation; `inputs` follows the rules' observation.)
+(28 inputs with the paper's observation, 32 with "sincos"; `inputs` follows the rules' observation.)
 
 The paper's network is linear on both layers with no biases: 28*100 + 100*3 = 3,100 genes,
 initialised uniform in [-1, 1]. Its three outputs are joint rates: scaled by `output_scale`
@@ -23,7 +23,8 @@ ACTIVATIONS = {
     "tanh": jnp.tanh,
     "relu": jax.nn.relu,
 }
-N_INPUTS = 28   # the paper's observation; rules.observation_names gives others
+# The default network reads the default observation (a run's follows its own, RunConfig).
+N_INPUTS = len(rules.OBSERVATIONS[rules.RulesConfig.observation])
 N_OUTPUTS = 3
 
 

@@ -44,14 +44,26 @@ TABLES = {
 MILESTONES = ("contact", "safe_wall", "goal_box")
 NAN_SCORE = -1.0e9  # the score of an episode whose physics blew up: worse than any real one
 
-# The policy's inputs, by name, in order. Each link contributes angle, rate, start x, z, end x, z.
-_PAPER_INPUTS = ("polygon_x", "polygon_z", "polygon_angle", "polygon_spin", "polygon_vx",
-                 "polygon_vz",
-                 *(f"link{i}_{q}" for i in (1, 2, 3)
-                   for q in ("angle", "rate", "start_x", "start_z", "end_x", "end_z")),
-                 "cannon_angle", "cannon_x", "cannon_z", "launch_power")
+
+
+def _inputs(angle) -> tuple:
+    """The policy's inputs, by name, in order, with `angle(name)` the names of one angle's
+    inputs. Each link contributes angle, rate, start x, z, end x, z."""
+    return ("polygon_x", "polygon_z", *angle("polygon_angle"), "polygon_spin", "polygon_vx",
+            "polygon_vz",
+            *(q for i in (1, 2, 3) for q in (*angle(f"link{i}_angle"), *(
+                f"link{i}_{q}" for q in ("rate", "start_x", "start_z", "end_x", "end_z")))),
+            "cannon_angle", "cannon_x", "cannon_z", "launch_power")
+
+
+_PAPER_INPUTS = _inputs(lambda name: (name,))
 OBSERVATIONS = {
     "paper": _PAPER_INPUTS,
+    # The paper's inputs with the polygon's and each link's world angle as its sine and cosine:
+    # the same for the same pose however often a link has wound round (the "paper" angle is
+    # raw / 2 pi under "program" scaling, clipped after one turn, and wraps with a jump under
+    # "metric"). The cannon's aim never winds and stays one input.
+    "sincos": _inputs(lambda name: (f"{name}_sin", f"{name}_cos")),
     # Free-flight predictions, gravity only. `crossing`: whether the polygon moves towards the
     # vertical line through the arm's base (1 or 0), the time until it crosses it (over
     # INTERCEPT_HORIZON, at most 1; 1 if it does not) and the height where it crosses (over the
@@ -106,8 +118,10 @@ class RulesConfig:
     contact_dv: float = 0.25                   # m/s change of velocity: the original's 300 impulse / 12 mass
     count_per_step: bool = False               # the original counted arm contact every step
     obs_scaling: str = "program"               # "program" (pixels, y down, clip, /10) or "metric"
-    # "paper": the original's 28 inputs; "intercept" adds 5 predictions (see OBSERVATIONS).
-    observation: str = "paper"
+    # "sincos" (the default of new runs): the original's inputs with angles as sine and
+    # cosine, 32; "paper": the original's 28; "intercept" adds 5 predictions to "paper"
+    # (see OBSERVATIONS).
+    observation: str = "sincos"
 
     def __post_init__(self):
         if self.cannon_side not in ("random", "left", "right"):
@@ -410,6 +424,8 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
 
     "paper" (the original's 28): polygon x, z, angle, angular rate, vx, vz. Each link: angle,
     angular rate, start x, z, end x, z. Cannon: aim angle, x, z. Launch power in [0, 1].
+    "sincos": the same with the polygon's and each link's angle as its sine and cosine (in the
+    scaling's sense of rotation, so unclipped in [-1, 1]).
     "program" scaling is the original's: pixel positions over the window size with y down,
     angles over 2 pi, the polygon's velocity over 2500 px/s, link rates over 4; clipped to
     [-1, 1] and divided by 10. "metric" centres positions on the arena and scales them by its
@@ -421,17 +437,23 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
     if config.obs_scaling == "program":
         px = lambda p: jnp.stack([(p[..., 0] * _PX_PER_M + _CENTRE_PX[0]) / _WINDOW_PX[0],
                                   (_CENTRE_PX[1] - p[..., 1] * _PX_PER_M) / _WINDOW_PX[1]], -1)
-        turn = lambda a: -a / (2 * math.pi)          # pygame angles turn clockwise (y down)
+        heading = lambda a: -a                       # pygame angles turn clockwise (y down)
+        turn = lambda a: heading(a) / (2 * math.pi)
         pvel = view.polygon_vel * jnp.array([_PX_PER_M, -_PX_PER_M]) / 2500
         spin, link_rate = -view.polygon_angvel, -rate / 4
     else:
         px = lambda p: p / jnp.array(ARENA_HALF)
+        heading = lambda a: a
         turn = lambda a: jnp.angle(jnp.exp(1j * a)) / math.pi
         pvel = view.polygon_vel / 10
         spin, link_rate = view.polygon_angvel / 10, rate / 4
-    links = jnp.concatenate([turn(angle)[:, None], link_rate[:, None],
+    if "polygon_angle_sin" in observation_names(config):
+        rotation = lambda a: jnp.stack([jnp.sin(heading(a)), jnp.cos(heading(a))], -1)
+    else:
+        rotation = lambda a: turn(a)[..., None]
+    links = jnp.concatenate([rotation(angle), link_rate[:, None],
                              px(starts), px(ends)], axis=1).reshape(-1)
-    parts = [px(view.polygon_pos), jnp.stack([turn(view.polygon_angle), spin]), pvel,
+    parts = [px(view.polygon_pos), rotation(view.polygon_angle), spin[None], pvel,
              links,
              jnp.stack([turn(launch.angle)]), px(episode.cannon_pos), jnp.stack([launch.power])]
     if config.observation == "intercept":

@@ -159,6 +159,8 @@ class RunConfig:
         if unknown:
             raise UsageError(f"config.json has unknown settings {sorted(unknown)}")
         d = dict(d)
+        # Runs from before the setting had the paper's inputs (the default is now "sincos").
+        d.setdefault("observation", "paper")
         for name in ("schedule", "hidden"):
             if name in d:
                 d[name] = tuple(d[name])

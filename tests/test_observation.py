@@ -36,7 +36,10 @@ def test_every_input_has_a_name(observation, scaling):
     ep, _, _, _ = rules.reset_episode(config, CONSTS, jax.random.key(0))
     obs = rules.observe(config, CONSTS, ep, view(pos=(-3.0, 1.0), vel=(6.0, 2.0)))
     assert obs.shape == (len(names),) and len(set(names)) == len(names)
-    assert names[:28] == rules.OBSERVATIONS["paper"]
+    if observation == "sincos":   # each of the polygon's and links' 4 angles as 2 inputs
+        assert len(names) == 32 and "link2_angle_cos" in names and "link2_angle" not in names
+    else:
+        assert names[:28] == rules.OBSERVATIONS["paper"]
     assert np.all(np.isfinite(np.asarray(obs)))
 
 
@@ -83,7 +86,15 @@ def test_network_inputs_follow_the_observation():
     pc = config.policy_config()
     assert pc.inputs == len(rules.OBSERVATIONS["intercept"])
     assert pc.n_genes == pc.inputs * 100 + 100 * 3
-    assert run.RunConfig().policy_config().n_genes == 3100
+    assert run.RunConfig(observation="paper").policy_config().n_genes == 3100
+    assert run.RunConfig().observation == "sincos"          # new runs: 32 inputs
+    assert run.RunConfig().policy_config().n_genes == 32 * 100 + 300
+    # A run's config.json keeps the inputs it trained with; one from before the setting had
+    # the paper's.
+    old = run.RunConfig(observation="paper").to_json()
+    assert run.RunConfig.from_json(old).observation == "paper"
+    del old["observation"]
+    assert run.RunConfig.from_json(old).observation == "paper"
     with pytest.raises(run.UsageError, match="observation='radar'"):
         run.RunConfig(observation="radar")
 
@@ -102,13 +113,13 @@ def test_interceptor_stands_in_the_way():
     assert abs(ctrl[0]) < 1e-3 and ctrl[1] == pytest.approx(-8.0 * 0.2, rel=1e-2)
     wound = observed(config, view(pos=(-4.0, 1.0), vel=(8.0, 1.0), joints=(3 * math.pi, 0.2, 0.0)))
     np.testing.assert_allclose(icpt(None, jnp.asarray(list(wound.values()))), ctrl, atol=1e-3)
-    with pytest.raises(ValueError, match="observation='paper'"):
+    with pytest.raises(ValueError, match="observation='sincos'"):
         policy_lib.Interceptor(rules.RulesConfig())
 
 
 def test_interceptor_flies_beside_the_champion():
     rc = run.RunConfig(observation="intercept")
-    result = evaluate.evaluate(evaluate.EvalConfig(flights=40, random_genomes=1), None,
+    result = evaluate.evaluate(evaluate.EvalConfig(flights=40, episode_steps=1200, random_genomes=1), None,
                                physics=rc.physics(), rules_config=rc.rules_config(),
                                policy_config=rc.policy_config())
     report = result.to_json()["policies"]
@@ -141,3 +152,38 @@ def test_residual_policy_adds_the_network_to_the_interceptor():
     np.testing.assert_allclose(net(genome, obs), expected, atol=1e-5)
     with pytest.raises(run.UsageError, match="base-policy='interceptor'.*observation intercept"):
         run.RunConfig(base_policy="interceptor")
+
+
+@pytest.mark.parametrize("scaling", ("program", "metric"))
+def test_sincos_angles_do_not_jump_as_a_link_winds(scaling):
+    """Winding the shoulder 1.5 turns: the paper's angle input clips after one turn ("program"),
+    so one pose has several inputs, or jumps by 2 at half a turn ("metric"); sine and cosine
+    change smoothly and repeat with the pose."""
+    shoulder = np.linspace(0.0, 3 * math.pi, 361)       # 1.5 turns in 1.5-degree steps
+    views = jax.vmap(lambda a: view(joints=(0.0, 0.0, 0.0)).replace(
+        joint_angle=jnp.stack([a, 0.0, 0.0])))(jnp.asarray(shoulder, jnp.float32))
+
+    def inputs(observation, names):
+        config = rules.RulesConfig(observation=observation, obs_scaling=scaling)
+        ep, _, _, _ = rules.reset_episode(config, CONSTS, jax.random.key(0))
+        obs = np.asarray(jax.jit(jax.vmap(lambda v: rules.observe(config, CONSTS, ep, v)))(views))
+        order = rules.observation_names(config)
+        return obs[:, [order.index(n) for n in names]]
+
+    paper = inputs("paper", ["link1_angle"])[:, 0]
+    new = inputs("sincos", ["link1_angle_sin", "link1_angle_cos"])
+    step = lambda x: np.abs(np.diff(x, axis=0)).max()
+    scale = 0.1 if scaling == "program" else 1.0        # "program" divides inputs by 10
+    one_turn = 240                                      # index of 2 pi
+    if scaling == "program":
+        assert np.all(paper[one_turn:] == paper[one_turn])   # clipped: blind past one turn
+        assert not np.isclose(paper[60], paper[60 + one_turn])   # the same pose, other inputs
+    else:
+        assert step(paper) > 1.9 * scale                    # the jump from +1 to -1 at pi
+    # Sine and cosine: steps no larger than the angle's own (1.5 degrees), the same inputs
+    # for the same pose, and the link's other inputs as before.
+    assert step(new) <= scale * np.deg2rad(1.5) + 1e-6
+    np.testing.assert_allclose(new[60], new[60 + one_turn], atol=1e-6)
+    np.testing.assert_allclose(np.hypot(*new.T), scale, rtol=1e-5)
+    ends = ["link1_end_x", "link1_end_z"]
+    np.testing.assert_allclose(inputs("sincos", ends), inputs("paper", ends), atol=1e-7)

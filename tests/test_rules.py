@@ -189,7 +189,7 @@ def test_observation_shape_and_scaling():
     scn = scene.load()
     consts = rules.make_consts(scn)
     for scaling in ("program", "metric"):
-        config = rules.RulesConfig(obs_scaling=scaling)
+        config = rules.RulesConfig(obs_scaling=scaling, observation="paper")  # by index
         ep, _, reset, _ = rules.reset_episode(config, consts, jax.random.key(0))
         view = rules.View(polygon_pos=jnp.zeros(2), polygon_angle=jnp.float32(0.0),
                           polygon_vel=jnp.array([25.0, 0.0]), polygon_angvel=jnp.float32(0.0),
