@@ -99,18 +99,19 @@ def main(argv=None) -> int:
     tables = report.markdown(summary, runs, reports)
     print(tables)
     shifts = report.largest_shifts(summary, reports) if len(reports) == 2 else None
-    notes = []
+    notes, shift_note = [], []
     if shifts and shifts["any_outcome"]["policy"]:
         g, r, o = shifts["group_mean"], shifts["single_run"], shifts["any_outcome"]
-        notes.append(
+        shift_note.append(
             f"largest change from {' to '.join(reports)}: {g['points']:.1f} points in a group's "
             f"mean ({g['group']}, {g['share']}), {r['points']:.1f} in a single run ({r['run']}, "
             f"{r['share']}); of any outcome of any policy {o['points']:.1f} points ({o['policy']}, "
             f"{o['outcome']}: {100 * o['coarse']:.1f} % [{interval(o['coarse_interval'])}] to "
             f"{100 * o['fine']:.1f} % [{interval(o['fine_interval'])}])")
+        notes += shift_note
     for label, rep in reports.items():
-        notes.append(f"{label}: " + evaluate.format_comparisons(rep))
-        notes += [f"{label}: note: {gap}" for gap in evaluate.missing_coverage(rep)]
+        notes.append("\n".join([f"{label}: " + evaluate.format_comparisons(rep)]
+                               + [f"{label}: note: {gap}" for gap in evaluate.missing_coverage(rep)]))
     print("\n" + "\n\n".join(notes))
     if args.json:
         path = pathlib.Path(args.json)
@@ -123,7 +124,7 @@ def main(argv=None) -> int:
     if args.markdown:
         path = pathlib.Path(args.markdown)
         path.parent.mkdir(parents=True, exist_ok=True)
-        sections = [tables] + notes[:1] + [f"## {label}\n\n{evaluate.markdown(rep)}"
+        sections = [tables] + shift_note + [f"## {label}\n\n{evaluate.markdown(rep)}"
                                            for label, rep in reports.items()]
         path.write_text("\n\n".join(sections) + "\n")
         print(f"wrote {path}")

@@ -17,6 +17,7 @@ import numpy as np
 
 from shaper import evaluate as evaluate_lib
 from shaper import run as run_lib
+from shaper import stats
 
 # The outcome shares a results table shows, and what they sum.
 SHARES = {"target": ("target_wall",), "safe": ("safe_wall",), "neutral": ("neutral_wall",),
@@ -98,6 +99,14 @@ def shares(policy: dict) -> dict:
     return {k: sum(policy["outcomes"][e] for e in ends) for k, ends in SHARES.items()}
 
 
+def share_intervals(policy: dict) -> dict:
+    """95 % Wilson intervals of a policy's shares grouped as in SHARES ([0, 1] if it completed
+    no flight); a group's count is the sum of its outcomes' counts."""
+    n = policy["flights"]
+    return {k: stats.wilson_interval(int(round(v * n)) if n else 0, n)
+            for k, v in shares(policy).items()}
+
+
 def training_seconds(run_dir) -> float:
     """Wall-clock seconds of a run's generations (in a sweep: of the batch it was stepped in)."""
     rows = run_lib.read_metrics(pathlib.Path(run_dir) / "metrics.csv")
@@ -148,7 +157,7 @@ def largest_shifts(summary: dict, reports: dict) -> dict:
 
 def markdown(summary: dict, runs: dict | None = None, reports: dict | None = None) -> str:
     """Tables: per group, mean over seeds [min-max] of every share at each physics; then, with
-    `runs` and `reports`, one row per run."""
+    `runs` and `reports`, one row per run: its completed flights and each share [95 % interval]."""
     labels = list(next(iter(summary.values())))
     head = "| group | seeds | physics | " + " | ".join(SHARES) + " |"
     rule = "| --- | ---: | --- |" + " ---: |" * len(SHARES)
@@ -161,11 +170,14 @@ def markdown(summary: dict, runs: dict | None = None, reports: dict | None = Non
             n = len(next(iter(values.values())))
             lines.append(f"| {group} | {n} | {label} | " + " | ".join(cell(values[k]) for k in SHARES) + " |")
     if runs and reports:
-        lines += ["", "| run | physics | " + " | ".join(SHARES) + " | training s |",
-                  "| --- | --- |" + " ---: |" * (len(SHARES) + 1)]
+        lines += ["", "| run | physics | flights | " + " | ".join(SHARES) + " | training s |",
+                  "| --- | --- | ---: |" + " ---: |" * (len(SHARES) + 1)]
         for name, d in runs.items():
             for label, report in reports.items():
-                s = shares(report["policies"][name])
-                lines.append(f"| {name} | {label} | " + " | ".join(f"{100 * s[k]:.1f} %" for k in SHARES)
+                p = report["policies"][name]
+                s, ci = shares(p), share_intervals(p)
+                lines.append(f"| {name} | {label} | {p['flights']} | "
+                             + " | ".join(f"{100 * s[k]:.1f} % [{100 * ci[k][0]:.1f}-{100 * ci[k][1]:.1f}]"
+                                          for k in SHARES)
                              + f" | {training_seconds(d):.0f} |")
     return "\n".join(lines)

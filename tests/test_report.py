@@ -75,6 +75,12 @@ def test_results_of_a_sweep(sweep, tmp_path):
         n = len(rep["policies"])                  # 4 champions, random, still
         assert n == 6 and len(rep["comparisons"]) == n * (n - 1) // 2
     assert "McNemar" in result.stdout and "episodes of 240 control steps" in md.read_text()
+    # Each run's row: its flights and every share with its interval.
+    p = data["reports"]["2 substeps"]["policies"]["crossover=uniform-seed=0"]
+    lo, hi = report.share_intervals(p)["target"]
+    assert lo <= p["outcomes"]["target_wall"] <= hi
+    assert (f"| crossover=uniform-seed=0 | 2 substeps | {p['flights']} | "
+            f"{100 * p['outcomes']['target_wall']:.1f} % [{100 * lo:.1f}-{100 * hi:.1f}]") in result.stdout
 
 
 def test_results_refuse_an_unfinished_run(tmp_path):
