@@ -12,6 +12,9 @@ from shaper.sim import cpu, episode
 from helpers import FASTEST, aimed, outcomes, polygon_xz, spin_policy
 
 CONTACT = rules.table_weights("contact")
+# The largest ratio (with 1 m/s of slack) over the energy test's 200-odd contacts was 1.6, one contact; the
+# others were under 0.8 (before the per-joint servo gains: 16).
+BOUND_RATIO = 2.0
 ARROW = scene.load(shapes=("arrow",))
 
 
@@ -236,3 +239,24 @@ def test_bad_rules_config_named():
         rules.RulesConfig(cannon_side="middle")
     with pytest.raises(ValueError, match="no_such_table"):
         rules.table_weights("no_such_table")
+
+
+def test_arm_contacts_make_no_energy_and_nothing_leaves_the_arena():
+    # Random networks (their commands saturate at the joint-rate limit much of the time) on
+    # the full scene: no recorded state has the polygon past a wall's outer face, and after an
+    # arm contact the polygon is no faster than its incoming speed plus twice the link's, with
+    # 1 m/s of slack for the finite differences and gravity (shaper/checks.py). Before the
+    # per-joint servo gains, the same flights had contacts at 16x that bound (270 m/s out).
+    from shaper import checks, evaluate
+    full = scene.load()
+    config = rules.RulesConfig()
+    pc = policy_lib.PolicyConfig(inputs=len(rules.observation_names(config)))
+    genomes = jnp.asarray(evaluate.random_genomes(pc, 7, 16))
+    keys = jax.random.split(jax.random.key(11), 2)
+    _, trace = cpu.CpuBackend(full, config).run(policy_lib.make_policy(pc), genomes, keys,
+                                                CONTACT, 900, record=True)
+    assert checks.escapes(full, trace["qpos"]) == 0
+    speeds = checks.contact_speeds(full, trace["qpos"], trace["events"])
+    assert speeds.incoming.size >= 200
+    ratio = speeds.ratio(slack=1.0)
+    assert ratio.max() <= BOUND_RATIO, (ratio.max(), np.sort(ratio)[-5:])

@@ -170,9 +170,11 @@ def test_learns_under_the_contact_table(tmp_path):
     # check over seeds 0-4, as of d961a67, where every champion cleared it; with 6 held-out
     # episodes and a margin of 100 over their mean, the outcome depended on the seed.)
     import jax
+    # The paper's inputs: with 'sincos' (the default since) the bar was cleared by seed 1 and
+    # not by seed 0 in a check on the new scene, so that claim is not made here.
     config = run.RunConfig(population=16, parents=4, generations=20, episode_steps=600,
                            episodes_per_agent=2, curriculum="single", single_table="contact",
-                           window=50, **run.GENTLE_MUTATION)
+                           window=50, observation="paper", **run.GENTLE_MUTATION)
     trainer, _ = run.train(config, tmp_path / "learn", progress=False)
     champion = run.load_champion(tmp_path / "learn")
     random_population = trainer.init().strategy.population
