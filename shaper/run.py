@@ -193,7 +193,8 @@ PRESETS = {
     # The paper: 16 agents, 6 parents, 700 generations of 7,200-step episodes, milestones in
     # the windows of its Figures 5-7.
     "paper": dict(population=16, parents=6, generations=700, episode_steps=7200,
-                  episodes_per_agent=1, curriculum="schedule", schedule=(300, 300, 100)),
+                  episodes_per_agent=1, curriculum="schedule", schedule=(300, 300, 100),
+                  observation="paper"),
     # A bare run on a small CPU: shorter episodes, a larger population, done in minutes.
     "cpu": dict(population=32, parents=8, generations=600, episode_steps=1200,
                 episodes_per_agent=2, curriculum="schedule", schedule=(250, 250, 100), window=50,
