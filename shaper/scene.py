@@ -6,6 +6,7 @@ Nothing downstream uses a raw index into qpos, sensordata or geom arrays: it use
 from __future__ import annotations
 
 import dataclasses
+import functools
 import pathlib
 
 import mujoco
@@ -30,8 +31,10 @@ SHAPE_GEOM_FIELDS = ("geom_dataid", "geom_pos", "geom_quat", "geom_size", "geom_
                      "geom_aabb", "geom_sameframe")
 SHAPE_DOF_FIELDS = ("dof_length",)      # of the polygon's hinge
 # The polygon body's bounding volume (bvh_aabb) differs too: unused, as the midphase is off.
-# The fastest joint rate accepted (rad/s). Random policies on 5 s episodes first blow up (NaN)
-# between 500 and 1,000 rad/s; 20 keeps a margin of 25 (measured in the commit that set it).
+
+# The fastest joint rate accepted (rad/s). Random policies on 5 s episodes first blew up (NaN)
+# between 500 and 1,000 rad/s; 20 keeps a margin of 25 (measured in the commit that set it,
+# with the servos of before 2026-12-16: kv 40,000 on every joint; not measured again since).
 MAX_JOINT_RATE = 20.0
 
 
@@ -114,15 +117,16 @@ class Scene:
     geometry: Geometry
     shape_models: tuple
 
+    @functools.cached_property
     def shape_rows(self) -> dict:
         """{field: (row, (S, ...) values)}: the polygon's row of every SHAPE_*_FIELDS field and
-        its values with each shape in play (what a simulation copies at a relaunch)."""
+        its values with each shape in play (what a simulation copies at a relaunch). Made once."""
         return {field: (row, np.stack([getattr(m, field)[row] for m in self.shape_models]))
                 for field, row in _shape_field_rows(self.ids).items()}
 
     def set_shape(self, model: mujoco.MjModel, shape: int):
         """Put shape index `shape` in play in `model` (a copy of this scene's model), in place."""
-        for field, (row, values) in self.shape_rows().items():
+        for field, (row, values) in self.shape_rows.items():
             getattr(model, field)[row] = values[int(shape)]
 
 

@@ -112,7 +112,7 @@ class CpuBackend:
         episode, pool, _, _ = rules.reset_episode(config, self.consts, jax.random.key(0))
         _, self._unravel_episode = ravel_pytree(episode)
         _, self._unravel_launch = ravel_pytree(jax.tree.map(lambda x: x[0], pool))
-        self._shape_rows = scene.shape_rows()
+        self._shape_rows = scene.shape_rows
         # The model's default state: where every simulation starts.
         self._data0 = mujoco.MjData(scene.model)
 

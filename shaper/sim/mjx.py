@@ -69,11 +69,14 @@ class MjxBackend:
         self.ids = scene.ids
         self._data0 = mjx.make_data(scene.model)
         # Every simulation's polygon is one mesh geom whose data it picks by the shape in play:
-        # the convex data of its mesh and its rows of the model's shape fields.
+        # the convex data of its mesh and its rows of the model's shape fields. Fields MJX keeps
+        # as numpy are read at trace time (among them the dataid that picks a mesh's collision
+        # data) and fields it lacks are unused: those stay as compiled, and the convex data
+        # under the dataid is swapped instead.
         self._convex = shape_convex(scene)
         self._polygon_mesh = int(scene.model.geom_dataid[scene.ids.polygon_geom])
-        self._shape_rows = {f: (row, jnp.asarray(v)) for f, (row, v) in scene.shape_rows().items()
-                            if f in ("geom_pos", "geom_quat", "geom_size", "geom_rbound", "geom_aabb")}
+        self._shape_rows = {f: (row, jnp.asarray(v)) for f, (row, v) in scene.shape_rows.items()
+                            if isinstance(getattr(self.model, f, None), jax.Array)}
 
     @property
     def placement(self):
@@ -93,9 +96,9 @@ class MjxBackend:
 
     def _apply_reset(self, data, reset: rules.Reset, shape):
         ids = self.ids
-        # A revived simulation starts over from the model's state; mjx.step derives all else
-        # from these fields, so only they are selected (a select over all of Data, every
-        # control step, cost more than the rules).
+        # A revived simulation starts over from the model's state: the fields mjx.step reads
+        # as state (it derives all else from them). Selecting only these instead of all of
+        # Data changed no measured rate (BENCHMARKS.md), but keeps the select small.
         data = data.replace(**{f: jnp.where(reset.revive, getattr(self._data0, f), getattr(data, f))
                                for f in _STATE_FIELDS})
         pq = jnp.asarray(ids.polygon_qpos)
