@@ -52,7 +52,13 @@ SCORE_TABLE = "all"
 # instead of planes, the goal box's sides as boxes instead of capsules, Newton 8/8 iterations
 # instead of 4/4, MJX's max_geom_pairs 2, and no contacts at all (the ceiling of everything but
 # contacts).
-MJX_KINDS = ("bare", "episode", "episode_one_shape")
+# Kinds of MJX run. bare: mjx.step alone (one shape's model); bare_picked: the same with every
+# simulation picking its shape's mesh each control step, as episodes do; episode: MjxBackend.run;
+# episode_one_shape: episodes of a one-shape scene (no pick); episode_still: episodes of the
+# still arm (no network); episode_no_physics: episodes with mjx.step left out (what the rules,
+# the policy, relaunches and the pick cost alone).
+MJX_KINDS = ("bare", "bare_picked", "episode", "episode_one_shape", "episode_still",
+             "episode_no_physics")
 MJX_VARIANTS = ("as_is", "box_walls", "box_goal", "newton8", "pairs2", "no_contacts")
 # The paper's inputs (28-100-3), as BENCHMARKS.md measured them, whatever new runs default to.
 BENCH_OBSERVATION = "paper"
@@ -118,7 +124,8 @@ def parse_args(argv=None):
                       help="episodes per agent in MJX episode runs (agents = size / episodes)")
     mjx_.add_argument("--mjx-kinds", type=name_list(MJX_KINDS), default=("bare", "episode"),
                       help="bare: mjx.step alone; episode: MjxBackend.run; episode_one_shape: "
-                           "the same with one shape only (no per-simulation mesh picking)")
+                           "the same with one shape only (no per-simulation mesh picking); "
+                           "see MJX_KINDS for the rest")
     mjx_.add_argument("--variants", type=name_list(MJX_VARIANTS), default=("no_contacts",),
                       help="scene variants whose bare step is measured too, at the smallest "
                            "of --sizes (see MJX_VARIANTS; 'no_contacts' is the contact-free "
@@ -516,18 +523,21 @@ def variant_model(scene, name: str):
     return spec.compile()
 
 
-def mjx_bare(scene, sims: int, args, variant: str = "as_is") -> dict:
+def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = False) -> dict:
     """jit(scan of K = mjx_steps x substeps steps of vmap(mjx.step)) over `sims` datas of the
-    scene's model, or of one of its MJX_VARIANTS."""
+    scene's model, or of one of its MJX_VARIANTS. `picked`: each simulation a random shape
+    whose mesh it picks every control step (MjxBackend's pick), as episodes do."""
     import jax
     import numpy as np
     from mujoco import mjx
+    from shaper.sim.mjx import MjxBackend
     substeps = scene.physics.substeps
     nstep = args.mjx_steps * substeps
     mj_model = variant_model(scene, variant)
     model = mjx.put_model(mj_model)
     data0 = mjx.make_data(mj_model)
-    rates = jax.random.uniform(jax.random.key(args.seed), (sims, scene.model.nu), minval=-1.0,
+    k_rates, k_shapes = jax.random.split(jax.random.key(args.seed))
+    rates = jax.random.uniform(k_rates, (sims, scene.model.nu), minval=-1.0,
                                maxval=1.0) * scene.physics.max_joint_rate
     # Fixed random joint-rate commands: the arms move, the polygon falls from its XML place.
     datas = jax.vmap(lambda ctrl: data0.replace(ctrl=ctrl))(rates)
@@ -537,6 +547,21 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is") -> dict:
     def run(m, d):
         d, _ = jax.lax.scan(lambda d, _: (step(m, d), None), d, None, length=nstep)
         return d.qpos
+
+    if picked:
+        backend = MjxBackend(scene)
+        model = backend.model
+        shapes = jax.random.randint(k_shapes, (sims,), 0, len(scene.shapes))
+
+        def control(shape, d):
+            m = backend._shaped(shape)
+            return jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), d)
+
+        def run(m, d):
+            del m
+            d, _ = jax.lax.scan(lambda d, _: (jax.vmap(control)(shapes, d), None), d, None,
+                                length=args.mjx_steps)
+            return d.qpos
 
     compiled = {}
 
@@ -565,22 +590,51 @@ def _executable_memory(compiled, sims: int) -> dict:
     return {"executable_bytes": int(total), "executable_bytes_per_sim": total / sims}
 
 
-def mjx_episode(scene, sims: int, args) -> dict:
-    """MjxBackend.run for sims = P agents x E episodes of --mjx-steps control steps."""
+def mjx_episode(scene, sims: int, args, still: bool = False, physics: bool = True) -> dict:
+    """MjxBackend.run for sims = P agents x E episodes of --mjx-steps control steps. `still`:
+    the still arm instead of the network; not `physics`: mjx.step left out (the state only
+    moves by the rules' relaunches), to time the rest of a control step alone."""
     import jax
     from shaper import rules
+    from shaper.sim import episode as episode_lib
     from shaper.sim.mjx import MjxBackend
     episodes = args.mjx_episodes
     if sims % episodes:
         raise ValueError(f"size {sims} is not a multiple of --mjx-episodes={episodes}")
     policy, params, keys = make_agents(sims // episodes, episodes, args.seed)
-    backend = MjxBackend(scene, rules.RulesConfig(observation=BENCH_OBSERVATION))
+    if still:
+        policy = episode_lib.still_policy
+
+    class NoPhysics(MjxBackend):
+        def _physics(self, model, data):
+            return data.replace(time=data.time + self.scene.physics.substeps * model.opt.timestep)
+
+    backend_cls = MjxBackend if physics else NoPhysics
+    backend = backend_cls(scene, rules.RulesConfig(observation=BENCH_OBSERVATION))
     table = jax.numpy.asarray(rules.table_weights(SCORE_TABLE))
+    phases = compile_phases(backend, policy, params, keys, table, args.mjx_steps)
     record = _time_first_and_steady(
         lambda: backend.run(policy, params, keys, table, args.mjx_steps),
         sims * args.mjx_steps, scene.physics.substeps, args.repeats)
-    record.update(population=sims // episodes, episodes=episodes, **_evidence(record.pop("last")))
+    # The jitted call reuses the program compile_phases made: its wait is the phases'.
+    record["compile_seconds"] += sum(phases.values())
+    record.update(population=sims // episodes, episodes=episodes, **phases,
+                  **_evidence(record.pop("last")))
     return record
+
+
+def compile_phases(backend, policy, params, keys, table, steps: int) -> dict:
+    """Seconds to trace, lower and compile the episodes' program (the compile a cache hit when
+    the persistent cache holds it): where a first call's wait goes."""
+    import time as time_lib
+    t0 = time_lib.perf_counter()
+    traced = type(backend)._run.trace(backend, policy, int(steps), False, params, keys, table)
+    t1 = time_lib.perf_counter()
+    lowered = traced.lower()
+    t2 = time_lib.perf_counter()
+    lowered.compile()
+    t3 = time_lib.perf_counter()
+    return {"trace_seconds": t1 - t0, "lower_seconds": t2 - t1, "xla_compile_seconds": t3 - t2}
 
 
 def _time_first_and_steady(call, sim_steps: int, substeps: int, repeats: int) -> dict:
@@ -611,10 +665,11 @@ def run_mjx(args, cache_dir, report) -> None:
                       "substeps": scene.physics.substeps, "steps": args.mjx_steps,
                       "shapes": list(scene.shapes), "compilation_cache": cache_dir is not None}
             try:
-                if kind == "bare":
-                    record.update(mjx_bare(scene, sims, args))
-                elif kind == "episode":
-                    record.update(mjx_episode(scene, sims, args))
+                if kind in ("bare", "bare_picked"):
+                    record.update(mjx_bare(scene, sims, args, picked=kind == "bare_picked"))
+                elif kind in ("episode", "episode_still", "episode_no_physics"):
+                    record.update(mjx_episode(scene, sims, args, still=kind == "episode_still",
+                                              physics=kind != "episode_no_physics"))
                 else:
                     one = scene_lib.load(scene.physics, shapes=scene.shapes[:1])
                     record.update(mjx_episode(one, sims, args), shapes=list(one.shapes))

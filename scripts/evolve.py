@@ -56,7 +56,14 @@ def parse_args(argv=None):
     add("--observation", help="the policy's inputs: sincos (the default: the original's 28 with "
                               "each angle as sine and cosine, 32), paper (the original's 28) or intercept "
                               "(paper +5: where and when the flight crosses the arm's vertical, the direction where it "
-                              "comes within reach, its age)")
+                              "comes within reach, its age) or sincos_intercept (sincos, the 5 "
+                              "predictions, the elbow's and wrist's joint angles)")
+    add("--frame", help="world (the scene as it is) or cannon (mirrored when the cannon fires "
+                        "left, so every flight comes from the left; commands mirrored back)")
+    p.add_argument("--biases", action="store_true", default=None,
+                   help="the network's layers have biases")
+    add("--sigma", type=float, help="openes / cmaes / sep_cmaes: the search distribution's spread")
+    add("--learning-rate", type=float, help="openes: Adam's step size")
     add("--activation", help="hidden-layer activation: linear (the paper's), tanh or relu")
     add("--hidden", help="hidden layer sizes, e.g. 100 or 64/64")
     add("--base-policy", help="none (the network alone) or interceptor (the network's output "
@@ -76,7 +83,8 @@ def build_config(args):
     for name in ("population", "parents", "generations", "episode_steps", "episodes_per_agent",
                  "crossover", "strategy", "window", "seed", "backend", "threads", "substeps",
                  "gravity", "max_joint_rate", "checkpoint_every", "single_table", "observation",
-                 "activation", "base_policy", "output_scale"):
+                 "activation", "base_policy", "output_scale", "frame", "biases", "sigma",
+                 "learning_rate"):
         value = getattr(args, name)
         if value is not None:
             given[name] = value

@@ -73,7 +73,18 @@ OBSERVATIONS = {
     # towards it). And the flight's age over its time-out.
     "intercept": _PAPER_INPUTS + ("approaching", "crossing_time", "crossing_z", "intercept_angle",
                                   "flight_age"),
+    # "sincos" and the five predictions of "intercept" (the intercept direction as sine and
+    # cosine), and the elbow's and wrist's own joint angles as sine and cosine: holding a joint
+    # straight is then one weight, not a product of two links' angles.
+    "sincos_intercept": _inputs(lambda name: (f"{name}_sin", f"{name}_cos")) + (
+        "approaching", "crossing_time", "crossing_z", "intercept_angle_sin",
+        "intercept_angle_cos", "flight_age", "elbow_sin", "elbow_cos", "wrist_sin", "wrist_cos"),
 }
+# The frame the policy sees and commands in. "world": as the scene is. "cannon": mirrored
+# left to right when the cannon fires left, so every flight comes from the left. The arena is
+# its own mirror image (walls, goal box and cannon placed symmetrically), so a policy in the
+# cannon's frame meets one task instead of two; its joint-rate commands are mirrored back.
+FRAMES = ("world", "cannon")
 INTERCEPT_DT = 1.0 / 60.0      # s between the predicted positions tested
 INTERCEPT_SAMPLES = 91         # predictions from now to INTERCEPT_HORIZON
 INTERCEPT_HORIZON = (INTERCEPT_SAMPLES - 1) * INTERCEPT_DT   # 1.5 s
@@ -122,6 +133,7 @@ class RulesConfig:
     # cosine, 32; "paper": the original's 28; "intercept" adds 5 predictions to "paper"
     # (see OBSERVATIONS).
     observation: str = "sincos"
+    frame: str = "world"                       # see FRAMES
 
     def __post_init__(self):
         if self.cannon_side not in ("random", "left", "right"):
@@ -130,6 +142,8 @@ class RulesConfig:
             raise ValueError(f"obs_scaling={self.obs_scaling!r}: choose 'program' or 'metric'")
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"observation={self.observation!r}: choose one of {tuple(OBSERVATIONS)}")
+        if self.frame not in FRAMES:
+            raise ValueError(f"frame={self.frame!r}: choose one of {FRAMES}")
         if self.launch_pool < 1:
             raise ValueError(f"launch_pool={self.launch_pool!r}: must be >= 1")
         if self.launch_tries < 1:
@@ -426,6 +440,8 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
     half sizes, velocities by 10 m/s, angles by pi, rates by the joint limit of 4 rad/s.
     "intercept" appends 5 inputs (see OBSERVATIONS): the angle scaled as the links' angles,
     the others in [-1, 1]; "program" clips and divides them by 10 too."""
+    mirror = mirrors(config, episode)
+    view, launch_angle, cannon_pos = in_frame(mirror, view, episode)
     angle, rate, starts, ends = link_geometry(consts, view.joint_angle, view.joint_vel)
     launch = episode.launch
     if config.obs_scaling == "program":
@@ -441,27 +457,52 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
         turn = lambda a: jnp.angle(jnp.exp(1j * a)) / math.pi
         pvel = view.polygon_vel / 10
         spin, link_rate = view.polygon_angvel / 10, rate / 4
-    if "polygon_angle_sin" in observation_names(config):
-        rotation = lambda a: jnp.stack([jnp.sin(heading(a)), jnp.cos(heading(a))], -1)
-    else:
-        rotation = lambda a: turn(a)[..., None]
+    names = observation_names(config)
+    sincos = lambda a: jnp.stack([jnp.sin(heading(a)), jnp.cos(heading(a))], -1)
+    rotation = sincos if "polygon_angle_sin" in names else (lambda a: turn(a)[..., None])
     links = jnp.concatenate([rotation(angle), link_rate[:, None],
                              px(starts), px(ends)], axis=1).reshape(-1)
     parts = [px(view.polygon_pos), rotation(view.polygon_angle), spin[None], pvel,
              links,
-             jnp.stack([turn(launch.angle)]), px(episode.cannon_pos), jnp.stack([launch.power])]
-    if config.observation == "intercept":
+             jnp.stack([turn(launch_angle)]), px(cannon_pos), jnp.stack([launch.power])]
+    if "crossing_z" in names:
         approaching, t, z = crossing(consts, view, base=starts[0])
         toward = interception_angle(consts, view, base=starts[0])
         age = episode.flight_steps * consts.control_dt / config.flight_timeout
         parts.append(jnp.stack([approaching.astype(jnp.float32),
                                 jnp.where(approaching, jnp.minimum(t / INTERCEPT_HORIZON, 1.0), 1.0),
-                                jnp.clip(z / ARENA_HALF[1], -1.0, 1.0), turn(toward),
-                                jnp.minimum(age, 1.0)]))
+                                jnp.clip(z / ARENA_HALF[1], -1.0, 1.0)]))
+        parts.append(rotation(toward).reshape(-1))
+        parts.append(jnp.minimum(age, 1.0)[None])
+    if "elbow_sin" in names:
+        parts.append(sincos(view.joint_angle[1:]).reshape(-1))
     obs = jnp.concatenate(parts).astype(jnp.float32)
     if config.obs_scaling == "program":
         obs = jnp.clip(obs, -1.0, 1.0) / PROGRAM_SHRINK
     return jnp.where(jnp.isfinite(obs), obs, 0.0)
+
+
+def mirrors(config: RulesConfig, episode: Episode):
+    """Whether the policy's frame is the world's mirror image in this episode (bool)."""
+    return jnp.asarray(config.frame == "cannon") & ~episode.fires_right
+
+
+def in_frame(mirror, view: View, episode: Episode):
+    """(view, launch angle, cannon position) in the policy's frame: mirrored left to right
+    where `mirror`, which turns x and every angle and rate about the y axis round."""
+    sign = jnp.where(mirror, -1.0, 1.0)
+    flip_x = jnp.stack([sign, jnp.ones_like(sign)])
+    view = view.replace(polygon_pos=view.polygon_pos * flip_x, polygon_vel=view.polygon_vel * flip_x,
+                        polygon_angle=view.polygon_angle * sign,
+                        polygon_angvel=view.polygon_angvel * sign,
+                        joint_angle=view.joint_angle * sign, joint_vel=view.joint_vel * sign)
+    launch_angle = jnp.where(mirror, math.pi - episode.launch.angle, episode.launch.angle)
+    return view, launch_angle, episode.cannon_pos * flip_x
+
+
+def world_command(config: RulesConfig, episode: Episode, ctrl):
+    """The policy's joint-rate command (3,) in its frame, as the world's arm takes it."""
+    return jnp.where(mirrors(config, episode), -ctrl, ctrl)
 
 
 def input_point(config: RulesConfig, x, z):

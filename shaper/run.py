@@ -83,6 +83,7 @@ class RunConfig:
     max_joint_rate: float = scene_lib.Physics.max_joint_rate
     obs_scaling: str = rules.RulesConfig.obs_scaling
     observation: str = rules.RulesConfig.observation
+    frame: str = rules.RulesConfig.frame
     count_per_step: bool = False
     hidden: tuple = (100,)
     activation: str = "linear"
@@ -119,8 +120,10 @@ class RunConfig:
         need(self.obs_scaling in ("program", "metric"), "obs_scaling", "choose 'program' or 'metric'")
         need(self.observation in rules.OBSERVATIONS, "observation", f"choose one of {tuple(rules.OBSERVATIONS)}")
         need(self.base_policy in policy_lib.BASES, "base_policy", f"choose one of {policy_lib.BASES}")
-        need(self.base_policy == "none" or self.observation == "intercept", "base_policy",
-             "the interceptor reads the 'intercept' inputs: add --observation intercept")
+        need(self.frame in rules.FRAMES, "frame", f"choose one of {rules.FRAMES}")
+        need(self.base_policy == "none" or policy_lib.interceptor_can_read(self.rules_config()),
+             "base_policy", "the interceptor reads the predicted crossing: add --observation "
+             "intercept (or sincos_intercept)")
         need(self.output_scale >= 0, "output_scale", "must be >= 0 rad/s (0: the joint-rate limit)")
         try:
             self.physics()
@@ -141,6 +144,7 @@ class RunConfig:
 
     def rules_config(self) -> rules.RulesConfig:
         return rules.RulesConfig(obs_scaling=self.obs_scaling, observation=self.observation,
+                                 frame=self.frame,
                                  count_per_step=self.count_per_step)
 
     def policy_config(self) -> policy_lib.PolicyConfig:
@@ -309,7 +313,7 @@ class Trainer:
 
 # Settings that fix the model, the rules and the policy network: agents that differ in none of
 # them can fly in one batch (a sweep's champions on held-out flights).
-MODEL_SETTINGS = ("substeps", "gravity", "max_joint_rate", "obs_scaling", "observation",
+MODEL_SETTINGS = ("substeps", "gravity", "max_joint_rate", "obs_scaling", "observation", "frame",
                   "count_per_step", "hidden", "activation", "biases", "base_policy", "output_scale")
 # And every run of one Lockstep must share the backend and the shape of the batched call too.
 SHARED_SETTINGS = ("backend", "threads", *MODEL_SETTINGS, "episode_steps", "episodes_per_agent")

@@ -1,5 +1,6 @@
 """The policy's inputs: named layouts, the 'intercept' predictions, and the scripted interceptor."""
 
+import dataclasses
 import math
 
 import jax
@@ -38,6 +39,8 @@ def test_every_input_has_a_name(observation, scaling):
     assert obs.shape == (len(names),) and len(set(names)) == len(names)
     if observation == "sincos":   # each of the polygon's and links' 4 angles as 2 inputs
         assert len(names) == 32 and "link2_angle_cos" in names and "link2_angle" not in names
+    elif observation == "sincos_intercept":
+        assert names[:32] == rules.OBSERVATIONS["sincos"] and len(names) == 42
     else:
         assert names[:28] == rules.OBSERVATIONS["paper"]
     assert np.all(np.isfinite(np.asarray(obs)))
@@ -187,3 +190,60 @@ def test_sincos_angles_do_not_jump_as_a_link_winds(scaling):
     np.testing.assert_allclose(np.hypot(*new.T), scale, rtol=1e-5)
     ends = ["link1_end_x", "link1_end_z"]
     np.testing.assert_allclose(inputs("sincos", ends), inputs("paper", ends), atol=1e-7)
+
+
+def _mirrored(ep, v):
+    """The episode and view mirrored left to right: the cannon on the other side."""
+    flip = jnp.array([-1.0, 1.0])
+    ep = ep.replace(fires_right=~ep.fires_right, cannon_pos=ep.cannon_pos * flip,
+                    launch=ep.launch.replace(angle=math.pi - ep.launch.angle))
+    v = v.replace(polygon_pos=v.polygon_pos * flip, polygon_vel=v.polygon_vel * flip,
+                  polygon_angle=-v.polygon_angle, polygon_angvel=-v.polygon_angvel,
+                  joint_angle=-v.joint_angle, joint_vel=-v.joint_vel)
+    return ep, v
+
+
+@pytest.mark.parametrize("scaling", ("program", "metric"))
+def test_the_cannon_frame_sees_a_mirrored_episode_as_it_is(scaling):
+    ep, _, _, _ = rules.reset_episode(rules.RulesConfig(), CONSTS, jax.random.key(3))
+    ep = ep.replace(fires_right=jnp.bool_(True))
+    v = view(pos=(-3.0, 1.0), vel=(6.0, 2.0), joints=(0.4, -1.1, 2.5)).replace(
+        polygon_angle=jnp.float32(0.7), polygon_angvel=jnp.float32(-3.0),
+        joint_vel=jnp.array([1.0, -2.0, 0.5]))
+    ep2, v2 = _mirrored(ep, v)
+    for observation in ("sincos_intercept", "intercept", "paper"):
+        cannon = rules.RulesConfig(observation=observation, obs_scaling=scaling, frame="cannon")
+        world = dataclasses.replace(cannon, frame="world")
+        np.testing.assert_allclose(rules.observe(cannon, CONSTS, ep2, v2),
+                                   rules.observe(cannon, CONSTS, ep, v), atol=2e-6)
+        # The world frame sees the two apart, and the cannon frame is the world's when the
+        # cannon fires right.
+        assert not np.allclose(rules.observe(world, CONSTS, ep2, v2), rules.observe(world, CONSTS, ep, v))
+        np.testing.assert_array_equal(rules.observe(cannon, CONSTS, ep, v), rules.observe(world, CONSTS, ep, v))
+    ctrl = jnp.array([1.0, -2.0, 3.0])
+    np.testing.assert_array_equal(rules.world_command(cannon, ep2, ctrl), -ctrl)
+    np.testing.assert_array_equal(rules.world_command(cannon, ep, ctrl), ctrl)
+    np.testing.assert_array_equal(rules.world_command(world, ep2, ctrl), ctrl)
+
+
+def test_the_interceptor_commands_alike_in_either_frame():
+    # The interceptor's rule is itself mirror-symmetric: read in the cannon's frame and its
+    # command mirrored back, it gives the world frame's command.
+    world = rules.RulesConfig(observation="sincos_intercept")
+    cannon = dataclasses.replace(world, frame="cannon")
+    ep, _, _, _ = rules.reset_episode(world, CONSTS, jax.random.key(1))
+    ep = ep.replace(fires_right=jnp.bool_(False))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        v = view(pos=(rng.uniform(1, 5), rng.uniform(-2, 2)), vel=(rng.uniform(-9, -5), rng.uniform(-2, 4)),
+                 joints=tuple(rng.uniform(-3, 3, 3)))
+        commands = [rules.world_command(c, ep, policy_lib.Interceptor(c)(None, rules.observe(c, CONSTS, ep, v)))
+                    for c in (world, cannon)]
+        np.testing.assert_allclose(*commands, atol=1e-3)
+
+
+def test_frame_is_checked():
+    with pytest.raises(ValueError, match="frame='flipped'"):
+        rules.RulesConfig(frame="flipped")
+    with pytest.raises(run.UsageError, match="frame='flipped'"):
+        run.RunConfig(frame="flipped")

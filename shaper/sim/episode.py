@@ -52,7 +52,7 @@ def control_step(config: rules.RulesConfig, consts: rules.Consts, policy: Policy
     view = rules.make_view(consts, qpos, qvel, sensordata)
     episode, reset, events = rules.advance(config, consts, table, episode, view, pool)
     obs = rules.observe(config, consts, episode, rules.with_reset(view, reset, consts))
-    ctrl = policy(params, obs)
+    ctrl = rules.world_command(config, episode, policy(params, obs))
     # A non-finite command is a blow-up too. (C MuJoCo would zero it, MJX would spread it:
     # deciding here keeps both backends to one rule.) The next step's view reports it.
     bad = ~jnp.isfinite(ctrl).all()
@@ -64,7 +64,7 @@ def control_step(config: rules.RulesConfig, consts: rules.Consts, policy: Policy
 def first_command(config, consts, policy, params, episode, qpos, qvel, sensordata, reset):
     """The policy's command for the first step of an episode."""
     view = rules.with_reset(rules.make_view(consts, qpos, qvel, sensordata), reset, consts)
-    ctrl = policy(params, rules.observe(config, consts, episode, view))
+    ctrl = rules.world_command(config, episode, policy(params, rules.observe(config, consts, episode, view)))
     bad = ~jnp.isfinite(ctrl).all()
     return jnp.where(bad, 0.0, ctrl), episode.replace(command_ok=~bad)
 

@@ -124,9 +124,13 @@ class MjxBackend:
         data = mjx.forward(self._shaped(shape), data)
         return (episode, pool, reset, data, shape), placement
 
+    def _physics(self, model, data):
+        """One control step's physics: the scene's substeps of mjx.step."""
+        return jax.lax.fori_loop(0, self.scene.physics.substeps,
+                                 lambda _, d: mjx.step(model, d), data)
+
     def _episode(self, policy, steps, record, params, start, table):
         config, consts = self.config, self.consts
-        substeps = self.scene.physics.substeps
         episode, pool, reset, data, shape = start
         ctrl, episode = episode_lib.first_command(config, consts, policy, params, episode,
                                                   data.qpos, data.qvel, data.sensordata, reset)
@@ -134,8 +138,7 @@ class MjxBackend:
         def body(carry, _):
             data, shape, episode, ctrl = carry
             m = self._shaped(shape)
-            data = data.replace(ctrl=ctrl)
-            data = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), data)
+            data = self._physics(m, data.replace(ctrl=ctrl))
             episode, reset, events, ctrl = episode_lib.control_step(
                 config, consts, policy, params, table, episode, pool,
                 data.qpos, data.qvel, data.sensordata)
