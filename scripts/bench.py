@@ -54,11 +54,10 @@ SCORE_TABLE = "all"
 # contacts).
 # Kinds of MJX run. bare: mjx.step alone (one shape's model); bare_picked: the same with every
 # simulation picking its shape's mesh each control step, as episodes do; episode: MjxBackend.run;
-# episode_one_shape: episodes of a one-shape scene (no pick); episode_still: episodes of the
-# still arm (no network); episode_no_physics: episodes with mjx.step left out (what the rules,
-# the policy, relaunches and the pick cost alone).
-MJX_KINDS = ("bare", "bare_picked", "episode", "episode_one_shape", "episode_still",
-             "episode_no_physics")
+# episode_one_shape: episodes of a one-shape scene (no pick); episode_no_physics: episodes with
+# mjx.step left out (what the rules, the policy and relaunches cost alone). (A still arm's
+# episodes are no measure of the physics: what no agent changes, vmap computes once.)
+MJX_KINDS = ("bare", "bare_picked", "episode", "episode_one_shape", "episode_no_physics")
 MJX_VARIANTS = ("as_is", "box_walls", "box_goal", "newton8", "pairs2", "no_contacts")
 # The paper's inputs (28-100-3), as BENCHMARKS.md measured them, whatever new runs default to.
 BENCH_OBSERVATION = "paper"
@@ -590,24 +589,21 @@ def _executable_memory(compiled, sims: int) -> dict:
     return {"executable_bytes": int(total), "executable_bytes_per_sim": total / sims}
 
 
-def mjx_episode(scene, sims: int, args, still: bool = False, physics: bool = True) -> dict:
-    """MjxBackend.run for sims = P agents x E episodes of --mjx-steps control steps. `still`:
-    the still arm instead of the network; not `physics`: mjx.step left out (the state only
-    moves by the rules' relaunches), to time the rest of a control step alone."""
+def mjx_episode(scene, sims: int, args, physics: bool = True) -> dict:
+    """MjxBackend.run for sims = P agents x E episodes of --mjx-steps control steps. Not
+    `physics`: mjx.step left out (the state only moves by the rules' relaunches), to time the
+    rest of a control step alone."""
     import jax
     from shaper import rules
-    from shaper.sim import episode as episode_lib
     from shaper.sim.mjx import MjxBackend
     episodes = args.mjx_episodes
     if sims % episodes:
         raise ValueError(f"size {sims} is not a multiple of --mjx-episodes={episodes}")
     policy, params, keys = make_agents(sims // episodes, episodes, args.seed)
-    if still:
-        policy = episode_lib.still_policy
 
     class NoPhysics(MjxBackend):
-        def _physics(self, model, data):
-            return data.replace(time=data.time + self.scene.physics.substeps * model.opt.timestep)
+        def _physics(self, shape, data):
+            return data.replace(time=data.time + self.scene.physics.substeps * self.model.opt.timestep)
 
     backend_cls = MjxBackend if physics else NoPhysics
     backend = backend_cls(scene, rules.RulesConfig(observation=BENCH_OBSERVATION))
@@ -667,9 +663,8 @@ def run_mjx(args, cache_dir, report) -> None:
             try:
                 if kind in ("bare", "bare_picked"):
                     record.update(mjx_bare(scene, sims, args, picked=kind == "bare_picked"))
-                elif kind in ("episode", "episode_still", "episode_no_physics"):
-                    record.update(mjx_episode(scene, sims, args, still=kind == "episode_still",
-                                              physics=kind != "episode_no_physics"))
+                elif kind in ("episode", "episode_no_physics"):
+                    record.update(mjx_episode(scene, sims, args, physics=kind == "episode"))
                 else:
                     one = scene_lib.load(scene.physics, shapes=scene.shapes[:1])
                     record.update(mjx_episode(one, sims, args), shapes=list(one.shapes))

@@ -84,15 +84,27 @@ class MjxBackend:
         return NamedSharding(self.mesh, PartitionSpec())
 
     # ------------------------------------------------------------------ one simulation
+    def _shape_rows_of(self, shape):
+        """What the polygon geom's shape `shape` (traced) changes in the model: the convex
+        data of its mesh and its rows of the shape fields (empty for a one-shape scene)."""
+        if len(self.scene.shapes) == 1:
+            return {}
+        rows = {f: getattr(self.model, f).at[row].set(values[shape])
+                for f, (row, values) in self._shape_rows.items()}
+        return {"convex": jax.tree.map(lambda x: x[shape], self._convex), **rows}
+
+    def _with_shape(self, rows):
+        """The model with a shape's rows (_shape_rows_of) in play."""
+        if not rows:
+            return self.model
+        rows = dict(rows)
+        convex = list(self.model._impl.mesh_convex)
+        convex[self._polygon_mesh] = rows.pop("convex")
+        return self.model.tree_replace({"_impl.mesh_convex": tuple(convex), **rows})
+
     def _shaped(self, shape):
         """The model with shape index `shape` (traced) in play on the polygon geom."""
-        if len(self.scene.shapes) == 1:
-            return self.model          # one shape: nothing to pick per simulation
-        convex = list(self.model._impl.mesh_convex)
-        convex[self._polygon_mesh] = jax.tree.map(lambda x: x[shape], self._convex)
-        fields = {f: getattr(self.model, f).at[row].set(values[shape])
-                  for f, (row, values) in self._shape_rows.items()}
-        return self.model.tree_replace({"_impl.mesh_convex": tuple(convex), **fields})
+        return self._with_shape(self._shape_rows_of(shape))
 
     def _apply_reset(self, data, reset: rules.Reset, shape):
         ids = self.ids
@@ -124,34 +136,27 @@ class MjxBackend:
         data = mjx.forward(self._shaped(shape), data)
         return (episode, pool, reset, data, shape), placement
 
-    def _physics(self, model, data):
-        """One control step's physics: the scene's substeps of mjx.step."""
-        return jax.lax.fori_loop(0, self.scene.physics.substeps,
-                                 lambda _, d: mjx.step(model, d), data)
+    def _physics(self, shape, data):
+        """One control step's physics of every simulation (leading axes (P, E)): the scene's
+        substeps of mjx.step, each simulation with its shape's model. The loop over substeps
+        holds the vmaps (a loop inside them is batched again, at tracing time), and each
+        simulation's shape rows are picked once per control step."""
+        both = lambda f: jax.vmap(jax.vmap(f))
+        rows = both(self._shape_rows_of)(shape)
+        step = both(lambda rows, d: mjx.step(self._with_shape(rows), d))
+        return jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: step(rows, d), data)
 
-    def _episode(self, policy, steps, record, params, start, table):
-        config, consts = self.config, self.consts
-        episode, pool, reset, data, shape = start
-        ctrl, episode = episode_lib.first_command(config, consts, policy, params, episode,
-                                                  data.qpos, data.qvel, data.sensordata, reset)
-
-        def body(carry, _):
-            data, shape, episode, ctrl = carry
-            m = self._shaped(shape)
-            data = self._physics(m, data.replace(ctrl=ctrl))
-            episode, reset, events, ctrl = episode_lib.control_step(
-                config, consts, policy, params, table, episode, pool,
-                data.qpos, data.qvel, data.sensordata)
-            trace = None
-            if record:  # the same record as the cpu backend's: qpos before any relaunch
-                trace = {"qpos": data.qpos, "events": events,
-                         "shape": episode.launch.shape, "aim": episode.launch.angle}
-            data, shape = self._apply_reset(data, reset, shape)
-            return (data, shape, episode, ctrl), trace
-
-        (_, _, episode, _), trace = jax.lax.scan(body, (data, shape, episode, ctrl), None,
-                                                 length=steps)
-        return episode, trace
+    def _rules_step(self, policy, record, params, table, pool, data, shape, episode):
+        """One simulation's rules after its physics, and its next command."""
+        episode, reset, events, ctrl = episode_lib.control_step(
+            self.config, self.consts, policy, params, table, episode, pool,
+            data.qpos, data.qvel, data.sensordata)
+        trace = None
+        if record:  # the same record as the cpu backend's: qpos before any relaunch
+            trace = {"qpos": data.qpos, "events": events,
+                     "shape": episode.launch.shape, "aim": episode.launch.angle}
+        data, shape = self._apply_reset(data, reset, shape)
+        return (data, shape, episode, ctrl), trace
 
     # ------------------------------------------------------------------ batched
     @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
@@ -163,14 +168,38 @@ class MjxBackend:
         table = episode_lib.per_agent_table(table, n_agents)
         # Unflatten the genomes once per call, not at every control step.
         policy, params = episode_lib.prepared(policy, params)
-        one = functools.partial(self._episode, policy, steps, record)
-        per_agent = jax.vmap(one, in_axes=(None, 0, None))          # episodes share the agent
-        if keys.ndim == 1:      # every agent meets the same episodes
+        shared = keys.ndim == 1     # every agent meets the same episodes, else (P, E) its own
+        if shared:
             starts, placement = jax.vmap(self._start)(keys)
-            episode, trace = jax.vmap(per_agent, in_axes=(0, None, 0))(params, starts, table)
-        else:                   # (P, E): each agent its own (several runs in one call)
+        else:
             starts, placement = jax.vmap(jax.vmap(self._start))(keys)
-            episode, trace = jax.vmap(per_agent)(params, starts, table)
+        episode, pool, reset, data, shape = starts
+        # The scan over control steps holds the vmaps over agents and episodes, not the other
+        # way round: JAX then batches one control step once, where a scan inside vmaps is
+        # batched again at every level (it made tracing most of a warm start's wait).
+        # Agent-level values (params, table) are vmapped over P only; the launch pool of
+        # shared episodes over E only.
+        per_sim = lambda f, agent_args, sim_args: jax.vmap(
+            jax.vmap(f, in_axes=(None,) * agent_args + (0,) + (0,) * sim_args),
+            in_axes=(0,) * agent_args + (None if shared else 0,) + (0,) * sim_args)
+        first = per_sim(lambda params, pool, episode, data, reset: episode_lib.first_command(
+            self.config, self.consts, policy, params, episode, data.qpos, data.qvel,
+            data.sensordata, reset), 1, 3)
+        if shared:
+            # The first command differs per agent: the carry is (P, E) from the start.
+            grow = lambda x: jnp.broadcast_to(x[None], (n_agents,) + x.shape)
+            episode, data, reset, shape = jax.tree.map(grow, (episode, data, reset, shape))
+        ctrl, episode = first(params, pool, episode, data, reset)
+        rules_step = per_sim(functools.partial(self._rules_step, policy, record), 2, 3)
+
+        def control_step(carry, _):
+            data, shape, episode, ctrl = carry
+            data = self._physics(shape, data.replace(ctrl=ctrl))
+            return rules_step(params, table, pool, data, shape, episode)
+
+        (_, _, episode, _), trace = jax.lax.scan(control_step, (data, shape, episode, ctrl), None,
+                                                 length=steps)
+        trace = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 2), trace)   # (T, P, E) -> (P, E, T)
         return episode, trace, placement
 
     def run(self, policy, params, keys, table, steps: int, record: bool = False):
