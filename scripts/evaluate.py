@@ -42,6 +42,8 @@ def parse_args(argv=None):
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--checkpoint", help="run directory, champion.json or a checkpoint .json "
                    "(default: none, the baselines alone)")
+    p.add_argument("--genome", choices=("best", "mean"), default="best",
+                   help="the checkpoint's best agent, or an evolution strategy's distribution mean")
     p.add_argument("--flights", type=int, default=d.flights,
                    help="completed flights aimed at per agent: sets the number of episodes")
     p.add_argument("--episode-steps", type=episode_steps, default=d.episode_steps,
@@ -77,7 +79,8 @@ def main(argv=None) -> int:
             raise ValueError(f"--substeps={args.substeps}: must be >= 1")
         log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
         t0 = time.perf_counter()
-        result = evaluate.evaluate_checkpoint(args.checkpoint, config, args.substeps, log=log)
+        result = evaluate.evaluate_checkpoint(args.checkpoint, config, args.substeps, log=log,
+                                              genome=args.genome)
     except (UsageError, ValueError) as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2

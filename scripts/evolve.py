@@ -58,6 +58,9 @@ def parse_args(argv=None):
                               "(paper +5: where and when the flight crosses the arm's vertical, the direction where it "
                               "comes within reach, its age) or sincos_intercept (sincos, the 5 "
                               "predictions, the elbow's and wrist's joint angles)")
+    add("--obs-scaling", help="program (the original's: pixels over the window, clipped, then "
+                              "/10, so inputs lie in [-0.1, 0.1]) or metric (metres over the "
+                              "arena's half sizes, inputs in [-1, 1])")
     add("--frame", help="world (the scene as it is) or cannon (mirrored when the cannon fires "
                         "left, so every flight comes from the left; commands mirrored back)")
     p.add_argument("--biases", action="store_true", default=None,
@@ -74,6 +77,9 @@ def parse_args(argv=None):
     add("--resume", help="continue the run (or sweep) in this directory, from its newest intact "
                          "checkpoint; with --generations, extend it")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--final-flights", type=int, default=1000,
+                   help="held-out flights the champion flies at the end, for the summary's "
+                        "target-wall share (0: none; scripts/evaluate.py does the full evaluation)")
     return p.parse_args(argv)
 
 
@@ -83,7 +89,7 @@ def build_config(args):
     for name in ("population", "parents", "generations", "episode_steps", "episodes_per_agent",
                  "crossover", "strategy", "window", "seed", "backend", "threads", "substeps",
                  "gravity", "max_joint_rate", "checkpoint_every", "single_table", "observation",
-                 "activation", "base_policy", "output_scale", "frame", "biases", "sigma",
+                 "activation", "base_policy", "output_scale", "frame", "biases", "sigma", "obs_scaling",
                  "learning_rate"):
         value = getattr(args, name)
         if value is not None:
@@ -125,6 +131,8 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     from shaper import run
     try:
+        if args.final_flights < 0:
+            raise run.UsageError(f"--final-flights={args.final_flights}: must be >= 0 (0: none)")
         preset, config = build_config(args)
         if args.resume is not None:
             out = pathlib.Path(args.resume)
@@ -176,10 +184,31 @@ def main(argv=None) -> int:
     for o in outs:
         rows = run.read_metrics(o / "metrics.csv")
         last = rows[-1] if rows else {}
+        share = run.outcome_share(last) if last else float("nan")
         print(f"{o}: generation {last.get('generation')}, best {float(last.get('best', 'nan')):.1f}, "
-              f"mean {float(last.get('mean', 'nan')):.1f} ({last.get('milestone')}); "
+              f"mean {float(last.get('mean', 'nan')):.1f} ({last.get('milestone')}), "
+              f"{share:.1%} of its flights to the target wall; "
               f"champion {o / 'champion.json'}, plot {o / 'scores.png'}")
-    print(f"done in {time.perf_counter() - t0:.0f} s")
+    print(f"done in {time.perf_counter() - t0:.0f} s", flush=True)
+    if args.final_flights:
+        from shaper import evaluate
+        for o in outs:
+            if not (o / "champion.json").exists():
+                continue
+            config = evaluate.EvalConfig(flights=args.final_flights, random_genomes=0, scripted=False,
+                                         backend="mjx" if backend == "mjx" else "cpu",
+                                         episodes_per_run=1000 if backend == "mjx" else 10)
+            t1 = time.perf_counter()
+            stats = evaluate.evaluate_checkpoint(o, config).policy_stats("champion")
+            if not stats["flights"]:
+                print(f"{o}: champion held out: no flight completed", flush=True)
+                continue
+            lo, hi = stats["intervals"]["target_wall"]
+            print(f"{o}: champion held out: {stats['outcomes']['target_wall']:.1%} "
+                  f"[{lo:.1%}-{hi:.1%}] of {stats['flights']} flights to the target wall, "
+                  f"{stats['outcomes']['goal_box'] + stats['outcomes']['cannon']:.1%} goal box or "
+                  f"cannon (evaluate.py --flights {args.final_flights}: "
+                  f"{time.perf_counter() - t1:.0f} s)", flush=True)
     return 0
 
 

@@ -606,14 +606,15 @@ def _columns(head, rows) -> list:
 
 
 def evaluate_checkpoint(checkpoint, config: EvalConfig = EvalConfig(), substeps: int | None = None,
-                        log=None) -> Evaluation:
+                        log=None, genome: str = "best") -> Evaluation:
     """Evaluate a checkpoint's champion (None: only the baselines) under its own RunConfig's
     physics, rules, network and episode length; `substeps` overrides the physics step (a
-    finer re-check), config.episode_steps the episode length."""
+    finer re-check), config.episode_steps the episode length. genome: "best" (the champion)
+    or "mean" (an evolution strategy's distribution mean; run.load_champion)."""
     from shaper.run import RunConfig, load_champion
     champion, run_config = None, RunConfig()
     if checkpoint is not None:
-        loaded = load_champion(checkpoint)
+        loaded = load_champion(checkpoint, genome)
         champion, run_config = loaded.genome, loaded.config
     physics = run_config.physics()
     if substeps is not None:

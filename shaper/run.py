@@ -468,14 +468,23 @@ def _npz_bytes(arrays: dict) -> bytes:
     return buf.getvalue()
 
 
+CHECKPOINT_AGENTS = 16
+
+
 def save_checkpoint(path: pathlib.Path, trainer: Trainer, state: TrainState, info: dict, stats):
     """Write `path`.npz (every array of the state, and the generation's population and scores
     from `stats`, whatever the strategy keeps, so that any checkpoint names its best agent) and
     `path`.json (what it is), atomically: the .json is written last and names the .npz, so a
     reader never sees half a checkpoint."""
     arrays = {"state/" + k: v for k, v in _flatten(state).items()}
-    arrays["population"] = np.asarray(stats["population"])
-    arrays["scores"] = _champion_scores(stats)
+    # The generation's best agents, best first (all of them up to CHECKPOINT_AGENTS): enough to
+    # name the champion and replay the best few, without the whole population in every file
+    # (a GA's population is in its state, which resuming needs; an evolution strategy resumes
+    # from its distribution alone).
+    scores = _champion_scores(stats)
+    best = np.argsort(-scores, kind="stable")[:CHECKPOINT_AGENTS]
+    arrays["population"] = np.asarray(stats["population"])[best]
+    arrays["scores"] = scores[best]
     arrays["rng_key"] = np.asarray(jax.random.key_data(trainer.key))
     _atomic_write(path.with_suffix(".npz"), _npz_bytes(arrays))
     meta = {"generation": int(state.generation),
@@ -524,14 +533,24 @@ class Champion:
 ES_MEAN = "state/.strategy.inner.mean"
 
 
-def load_champion(path) -> Champion:
+GENOMES = ("best", "mean")
+
+
+def load_champion(path, genome: str = "best") -> Champion:
     """Load a champion from a run directory, its champion.{npz,json}, or any checkpoint
     (the best agent of that checkpoint's population; in an evosax strategy's checkpoint
-    written before populations were saved, the distribution's mean)."""
+    written before populations were saved, the distribution's mean).
+
+    genome "mean": an evolution strategy's distribution mean instead, from the checkpoint (a
+    run directory's or champion's: its latest)."""
+    if genome not in GENOMES:
+        raise UsageError(f"genome={genome!r}: choose one of {GENOMES}")
     path = pathlib.Path(path)
     if path.is_dir():
         path = path / "champion.json"
     path = path.with_suffix(".json")
+    if genome == "mean" and path.name == "champion.json":
+        path = path.parent / "checkpoints" / "latest.json"
     if not path.exists():
         raise UsageError(f"checkpoint {str(path)!r} does not exist: give a run directory, its "
                          "champion.json or a checkpoint .json")
@@ -542,12 +561,17 @@ def load_champion(path) -> Champion:
     else:
         config = RunConfig.from_json(json.loads((run_dir / "config.json").read_text()))
     with np.load(path.with_suffix(".npz")) as z:
-        if "genome" in z.files:
+        if genome == "mean":
+            if ES_MEAN not in z.files:
+                raise UsageError(f"{str(path)!r}: strategy {config.strategy!r} keeps no "
+                                 "distribution mean: use genome 'best'")
+            genome = z[ES_MEAN]
+        elif "genome" in z.files:
             genome = z["genome"]
         elif "population" in z.files:
             best = int(np.argmax(np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)))
             genome = z["population"][best]
-        elif ES_MEAN in z.files:   # an evosax run's checkpoint from before 0dc75b9
+        elif ES_MEAN in z.files:   # an evosax run's checkpoint from before populations were kept
             genome = z[ES_MEAN]
         else:
             raise UsageError(f"{str(path)!r} holds no genome or population")
@@ -977,15 +1001,24 @@ def read_sweep(out: pathlib.Path) -> list:
     return json.loads(path.read_text())["runs"]
 
 
+def outcome_share(row: dict, outcome: str = "target_wall") -> float:
+    """The share of a metrics row's completed flights (its n_<outcome> counts over every
+    agent of the generation) that ended in `outcome`; NaN if none completed."""
+    done = sum(int(row[f"n_{o}"]) for o in rules.OUTCOMES)
+    return int(row[f"n_{outcome}"]) / done if done else math.nan
+
+
 def _progress_text(trainer, state, rows, n_runs: int) -> str:
     row = rows[0]
     speed = f"{row['steps_per_second'] / 1e3:.0f}k steps/s"
     if n_runs > 1:
         best = np.median([r["best"] for r in rows])
-        return f"{n_runs} runs, median best={best:.0f} {speed}"
+        target = np.median([outcome_share(r) for r in rows])
+        return f"{n_runs} runs, median best={best:.0f} target={target:.1%} {speed}"
     rate = ", ".join(f"{k}={row[k]:.3g}" for k in trainer.strategy.rates(state.strategy)
                      if k in ("eta", "gamma", "std"))
-    return f"{row['milestone']} best={row['best']:.0f} mean={row['mean']:.0f} {rate} {speed}"
+    return (f"{row['milestone']} best={row['best']:.0f} mean={row['mean']:.0f} "
+            f"target={outcome_share(row):.1%} {rate} {speed}")
 
 
 def _refresh_plot(out: pathlib.Path):

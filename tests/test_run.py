@@ -5,6 +5,7 @@ import json
 import os
 import pathlib
 import signal
+import re
 import subprocess
 import sys
 import time
@@ -96,8 +97,11 @@ def test_resume_equals_uninterrupted(tmp_path):
                                   final(tmp_path / "whole")["population"])
 
 
-def _evolve(*args, **kw):
-    return subprocess.run([sys.executable, str(ROOT / "scripts" / "evolve.py"), *args],
+def _evolve(*args, final_flights=0, **kw):
+    """scripts/evolve.py in a subprocess; by default without the champion's closing held-out
+    flights (what these tests check does not need them)."""
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "evolve.py"), *args,
+                           "--final-flights", str(final_flights)],
                           capture_output=True, text=True, cwd=ROOT, **kw)
 
 
@@ -280,7 +284,7 @@ def test_generation_of_nan_scores_stops_the_run(tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
     status = _evolve_module().main(["--population", "4", "--parents", "2", "--generations", "3",
                                     "--episode-steps", "20", "--single", "--backend", "cpu",
-                                    "--no-progress", "--out", str(out)])
+                                    "--no-progress", "--final-flights", "0", "--out", str(out)])
     err = capsys.readouterr().err
     assert status == 1, err
     assert "generation 1" in err and "--max-joint-rate" in err, err
@@ -385,3 +389,36 @@ def test_resume_extends_a_finished_run(tmp_path):
               tmp_path / "sched-fresh", progress=False)
     assert rows(tmp_path / "sched") == rows(tmp_path / "sched-fresh")
     assert_same_final(tmp_path / "sched", tmp_path / "sched-fresh")
+
+
+def test_checkpoints_keep_the_generations_best_agents(tmp_path):
+    # Not the whole population: its best CHECKPOINT_AGENTS, best first; the champion is the first.
+    config = run.RunConfig(**{**TINY, "population": run.CHECKPOINT_AGENTS + 4, "parents": 4,
+                              "generations": 2, "curriculum": "single", "strategy": "openes"})
+    run.train(config, tmp_path, progress=False)
+    kept = final(tmp_path)
+    assert kept["population"].shape == (run.CHECKPOINT_AGENTS, config.policy_config().n_genes)
+    assert np.all(np.diff(kept["scores"]) <= 0)
+    np.testing.assert_array_equal(run.load_champion(tmp_path).genome, kept["population"][0])
+    # An evolution strategy's mean replays too; a GA has none, and says so.
+    mean = run.load_champion(tmp_path, genome="mean")
+    np.testing.assert_array_equal(mean.genome, kept[run.ES_MEAN])
+    ga = run.RunConfig(**{**TINY, "generations": 1, "curriculum": "single"})
+    run.train(ga, tmp_path / "ga", progress=False)
+    with pytest.raises(run.UsageError, match="keeps no distribution mean"):
+        run.load_champion(tmp_path / "ga", genome="mean")
+
+
+def test_summary_names_the_target_share_and_the_champions_held_out_flights(tmp_path):
+    result = _evolve("--population", "4", "--parents", "2", "--episode-steps", "240",
+                     "--generations", "1", "--single", "--backend", "cpu", "--no-progress",
+                     "--out", str(tmp_path / "r"), final_flights=20)
+    assert result.returncode == 0, result.stderr
+    share = re.search(r"generation 1, .*, (\d+\.\d)% of its flights to the target wall", result.stdout)
+    row = run.read_metrics(tmp_path / "r" / "metrics.csv")[-1]
+    assert share and float(share.group(1)) == pytest.approx(100 * run.outcome_share(row), abs=0.05)
+    held = re.search(r"champion held out: (\d+\.\d)% \[(\d+\.\d)%-(\d+\.\d)%\] of (\d+) flights",
+                     result.stdout)
+    assert held, result.stdout
+    share, lo, hi = map(float, held.groups()[:3])
+    assert lo <= share <= hi and int(held.group(4)) >= 1
