@@ -348,13 +348,11 @@ def measure_cpu(scene, threads: int, population: int, args) -> list:
     with jax.default_device(cpu):
         policy, params, keys = make_agents(population, 1, args.seed)
         params, keys = jax.device_put((params, keys), cpu)
-        table = rules.table_weights(SCORE_TABLE)
         for loop in args.loops:
             t0 = time.perf_counter()
             backends[loop] = CpuBackend(scene, rules.RulesConfig(observation=BENCH_OBSERVATION),
                                         threads=threads, loop=loop)
-            jax.block_until_ready(backends[loop].run(policy, params, keys, table,
-                                                     min(args.steps, 10)))
+            jax.block_until_ready(backends[loop].run(policy, params, keys, min(args.steps, 10)))
             warmup[loop] = time.perf_counter() - t0
     any_backend = next(iter(backends.values()))
     b, arrays = any_backend._batch(population)
@@ -385,7 +383,7 @@ def measure_cpu(scene, threads: int, population: int, args) -> list:
         for loop, backend in backends.items():
             with jax.default_device(cpu):
                 t, results[loop] = timed(
-                    lambda: backend.run(policy, params, keys, table, args.steps), 1)
+                    lambda: backend.run(policy, params, keys, args.steps), 1)
             times[loop] += t
             for part, spent in backend.timings.items():
                 parts[loop].setdefault(part, []).append(spent)
@@ -427,7 +425,7 @@ def _evidence(result) -> dict:
     counts = np.asarray(result.counts)
     return {"launches": int(counts[..., rules.EVENTS.index("launches")].sum()),
             "nan_episodes": int((counts[..., rules.EVENTS.index("nan")] > 0).sum()),
-            "score_total": float(np.asarray(result.score, np.float64).sum())}
+            "score_total": float(rules.score(counts, rules.table_weights(SCORE_TABLE)).sum())}
 
 
 def cpu_plan(args):
@@ -575,9 +573,8 @@ def mjx_episode(scene, sims: int, args) -> dict:
         raise ValueError(f"size {sims} is not a multiple of --mjx-episodes={episodes}")
     policy, params, keys = make_agents(sims // episodes, episodes, args.seed)
     backend = MjxBackend(scene, rules.RulesConfig(observation=BENCH_OBSERVATION))
-    table = jax.numpy.asarray(rules.table_weights(SCORE_TABLE))
     record = _time_first_and_steady(
-        lambda: backend.run(policy, params, keys, table, args.mjx_steps),
+        lambda: backend.run(policy, params, keys, args.mjx_steps),
         sims * args.mjx_steps, scene.physics.substeps, args.repeats)
     record.update(population=sims // episodes, episodes=episodes, **_evidence(record.pop("last")))
     return record

@@ -42,8 +42,7 @@ def main(argv=None) -> int:
     backend = evaluate.cached_backend(args.backend, physics, rules.RulesConfig())
     genomes = jax.numpy.asarray(evaluate.random_genomes(config, args.seed, args.agents))
     keys = evaluate.held_out_keys(args.seed, args.episodes)
-    _, trace = backend.run(policy_lib.make_policy(config), genomes, keys,
-                           rules.table_weights("all"), args.steps, record=True)
+    _, trace = backend.run(policy_lib.make_policy(config), genomes, keys, args.steps, record=True)
     speeds = checks.contact_speeds(backend.scene, trace["qpos"], trace["events"])
     ratio, slack = speeds.ratio(), speeds.ratio(slack=1.0)
     worst = int(np.argmax(ratio)) if ratio.size else None

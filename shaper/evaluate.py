@@ -329,7 +329,8 @@ class Evaluation:
                   for family, (labels, codes) in self.slice_codes().items()}
         return {"agents": len(rows), **summary,
                 "arm_contacts_per_flight": per_flight(counts[_ARM]),
-                "mean_score": {t: per_flight(counts @ rules.table_weights(t)) for t in rules.TABLES},
+                "mean_score": {t: per_flight(rules.points(counts, rules.table_weights(t)))
+                               for t in rules.TABLES},
                 "slices": slices}
 
     def compare(self, a: str, b: str, outcome: str = COMPARED) -> dict:
@@ -423,7 +424,6 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
 
     steps, E = config.episode_steps, config.episodes(config.episode_steps)
     keys = held_out_keys(config.seed, E)
-    table = rules.table_weights("all")  # the trace's events do not depend on it
     chunks = []   # per backend call: (episodes, flights dict, fires_right, height, launch)
     for side, episodes in zip(SIDES, np.split(np.arange(E), 2)):
         side_rules = dataclasses.replace(rules_config, cannon_side=side)
@@ -434,7 +434,7 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
             these = episodes[at: at + chunk]
             n = len(these)
             # Pad to the chunk size with repeats: one batch shape, one compile.
-            _, trace = backend.run(policy, params, keys[np.resize(these, chunk)], table, steps,
+            _, trace = backend.run(policy, params, keys[np.resize(these, chunk)], steps,
                                    record=True)
             flights = split_flights(trace["events"][:, :n])          # (A, n, F)
             fires_right, height, launch = flight_launches(side_rules, consts, keys[these],

@@ -113,7 +113,8 @@ def metric_curve(run_dir, metric: str):
     config = json.loads((run_dir / "config.json").read_text())
     episodes = int(config.get("population", 1)) * int(config.get("episodes_per_agent", 1))
     counts = np.array([[float(r[f"n_{e}"]) for e in rules.EVENTS] for r in rows]).reshape(-1, len(rules.EVENTS))
-    return c["generation"], counts @ rules.table_weights(metric) / episodes
+    # A generation's counts are pooled over its episodes: their points, not an episode's score.
+    return c["generation"], rules.points(counts, rules.table_weights(metric)) / episodes
 
 
 def group_curves(run_dirs, metric: str):

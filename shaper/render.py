@@ -218,8 +218,7 @@ def fly(subject: Subject, steps: int, threads: int | None = None):
     from shaper import rules
     from shaper.evaluate import cached_backend
     backend = cached_backend("cpu", subject.physics, subject.rules_config, threads)
-    _, trace = backend.run(subject.policy, subject.params, subject.keys,
-                           rules.table_weights(subject.table), steps, record=True)
+    _, trace = backend.run(subject.policy, subject.params, subject.keys, steps, record=True)
     return trace, backend.scene
 
 
@@ -275,7 +274,8 @@ class Replayer:
 
 def overlay_text(trace: dict, table: str) -> dict:
     """Per-step overlay quantities of every simulation, arrays (P, E, T): the running score
-    under `table`, the flight in play (1-based), and the step and bitmask of the last event."""
+    under `table` (rules.score of the counts so far: NAN_SCORE from a blow-up on), the flight
+    in play (1-based), and the step and bitmask of the last event."""
     from shaper import rules
     events = np.asarray(trace["events"])
     shown = np.array([e != "launches" for e in rules.EVENTS])
@@ -284,7 +284,7 @@ def overlay_text(trace: dict, table: str) -> dict:
     fired = (events[..., shown] > 0).any(-1)
     last = np.maximum.accumulate(np.where(fired, steps, -1), axis=2)
     mask = (events > 0) @ (1 << np.arange(len(rules.EVENTS)))
-    return {"score": np.cumsum(events @ rules.table_weights(table), axis=2),
+    return {"score": rules.score(np.cumsum(events, axis=2), rules.table_weights(table)),
             "flight": np.cumsum(events[..., outcome].sum(-1), axis=2) + 1,
             "last_step": last,
             "last_mask": np.take_along_axis(mask, np.maximum(last, 0), axis=2)}

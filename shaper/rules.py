@@ -4,11 +4,13 @@ Everything here is a pure JAX function of one simulation (callers vmap it) and o
 both backends produce: qpos, qvel and sensordata of the scene. `shaper.sim.mjx` and
 `shaper.sim.cpu` only step physics and write back what these functions decide.
 
-Per control step a backend does:
+Per control step a backend does (shaper.sim.episode.control_step):
     view = make_view(consts, qpos, qvel, sensordata)     # after the physics substeps
-    episode, reset, events = advance(config, consts, table, episode, view)
+    episode, reset, events = advance(config, consts, episode, view, pool)
     (apply `reset` to the physics state)
-    obs = observe(config, consts, episode, with_reset(view, reset))
+    obs = observe(config, consts, episode, with_reset(view, reset, consts))
+An episode only counts events; `score(counts, table)` turns its counts into its score under a
+milestone's table afterwards, outside the physics loop.
 """
 
 from __future__ import annotations
@@ -95,6 +97,26 @@ def table_weights(name: str) -> np.ndarray:
     if name not in TABLES:
         raise ValueError(f"score table {name!r}: choose one of {tuple(TABLES)}")
     return np.array([TABLES[name].get(e, 0.0) for e in EVENTS], np.float32)
+
+
+def points(counts, table):
+    """Points of event counts (..., len(EVENTS)) under `table` (len(EVENTS),): (...,). No NaN
+    rule: also for counts pooled over many episodes or flights. JAX arrays give float32 (an
+    episode's points are whole multiples of the table's entries, exact there); numpy counts
+    give float64 (pooled counts can pass float32's 2**24 of exact integers)."""
+    if isinstance(counts, jax.Array):
+        return counts.astype(jnp.float32) @ jnp.asarray(table, jnp.float32)
+    return np.asarray(counts, np.float64) @ np.asarray(table, np.float64)
+
+
+def score(counts, table):
+    """The score of episodes from their event counts (..., len(EVENTS)) under `table`
+    (len(EVENTS),): (...,), their points, or NAN_SCORE for an episode whose physics blew up
+    (a "nan" count), whatever it scored before. JAX or numpy, as `points`."""
+    xp = jnp if isinstance(counts, jax.Array) else np
+    counts = counts if xp is jnp else np.asarray(counts)
+    total = points(counts, table)
+    return xp.where(counts[..., _E["nan"]] > 0, xp.asarray(NAN_SCORE, total.dtype), total)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,7 +228,6 @@ class Episode:
     prev_vel: jax.Array     # (2,) polygon velocity after the previous control step
     arm_latched: jax.Array  # bool: the current arm contact was already counted
     counts: jax.Array       # (len(EVENTS),) int32
-    score: jax.Array        # float32 under the active table
     alive: jax.Array        # bool: False once the physics produced NaN
     command_ok: jax.Array   # bool: the last command was finite (a non-finite one is a blow-up)
 
@@ -364,7 +385,7 @@ def reset_episode(config: RulesConfig, consts: Consts, key):
         fires_right=fires_right, cannon_pos=cannon_pos, goal_centre=goal_centre,
         launch=launch, flight=jnp.int32(0), flight_steps=jnp.int32(0), prev_vel=launch.velocity,
         arm_latched=jnp.bool_(False), counts=jnp.zeros(len(EVENTS), jnp.int32).at[_E["launches"]].set(1),
-        score=jnp.float32(0.0), alive=jnp.bool_(True), command_ok=jnp.bool_(True))
+        alive=jnp.bool_(True), command_ok=jnp.bool_(True))
     # The goal box's XML place serves a cannon on the left; a half turn about z mirrors it.
     goal_quat = jnp.where(fires_right, jnp.array([1.0, 0, 0, 0]), jnp.array([0.0, 0, 0, 1]))
     # The goal body sits at the region's centre minus the site's offset (0 in the XML).
@@ -558,9 +579,9 @@ def detect_events(config: RulesConfig, consts: Consts, episode: Episode, view: V
     return events, latched & ~ended, ended
 
 
-def advance(config: RulesConfig, consts: Consts, table, episode: Episode, view: View, pool: Launch):
-    """Apply one control step's events to the episode and launch the next polygon of `pool`
-    if the flight ended. `table`: (len(EVENTS),) points per event.
+def advance(config: RulesConfig, consts: Consts, episode: Episode, view: View, pool: Launch):
+    """Count one control step's events into the episode and launch the next polygon of `pool`
+    if the flight ended.
 
     Returns (episode, reset, events)."""
     view = view.replace(finite=view.finite & episode.command_ok)
@@ -572,15 +593,13 @@ def advance(config: RulesConfig, consts: Consts, table, episode: Episode, view: 
     new_launch = flight_launch(config, pool, flight)
     relaunched = relaunch & alive
     events = events + jnp.asarray(_LAUNCHES_ONE_HOT) * relaunched.astype(jnp.int32)
-    score = jnp.where(alive, episode.score + jnp.dot(events.astype(jnp.float32), table), NAN_SCORE)
     launch = jax.tree.map(lambda new, old: jnp.where(relaunch, new, old), new_launch, episode.launch)
     episode = episode.replace(
         launch=launch, flight=flight,
         flight_steps=jnp.where(relaunch, 0, episode.flight_steps + 1),
         prev_vel=jnp.where(relaunch, new_launch.velocity, view.polygon_vel),
         arm_latched=latched & ~relaunch,
-        counts=episode.counts + events,
-        score=score, alive=alive)
+        counts=episode.counts + events, alive=alive)
     reset = launch_reset(consts, new_launch, relaunch, revive=~alive)
     return episode, reset, events
 

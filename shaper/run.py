@@ -274,8 +274,10 @@ class Trainer:
         k_ask, k_episodes = jax.random.split(k)
         return k_ask, jax.random.split(k_episodes, self.config.episodes_per_agent)
 
-    def _finish(self, state: TrainState, population, score, counts):
-        """Tell the strategy, update the curriculum. score: (P, E), counts: (P, E, n_events)."""
+    def _finish(self, state: TrainState, population, counts):
+        """Score the episodes under the milestone's table, tell the strategy, update the
+        curriculum. counts: (P, E, n_events)."""
+        score = rules.score(counts, self.tables[state.curriculum.milestone])
         fitness = score.mean(axis=1)
         finite = jnp.isfinite(fitness) & (fitness > rules.NAN_SCORE / 2)
         mean = jnp.sum(jnp.where(finite, fitness, 0.0)) / jnp.maximum(finite.sum(), 1)
@@ -354,26 +356,22 @@ class Lockstep:
         return tuple(k for k, _ in pairs), tuple(e for _, e in pairs)
 
     def _ask(self, states, k_asks, episode_keys):
-        """Every run's population, milestone table and episode keys, stacked for one call."""
+        """Every run's population and episode keys, stacked for one call."""
         populations, asked = [], []
         for t, s, k in zip(self.trainers, states, k_asks):
             population, strategy_state = t.strategy.ask(k, s.strategy)
             populations.append(population)
             asked.append(dataclasses.replace(s, strategy=strategy_state))
         if len(self.trainers) == 1:   # one run: every agent meets the same episodes
-            table = self.trainers[0].tables[states[0].curriculum.milestone]
-            return populations, asked, populations[0], table, episode_keys[0]
-        tables = jnp.concatenate([
-            jnp.broadcast_to(t.tables[s.curriculum.milestone], (n, len(rules.EVENTS)))
-            for t, s, n in zip(self.trainers, states, self.sizes)])
+            return populations, asked, populations[0], episode_keys[0]
         keys = jnp.concatenate([jnp.broadcast_to(e[None], (n,) + e.shape)
                                 for e, n in zip(episode_keys, self.sizes)])
-        return populations, asked, jnp.concatenate(populations), tables, keys
+        return populations, asked, jnp.concatenate(populations), keys
 
-    def _tell(self, populations, asked, score, counts):
+    def _tell(self, populations, asked, counts):
         out, stats, at = [], [], 0
         for t, s, population, n in zip(self.trainers, asked, populations, self.sizes):
-            new, st = t._finish(s, population, score[at:at + n], counts[at:at + n])
+            new, st = t._finish(s, population, counts[at:at + n])
             out.append(new)
             stats.append(st)
             at += n
@@ -388,10 +386,10 @@ class Lockstep:
         states = jax.device_put(pytree.strong(list(states)), self.backend.placement)
         if self.trainers[0].backend_name == "mjx":
             return self._generation_jit(states, k_asks, episode_keys)
-        populations, asked, params, table, keys = self._ask_jit(states, k_asks, episode_keys)
+        populations, asked, params, keys = self._ask_jit(states, k_asks, episode_keys)
         steps = self.trainers[0].config.episode_steps
-        result = self.backend.run(self.policy, params, keys, table, steps)
-        return self._tell_jit(populations, asked, result.score, result.counts)
+        result = self.backend.run(self.policy, params, keys, steps)
+        return self._tell_jit(populations, asked, result.counts)
 
     @functools.cached_property
     def _ask_jit(self):
@@ -405,10 +403,10 @@ class Lockstep:
     def _generation_jit(self):
         def generation(states, k_asks, episode_keys):
             self.traces += 1
-            populations, asked, params, table, keys = self._ask(states, k_asks, episode_keys)
+            populations, asked, params, keys = self._ask(states, k_asks, episode_keys)
             steps = self.trainers[0].config.episode_steps
-            episode, _, _ = self.backend._run(self.policy, steps, False, params, keys, table)
-            return self._tell(populations, asked, episode.score, episode.counts)
+            episode, _, _ = self.backend._run(self.policy, steps, False, params, keys)
+            return self._tell(populations, asked, episode.counts)
         return jax.jit(generation)
 
 

@@ -32,8 +32,8 @@ def mjx_backend(config):
 
 
 def both(config, policy, params, keys, steps=STEPS):
-    c = cpu.CpuBackend(ARROW, config).run(policy, params, keys, CONTACT, steps, record=True)
-    m = mjx_backend(config).run(policy, params, keys, CONTACT, steps, record=True)
+    c = cpu.CpuBackend(ARROW, config).run(policy, params, keys, steps, record=True)
+    m = mjx_backend(config).run(policy, params, keys, steps, record=True)
     return c, m
 
 
@@ -74,10 +74,10 @@ def test_contact_free_events_identical(mixed):
 def test_nan_isolated_on_both(mixed):
     (rc, _), (rm, _) = mixed
     for r in (rc, rm):
-        assert np.all(np.asarray(r.score[2]) == rules.NAN_SCORE)
+        assert np.all(np.asarray(r.score(CONTACT)[2]) == rules.NAN_SCORE)
         assert np.all(np.asarray(r.count("nan")[2]) == 1)
         assert np.all(np.asarray(r.count("nan")[:2]) == 0)
-        assert np.all(np.isfinite(np.asarray(r.score[:2])))
+        assert np.all(np.isfinite(np.asarray(r.score(CONTACT)[:2])))
 
 
 def test_scripted_goal_shot_same_events_on_both():
@@ -96,9 +96,9 @@ def test_mjx_deterministic(mixed):
     genomes = genomes.at[0].set(0.0).at[2].set(jnp.nan)
     keys = jax.random.split(jax.random.key(9), 2)
     again = mjx_backend(rules.RulesConfig()).run(
-        policy_lib.make_policy(pc), genomes, keys, CONTACT, STEPS, record=True)
+        policy_lib.make_policy(pc), genomes, keys, STEPS, record=True)
     np.testing.assert_array_equal(again[1]["events"], tm["events"])
-    np.testing.assert_array_equal(np.asarray(again[0].score), np.asarray(rm.score))
+    np.testing.assert_array_equal(np.asarray(again[0].counts), np.asarray(rm.counts))
 
 
 def test_mjx_generations_trace_once():

@@ -34,15 +34,14 @@ def agents(n, seed=0, poison=()):
     return policy_lib.make_policy(pc), params
 
 
-def both(scn, config, policy, params, keys, steps, table=CONTACT, record=True, **kw):
-    return {loop: cpu.CpuBackend(scn, config, loop=loop, **kw).run(policy, params, keys, table,
-                                                                    steps, record=record)
+def both(scn, config, policy, params, keys, steps, record=True, **kw):
+    return {loop: cpu.CpuBackend(scn, config, loop=loop, **kw).run(policy, params, keys, steps,
+                                                                    record=record)
             for loop in ("batch", "native")}
 
 
 def assert_same(a, b):
     (ra, ta), (rb, tb) = a, b
-    np.testing.assert_array_equal(np.asarray(ra.score), np.asarray(rb.score))
     np.testing.assert_array_equal(np.asarray(ra.counts), np.asarray(rb.counts))
     for name in ("qpos", "events", "shape", "aim"):
         assert ta[name].dtype == tb[name].dtype, name
@@ -67,11 +66,10 @@ def test_native_loop_gives_the_batch_loops_episodes_bitwise():
 
 
 @needs_native
-def test_native_loop_with_each_agents_own_keys_and_tables():
+def test_native_loop_with_each_agents_own_keys():
     policy, params = agents(3, seed=2)
     keys = jax.random.split(jax.random.key(3), 6).reshape(3, 2)
-    tables = jnp.stack([rules.table_weights(m) for m in ("contact", "safe_wall", "goal_box")])
-    runs = both(SCENE, rules.RulesConfig(), policy, params, keys, 400, table=tables)
+    runs = both(SCENE, rules.RulesConfig(), policy, params, keys, 400)
     assert_same(runs["batch"], runs["native"])
 
 
@@ -87,7 +85,7 @@ def test_native_physics_blow_ups_read_as_the_batch_loops(tmp_path, monkeypatch):
     assert_same(runs["batch"], runs["native"])
     result, trace = runs["native"]
     assert np.all(np.asarray(result.count("nan")) == 1)
-    assert np.all(np.asarray(result.score) == rules.NAN_SCORE)
+    assert np.all(np.asarray(result.score(CONTACT)) == rules.NAN_SCORE)
     assert np.isnan(trace["qpos"]).all()          # from the first control step on
 
 
@@ -112,12 +110,11 @@ def test_native_results_do_not_depend_on_threads_length_or_recording():
     keys = jax.random.split(jax.random.key(5), 2)
     one = cpu.CpuBackend(SCENE, rules.RulesConfig(), threads=1, loop="native")
     two = cpu.CpuBackend(SCENE, rules.RulesConfig(), threads=2, loop="native")
-    recorded, _ = one.run(policy, params, keys, CONTACT, 300, record=True)
+    recorded, _ = one.run(policy, params, keys, 300, record=True)
     for backend in (one, two):
         for steps in (100, 300):   # one compiled program for any length
-            r = backend.run(policy, params, keys, CONTACT, steps)
+            r = backend.run(policy, params, keys, steps)
             if steps == 300:
-                np.testing.assert_array_equal(np.asarray(r.score), np.asarray(recorded.score))
                 np.testing.assert_array_equal(np.asarray(r.counts), np.asarray(recorded.counts))
     assert len(two._episodes) == 1
     assert set(two.timings) == {"physics", "rules"} and two.timings["physics"] > 0

@@ -23,7 +23,7 @@ def run(config, policy=episode.still_policy, params=None, episodes=1, steps=600,
     backend = cpu.CpuBackend(scn, config)
     params = jnp.zeros((1, 1)) if params is None else params
     keys = jax.random.split(jax.random.key(seed), episodes)
-    return backend.run(policy, params, keys, CONTACT, steps, record=record)
+    return backend.run(policy, params, keys, steps, record=record)
 
 
 def flights_ended(counts):
@@ -41,7 +41,7 @@ def test_clear_shot_hits_target_once_per_flight():
     # One target event per flight: every event step is a distinct flight end.
     ev = trace["events"][0, 0, :, rules.EVENTS.index("target_wall")]
     assert ev.max() == 1
-    assert float(result.score[0, 0]) == -250.0 * c["target_wall"]
+    assert float(result.score(CONTACT)[0, 0]) == -250.0 * c["target_wall"]
 
 
 def test_shot_into_goal_box():
@@ -65,7 +65,7 @@ def test_shot_into_the_arm_counts_once_per_contact():
     ev = trace["events"][0, 0, :, rules.EVENTS.index("arm_contact")]
     assert not np.any(ev[1:] & ev[:-1])
     assert outcomes(per_step)["arm_contact"] >= arm
-    assert float(once.score[0, 0]) == 10.0 * arm - 250.0 * outcomes(once)["target_wall"]
+    assert float(once.score(CONTACT)[0, 0]) == 10.0 * arm - 250.0 * outcomes(once)["target_wall"]
 
 
 def test_return_shot_into_the_cannon():
@@ -74,7 +74,7 @@ def test_return_shot_into_the_cannon():
     result, _ = run(config, steps=400)
     c = outcomes(result)
     assert c["cannon"] >= 1 and c["cannon"] == flights_ended(c)
-    assert float(result.score[0, 0]) == 250.0 * c["cannon"]
+    assert float(result.score(CONTACT)[0, 0]) == 250.0 * c["cannon"]
 
 
 def test_timeout_ends_a_stuck_flight():
@@ -167,7 +167,7 @@ def test_same_key_same_events():
     b = run(config, policy_lib.make_policy(pc), params, episodes=2, steps=300, seed=4)
     np.testing.assert_array_equal(a[1]["events"], b[1]["events"])
     np.testing.assert_array_equal(a[1]["qpos"], b[1]["qpos"])
-    np.testing.assert_array_equal(np.asarray(a[0].score), np.asarray(b[0].score))
+    np.testing.assert_array_equal(np.asarray(a[0].counts), np.asarray(b[0].counts))
 
 
 def test_agents_meet_the_same_launches():
@@ -185,10 +185,10 @@ def test_nan_in_one_simulation_stays_there():
     pol = policy_lib.make_policy(pc)
     clean, _ = run(rules.RulesConfig(), pol, params, episodes=2, steps=200, seed=3)
     dirty, _ = run(rules.RulesConfig(), pol, poisoned, episodes=2, steps=200, seed=3)
-    assert np.all(np.asarray(dirty.score[1]) == rules.NAN_SCORE)
+    assert np.all(np.asarray(dirty.score(CONTACT)[1]) == rules.NAN_SCORE)
     assert np.all(np.asarray(dirty.count("nan")[1]) == 1)
     for agent in (0, 2):
-        np.testing.assert_array_equal(np.asarray(dirty.score[agent]), np.asarray(clean.score[agent]))
+        np.testing.assert_array_equal(np.asarray(dirty.counts[agent]), np.asarray(clean.counts[agent]))
         assert np.all(np.asarray(dirty.count("nan")[agent]) == 0)
 
 
@@ -254,9 +254,24 @@ def test_arm_contacts_make_no_energy_and_nothing_leaves_the_arena():
     genomes = jnp.asarray(evaluate.random_genomes(pc, 7, 16))
     keys = jax.random.split(jax.random.key(11), 2)
     _, trace = cpu.CpuBackend(full, config).run(policy_lib.make_policy(pc), genomes, keys,
-                                                CONTACT, 900, record=True)
+                                                900, record=True)
     assert checks.escapes(full, trace["qpos"]) == 0
     speeds = checks.contact_speeds(full, trace["qpos"], trace["events"])
     assert speeds.incoming.size >= 200
     ratio = speeds.ratio(slack=1.0)
     assert ratio.max() <= BOUND_RATIO, (ratio.max(), np.sort(ratio)[-5:])
+
+
+def test_score_is_the_counts_points_or_the_nan_score():
+    counts = np.zeros((2, 3, len(rules.EVENTS)), np.int32)
+    counts[..., rules.EVENTS.index("arm_contact")] = 4
+    counts[..., rules.EVENTS.index("target_wall")] = 1
+    counts[1, 2, rules.EVENTS.index("nan")] = 1      # this episode blew up after scoring
+    for xs in (counts, jnp.asarray(counts)):
+        score = np.asarray(rules.score(xs, CONTACT))
+        assert score.dtype == (np.float64 if isinstance(xs, np.ndarray) else np.float32)
+        expected = np.full((2, 3), 10.0 * 4 - 250.0)
+        expected[1, 2] = rules.NAN_SCORE
+        np.testing.assert_array_equal(score, expected)
+        # Points have no NaN rule: pooled counts of many episodes.
+        assert float(rules.points(xs.sum(axis=(0, 1)), CONTACT)) == 6 * (10.0 * 4 - 250.0)

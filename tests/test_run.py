@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from shaper import run
+from shaper import rules, run
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 TINY = dict(population=6, parents=2, generations=4, episode_steps=120, curriculum="schedule",
@@ -181,7 +181,7 @@ def test_learns_under_the_contact_table(tmp_path):
     keys = jax.random.split(jax.random.key(777), 24)
     table = trainer.tables[0]
     held_out = lambda genomes: np.asarray(trainer.backend.run(
-        trainer.policy, genomes, keys, table, 600).score).mean(axis=1)
+        trainer.policy, genomes, keys, 600).score(table)).mean(axis=1)
     champion_score = held_out(champion.genome[None])[0]
     random_scores = held_out(random_population)
     assert champion_score > np.percentile(random_scores, 75), (champion_score, random_scores)
@@ -274,7 +274,9 @@ def test_generation_of_nan_scores_stops_the_run(tmp_path, monkeypatch, capsys):
 
     def nan_run(self, *args, **kw):
         result = real_run(self, *args, **kw)
-        return result.replace(score=np.full(np.shape(result.score), np.nan, np.float32))
+        counts = np.array(result.counts)
+        counts[..., rules.EVENTS.index("nan")] = 1
+        return result.replace(counts=counts)
 
     monkeypatch.setattr(CpuBackend, "run", nan_run)
     out = tmp_path / "run"

@@ -20,9 +20,10 @@ keys = jax.random.split(jax.random.key(4), 2)
 out = {}
 for n in (4, 1):
     backend = sim_mjx.MjxBackend(scn, rules.RulesConfig(), mesh=sim_mjx.population_mesh(jax.devices()[:n]))
-    result = backend.run(policy_lib.make_policy(pc), genomes, keys, rules.table_weights("contact"), 60)
-    out[n] = {"score": np.asarray(result.score).tolist(), "counts": np.asarray(result.counts).tolist(),
-              "devices": len(result.score.sharding.device_set)}
+    result = backend.run(policy_lib.make_policy(pc), genomes, keys, 60)
+    out[n] = {"score": np.asarray(result.score(rules.table_weights("contact"))).tolist(),
+              "counts": np.asarray(result.counts).tolist(),
+              "devices": len(result.counts.sharding.device_set)}
 print(json.dumps(out))
 """
 

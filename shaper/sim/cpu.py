@@ -1,7 +1,7 @@
 """The same episodes with C MuJoCo, stepped one of two ways.
 
 Only the stepping lives here; after each control step `episode.control_step` (vmapped over
-agents and episodes) decides events, scores, relaunches and the next commands.
+agents and episodes) decides events, relaunches and the next commands.
 
 - `loop="native"`: the whole episode is one XLA program, a `lax.fori_loop` (`lax.scan` when
   recording) whose body steps C MuJoCo through a custom call (shaper/sim/native.py: it writes
@@ -199,7 +199,7 @@ class CpuBackend:
                                        compiler_options=_COMPILER_OPTIONS)
         return self._steps[key]
 
-    def _step(self, policy, shared, params, table, packed, pool, state, t):
+    def _step(self, policy, shared, params, packed, pool, state, t):
         """After control step t. state: (P, E, nq + nv + nsensordata + 1), the physics state
         and the clock in one float32 array: each array a jitted call takes costs a
         host-to-device copy of its own."""
@@ -207,18 +207,18 @@ class CpuBackend:
         assert state.shape[-1] == native.state_width(m), state.shape
         # pool: (E, L, launch size) ((P, E, ...) unless shared). Unpacked into a Launch of (L,)
         # leaves per simulation, its slices fuse into the one gather of the current launch.
-        def one(p, tab, flat, st, pool_flat):
+        def one(p, flat, st, pool_flat):
             _, v, s, _ = jnp.split(st, [m.nq, m.nq + m.nv, m.nq + m.nv + m.nsensordata])
             # The rules see a blown-up simulation as the non-finite state it was.
             q = self._rules_qpos(jnp, st, t)
             episode = self._unravel_episode(flat)
             launches = jax.vmap(self._unravel_launch)(pool_flat)
             episode, reset, events, ctrl = episode_lib.control_step(
-                self.config, self.consts, policy, p, tab, episode, launches, q, v, s)
+                self.config, self.consts, policy, p, episode, launches, q, v, s)
             return ravel_pytree(episode)[0], self._pack_out(reset, episode, events, ctrl)
-        inner = jax.vmap(one, in_axes=(None, None, 0, 0, 0))
-        return jax.vmap(inner, in_axes=(0, 0, 0, 0, None if shared else 0))(
-            params, table, packed, state, pool)
+        inner = jax.vmap(one, in_axes=(None, 0, 0, 0))
+        return jax.vmap(inner, in_axes=(0, 0, 0, None if shared else 0))(
+            params, packed, state, pool)
 
     # ------------------------------------------------------------------ writing back
     def _write_back(self, b, arrays, out):
@@ -242,10 +242,9 @@ class CpuBackend:
             for field, (row, values) in self._shape_rows.items():
                 arrays[field][sims, row] = values[shape]
 
-    def run(self, policy, params, keys, table, steps: int, record: bool = False):
-        """Same contract as MjxBackend.run: E episodes for each of P agents, under one score
-        table (n_events,) or one per agent (P, n_events); keys (E,) are met by every agent,
-        keys (P, E) are each agent's own (several runs batched into one call).
+    def run(self, policy, params, keys, steps: int, record: bool = False):
+        """Same contract as MjxBackend.run: E episodes for each of P agents; keys (E,) are met
+        by every agent, keys (P, E) are each agent's own (several runs batched into one call).
 
         The per-step rules run on the host CPU even where JAX has a GPU: each step's call is
         small, and a device round trip per step would cost more than it computes."""
@@ -253,18 +252,17 @@ class CpuBackend:
         with jax.default_device(cpu_device):
             # Committed to the CPU, whoever made them: a jitted call compiles again for an
             # argument that differs only in being committed to a device.
-            params, keys, table = jax.device_put((params, keys, table), cpu_device)
+            params, keys = jax.device_put((params, keys), cpu_device)
             # Unflatten the genomes once, not at every control step.
             policy, params = episode_lib.prepared(policy, params)
-            return self._run(policy, params, keys, table, steps, record)
+            return self._run(policy, params, keys, steps, record)
 
-    def _run(self, policy, params, keys, table, steps, record):
+    def _run(self, policy, params, keys, steps, record):
         n_agents = jax.tree.leaves(params)[0].shape[0]
         episode_lib.check_keys(keys, n_agents)
         shared = keys.ndim == 1
         n_eps = keys.shape[-1]
         shape = (n_agents, n_eps)
-        table = episode_lib.per_agent_table(table, n_agents)
         # The first commands need the start state, which _start itself decides: the polygon's
         # part of the observation comes from the reset, the arm's from qpos0 (every
         # simulation's state before its start is the model's default).
@@ -283,10 +281,10 @@ class CpuBackend:
         mocap[1][:, ids.goal_mocap] = place(placement.goal_quat)
         out = np.asarray(out).reshape(n_agents * n_eps, -1)
         loop = self._run_native if self.loop == "native" else self._run_batch
-        packed, trace, self.timings = loop(policy, shared, params, table, packed, pool, out,
+        packed, trace, self.timings = loop(policy, shared, params, packed, pool, out,
                                            mocap, shape, int(steps), record)
         episode = jax.vmap(jax.vmap(self._unravel_episode))(packed)
-        result = episode_lib.Result(score=episode.score, counts=episode.counts)
+        result = episode_lib.Result(counts=episode.counts)
         if not record:
             return result
         trace["placement"] = jax.tree.map(np.asarray, placement)
@@ -303,8 +301,7 @@ class CpuBackend:
             self._episodes[key] = jax.jit(body, compiler_options=_COMPILER_OPTIONS)
         return self._episodes[key]
 
-    def _episode(self, policy, shared, record_steps, handle, steps, params, table, packed, pool,
-                 out):
+    def _episode(self, policy, shared, record_steps, handle, steps, params, packed, pool, out):
         """`steps` control steps from the rules' first output `out`; with `record_steps`, that
         many, each one's trace row kept."""
         width = native.state_width(self.scene.model)
@@ -313,7 +310,7 @@ class CpuBackend:
         def control_step(t, carry):
             packed, out = carry
             state = native.step(handle, out, width)
-            packed, out = self._step(policy, shared, params, table, packed, pool,
+            packed, out = self._step(policy, shared, params, packed, pool,
                                      state.reshape(shape + state.shape[1:]), t)
             return state, (packed, out.reshape(state.shape[0], -1))
 
@@ -329,7 +326,7 @@ class CpuBackend:
         (packed, _), trace = jax.lax.scan(recorded, (packed, out), steps)
         return packed, trace
 
-    def _run_native(self, policy, shared, params, table, packed, pool, out, mocap, shape,
+    def _run_native(self, policy, shared, params, packed, pool, out, mocap, shape,
                     steps, record):
         """Returns (packed episodes, trace or None, seconds spent: physics, the custom call with
         its write-back; rules, all the rest of the program)."""
@@ -337,8 +334,8 @@ class CpuBackend:
         stepper.start(*mocap)
         episode = self._episode_fn(policy, shared, steps, record)
         t0 = time.perf_counter()
-        packed, trace = episode(jnp.int32(stepper.id), jnp.int32(steps), params, table,
-                                packed, pool, jnp.asarray(out))
+        packed, trace = episode(jnp.int32(stepper.id), jnp.int32(steps), params, packed, pool,
+                                jnp.asarray(out))
         packed = jax.block_until_ready(packed)
         physics = stepper.physics_seconds
         spent = {"physics": physics, "rules": time.perf_counter() - t0 - physics}
@@ -348,7 +345,7 @@ class CpuBackend:
         return packed, trace, spent
 
     # ------------------------------------------------------------------ the batch loop
-    def _run_batch(self, policy, shared, params, table, packed, pool, out, mocap, shape,
+    def _run_batch(self, policy, shared, params, packed, pool, out, mocap, shape,
                    steps, record):
         """Returns (packed episodes, trace or None, seconds spent: physics, `Batch.step`; rules,
         the jitted call with its inputs and outputs; write_back, into the batch and the
@@ -374,7 +371,7 @@ class CpuBackend:
             t1 = clock()
             state = np.concatenate([arrays["qpos"], arrays["qvel"], arrays["sensordata"],
                                     arrays["time"][:, None]], axis=-1, dtype=np.float32)
-            packed, out = step(params, table, packed, pool, state.reshape(shape + (-1,)), t)
+            packed, out = step(params, packed, pool, state.reshape(shape + (-1,)), t)
             out = np.asarray(out).reshape(nsim, -1)
             t2 = clock()
             if record:

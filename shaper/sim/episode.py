@@ -17,13 +17,16 @@ Policy = Callable[[object, jax.Array], jax.Array]
 
 @pytree.dataclass
 class Result:
-    """What E episodes of P agents did: scores (P, E) and counts (P, E, len(rules.EVENTS))."""
+    """What E episodes of P agents did: their event counts (P, E, len(rules.EVENTS))."""
 
-    score: jax.Array
     counts: jax.Array
 
     def count(self, event: str):
         return self.counts[..., rules.EVENTS.index(event)]
+
+    def score(self, table):
+        """(P, E) scores under `table` (len(rules.EVENTS),): rules.score of the counts."""
+        return rules.score(self.counts, table)
 
 
 def check_keys(keys, n_agents: int):
@@ -33,24 +36,13 @@ def check_keys(keys, n_agents: int):
                          f"agents or (P, E) keys with P = {n_agents} agents")
 
 
-def per_agent_table(table, n_agents: int):
-    """A score table (n_events,) for every agent, or one per agent: -> (P, n_events)."""
-    table = jnp.asarray(table, jnp.float32)
-    if table.ndim == 1:
-        return jnp.broadcast_to(table, (n_agents,) + table.shape)
-    if table.shape != (n_agents, len(rules.EVENTS)):
-        raise ValueError(f"score table of shape {table.shape}: give ({len(rules.EVENTS)},) or "
-                         f"({n_agents}, {len(rules.EVENTS)})")
-    return table
-
-
 def control_step(config: rules.RulesConfig, consts: rules.Consts, policy: Policy,
-                 params, table, episode: rules.Episode, pool: rules.Launch, qpos, qvel, sensordata):
+                 params, episode: rules.Episode, pool: rules.Launch, qpos, qvel, sensordata):
     """Rules after the physics of one control step, then the policy's next command.
 
     Returns (episode, reset, events (E,), ctrl (3,))."""
     view = rules.make_view(consts, qpos, qvel, sensordata)
-    episode, reset, events = rules.advance(config, consts, table, episode, view, pool)
+    episode, reset, events = rules.advance(config, consts, episode, view, pool)
     obs = rules.observe(config, consts, episode, rules.with_reset(view, reset, consts))
     ctrl = policy(params, obs)
     # A non-finite command is a blow-up too. (C MuJoCo would zero it, MJX would spread it:

@@ -124,7 +124,7 @@ class MjxBackend:
         data = mjx.forward(self._shaped(shape), data)
         return (episode, pool, reset, data, shape), placement
 
-    def _episode(self, policy, steps, record, params, start, table):
+    def _episode(self, policy, steps, record, params, start):
         config, consts = self.config, self.consts
         substeps = self.scene.physics.substeps
         episode, pool, reset, data, shape = start
@@ -137,7 +137,7 @@ class MjxBackend:
             data = data.replace(ctrl=ctrl)
             data = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), data)
             episode, reset, events, ctrl = episode_lib.control_step(
-                config, consts, policy, params, table, episode, pool,
+                config, consts, policy, params, episode, pool,
                 data.qpos, data.qvel, data.sensordata)
             trace = None
             if record:  # the same record as the cpu backend's: qpos before any relaunch
@@ -152,38 +152,35 @@ class MjxBackend:
 
     # ------------------------------------------------------------------ batched
     @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
-    def _run(self, policy, steps, record, params, keys, table):
+    def _run(self, policy, steps, record, params, keys):
         n_agents = jax.tree.leaves(params)[0].shape[0]
         if n_agents % self.mesh.size == 0:
             shard = NamedSharding(self.mesh, PartitionSpec("population"))
             params = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, shard), params)
-        table = episode_lib.per_agent_table(table, n_agents)
         # Unflatten the genomes once per call, not at every control step.
         policy, params = episode_lib.prepared(policy, params)
         one = functools.partial(self._episode, policy, steps, record)
-        per_agent = jax.vmap(one, in_axes=(None, 0, None))          # episodes share the agent
+        per_agent = jax.vmap(one, in_axes=(None, 0))          # episodes share the agent
         if keys.ndim == 1:      # every agent meets the same episodes
             starts, placement = jax.vmap(self._start)(keys)
-            episode, trace = jax.vmap(per_agent, in_axes=(0, None, 0))(params, starts, table)
+            episode, trace = jax.vmap(per_agent, in_axes=(0, None))(params, starts)
         else:                   # (P, E): each agent its own (several runs in one call)
             starts, placement = jax.vmap(jax.vmap(self._start))(keys)
-            episode, trace = jax.vmap(per_agent)(params, starts, table)
+            episode, trace = jax.vmap(per_agent)(params, starts)
         return episode, trace, placement
 
-    def run(self, policy, params, keys, table, steps: int, record: bool = False):
+    def run(self, policy, params, keys, steps: int, record: bool = False):
         """Run E episodes for each of the P agents in `params` (a pytree with a leading P axis).
         keys (E,): every agent meets the same launches; keys (P, E): each agent its own (the
-        runs of a sweep batched into one call). table: one score table (n_events,) or one per
-        agent (P, n_events).
+        runs of a sweep batched into one call).
 
-        Returns a Result with (P, E) scores, and with `record` also a trace, a dict of numpy
+        Returns a Result with (P, E, n_events) counts, and with `record` also a trace, a dict of numpy
         arrays: qpos (P, E, T, nq) after each control step's physics (before any relaunch),
         events (P, E, T, len(EVENTS)), shape and aim (P, E, T) of the flight in play, and
         placement (rules.Placement of the (E,) or (P, E) episodes)."""
         episode_lib.check_keys(keys, jax.tree.leaves(params)[0].shape[0])
-        episode, trace, placement = self._run(policy, int(steps), bool(record), params, keys,
-                                              jnp.asarray(table, jnp.float32))
-        result = episode_lib.Result(score=episode.score, counts=episode.counts)
+        episode, trace, placement = self._run(policy, int(steps), bool(record), params, keys)
+        result = episode_lib.Result(counts=episode.counts)
         if not record:
             return result
         trace = jax.tree.map(np.asarray, trace)
