@@ -71,7 +71,7 @@ def parse_args(argv=None):
 
 
 def build_config(args):
-    from shaper import run
+    from shaper import run, sim
     given = {}
     for name in ("population", "parents", "generations", "episode_steps", "episodes_per_agent",
                  "crossover", "strategy", "window", "seed", "backend", "threads", "substeps",
@@ -103,7 +103,7 @@ def build_config(args):
     if args.resume is not None:
         return None, given
     backend = given.get("backend", "auto")  # an unknown one is named by RunConfig below
-    preset = args.preset or ("gpu" if backend in run.BACKENDS and run.resolve_backend(backend) == "mjx"
+    preset = args.preset or ("gpu" if backend in sim.BACKENDS and sim.resolve(backend) == "mjx"
                              else "cpu")
     if preset not in run.PRESETS:
         raise run.UsageError(f"--preset={preset!r}: choose one of {tuple(run.PRESETS)}")
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
-    from shaper import run
+    from shaper import run, sim
     try:
         preset, config = build_config(args)
         if args.resume is not None:
@@ -153,7 +153,7 @@ def main(argv=None) -> int:
         print(f"evolve.py: error: {e}", file=sys.stderr)
         return 2
     c = configs[0]
-    backend = run.resolve_backend(c.backend)
+    backend = sim.resolve(c.backend)
     what = (f"{len(configs)} runs of " if len(configs) > 1 else "")
     print(f"shaper: {what}{c.population} agents x {c.episodes_per_agent} episodes x "
           f"{c.episode_steps} steps, {c.generations} generations, strategy "

@@ -43,6 +43,7 @@ import numpy as np
 from shaper import policy as policy_lib
 from shaper import rules
 from shaper import scene as scene_lib
+from shaper import sim
 from shaper import stats
 from shaper.sim import episode as episode_lib
 
@@ -127,12 +128,7 @@ def parse_episode_steps(text: str) -> int:
 def cached_backend(name: str, physics: scene_lib.Physics, rules_config: rules.RulesConfig,
                    threads: int | None = None):
     """One backend per setting, reused: its jitted steps are compiled for the instance."""
-    scene = scene_lib.load(physics)
-    if name == "mjx":
-        from shaper.sim.mjx import MjxBackend
-        return MjxBackend(scene, rules_config)
-    from shaper.sim.cpu import CpuBackend
-    return CpuBackend(scene, rules_config, threads=threads)
+    return sim.make_backend(name, scene_lib.load(physics), rules_config, threads=threads)
 
 
 @functools.lru_cache(maxsize=8)

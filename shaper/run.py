@@ -16,7 +16,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import fcntl
-import functools
 import io
 import json
 import math
@@ -36,11 +35,12 @@ from shaper import policy as policy_lib
 from shaper import pytree
 from shaper import rules
 from shaper import scene as scene_lib
+from shaper import sim
 from shaper.evolve import curriculum as curriculum_lib
 from shaper.evolve import ga as ga_lib
 from shaper.evolve import strategies as strategies_lib
 
-BACKENDS = ("auto", "mjx", "cpu")
+BACKENDS = sim.BACKENDS
 CURRICULA = curriculum_lib.MODES
 
 
@@ -206,19 +206,6 @@ PRESETS = {
 }
 
 
-def gpu_available() -> bool:
-    try:
-        return any(d.platform == "gpu" for d in jax.devices())
-    except RuntimeError:
-        return False
-
-
-def resolve_backend(name: str) -> str:
-    if name == "auto":
-        return "mjx" if gpu_available() else "cpu"
-    return name
-
-
 # ---------------------------------------------------------------------------------- trainer
 
 @jax.tree_util.register_dataclass
@@ -240,15 +227,8 @@ class Trainer:
         self.rules_config = config.rules_config()
         self.policy_config = config.policy_config()
         self.policy = policy_lib.make_policy(self.policy_config)
-        self.backend_name = resolve_backend(config.backend)
-        if backend is not None:
-            self.backend = backend
-        elif self.backend_name == "mjx":
-            from shaper.sim.mjx import MjxBackend
-            self.backend = MjxBackend(self.scene, self.rules_config)
-        else:
-            from shaper.sim.cpu import CpuBackend
-            self.backend = CpuBackend(self.scene, self.rules_config, threads=config.threads or None)
+        self.backend = backend or sim.make_backend(config.backend, self.scene, self.rules_config,
+                                                   threads=config.threads or None)
         n_genes = self.policy_config.n_genes
         if config.strategy == "ga":
             strategy_config = config.ga_config()
@@ -284,24 +264,10 @@ class Trainer:
         strategy_state = self.strategy.tell(population, jnp.where(finite, fitness, -jnp.inf),
                                             state.strategy)
         curriculum, switched = curriculum_lib.update(self.curriculum_config, state.curriculum, mean)
-        if hasattr(strategy_state, "history_count"):
-            # A new table puts scores on a new scale: the mutation-doubling window restarts too.
-            strategy_state = strategy_state.replace(
-                history_count=jnp.where(switched, 0, strategy_state.history_count))
+        strategy_state = self.strategy.milestone_switched(strategy_state, switched)
         stats = {"fitness": fitness, "finite": finite, "mean": mean, "switched": switched,
                  "counts": counts.sum(axis=(0, 1)), "population": population}
         return TrainState(strategy_state, curriculum, state.generation + 1), stats
-
-    def step(self, state: TrainState):
-        """One generation: ask, P x E episodes under the current milestone's table, tell.
-
-        Returns (state, stats). On the mjx backend the whole generation is one jitted call."""
-        states, stats = self._alone.step([state])
-        return states[0], stats[0]
-
-    @functools.cached_property
-    def _alone(self):
-        return Lockstep([self])
 
     @property
     def steps_per_generation(self) -> int:
@@ -328,6 +294,57 @@ def first_difference(configs, settings=SHARED_SETTINGS):
     return None
 
 
+def make_generation(trainers, backend):
+    """`generation(states) -> (states, stats)`, a list each in the order of `trainers`: one
+    generation of every run, each with its own strategy, curriculum, seed and launches, their
+    episodes in one call of `backend`: ask, the episodes (their event counts), then score and
+    tell. Where the backend's episodes trace, the whole generation is one jitted program;
+    elsewhere ask and tell are jitted around the backend's call."""
+    trainers = list(trainers)
+    policy, steps = trainers[0].policy, trainers[0].config.episode_steps
+    sizes = [t.config.population for t in trainers]
+
+    def ask(states, k_asks, episode_keys):
+        """Every run's population and episode keys, stacked for one call."""
+        populations, asked = [], []
+        for t, s, k in zip(trainers, states, k_asks):
+            population, strategy_state = t.strategy.ask(k, s.strategy)
+            populations.append(population)
+            asked.append(dataclasses.replace(s, strategy=strategy_state))
+        if len(trainers) == 1:   # one run: every agent meets the same episodes
+            return populations, asked, populations[0], episode_keys[0]
+        keys = jnp.concatenate([jnp.broadcast_to(e[None], (n,) + e.shape)
+                                for e, n in zip(episode_keys, sizes)])
+        return populations, asked, jnp.concatenate(populations), keys
+
+    def tell(populations, asked, counts):
+        out, stats, at = [], [], 0
+        for t, s, population, n in zip(trainers, asked, populations, sizes):
+            new, st = t._finish(s, population, counts[at:at + n])
+            out.append(new)
+            stats.append(st)
+            at += n
+        return out, stats
+
+    ask_jit, tell_jit = jax.jit(ask), jax.jit(tell)
+
+    def step(states, k_asks, episode_keys):
+        populations, asked, params, keys = ask_jit(states, k_asks, episode_keys)
+        return tell_jit(populations, asked, backend.episodes(policy, params, keys, steps))
+
+    step = jax.jit(step) if backend.traceable else step
+
+    def generation(states):
+        pairs = [t.generation_keys(int(s.generation)) for t, s in zip(trainers, states)]
+        # Typed and placed as the generation's outputs are, fresh or from a checkpoint: a weak
+        # type or another placement makes generation 2 trace and compile its calls again (on
+        # mjx the whole episode, tens of seconds; on cpu ask, the episode's calls and tell).
+        states = jax.device_put(pytree.strong(list(states)), backend.placement)
+        return step(states, tuple(k for k, _ in pairs), tuple(e for _, e in pairs))
+
+    return generation
+
+
 class Lockstep:
     """Several trainers stepped a generation at a time through one batched backend call.
 
@@ -337,77 +354,18 @@ class Lockstep:
 
     def __init__(self, trainers):
         self.trainers = list(trainers)
-        first = self.trainers[0]
         differ = first_difference([t.config for t in self.trainers])
         if differ:
             name, a, b = differ
             raise UsageError(f"{name.replace('_', '-')}: runs stepped together must share it, "
                              f"but one has {a!r} and another {b!r}")
-        self.backend, self.policy = first.backend, first.policy
-        self.sizes = [t.config.population for t in self.trainers]
-        self.traces = 0     # times the mjx generation was traced (tests: once per Lockstep)
+        self.backend = self.trainers[0].backend
+        # step(states) -> (states, stats): one generation of every run.
+        self.step = make_generation(self.trainers, self.backend)
 
     @property
     def steps_per_generation(self) -> int:
         return sum(t.steps_per_generation for t in self.trainers)
-
-    def _keys(self, states):
-        pairs = [t.generation_keys(int(s.generation)) for t, s in zip(self.trainers, states)]
-        return tuple(k for k, _ in pairs), tuple(e for _, e in pairs)
-
-    def _ask(self, states, k_asks, episode_keys):
-        """Every run's population and episode keys, stacked for one call."""
-        populations, asked = [], []
-        for t, s, k in zip(self.trainers, states, k_asks):
-            population, strategy_state = t.strategy.ask(k, s.strategy)
-            populations.append(population)
-            asked.append(dataclasses.replace(s, strategy=strategy_state))
-        if len(self.trainers) == 1:   # one run: every agent meets the same episodes
-            return populations, asked, populations[0], episode_keys[0]
-        keys = jnp.concatenate([jnp.broadcast_to(e[None], (n,) + e.shape)
-                                for e, n in zip(episode_keys, self.sizes)])
-        return populations, asked, jnp.concatenate(populations), keys
-
-    def _tell(self, populations, asked, counts):
-        out, stats, at = [], [], 0
-        for t, s, population, n in zip(self.trainers, asked, populations, self.sizes):
-            new, st = t._finish(s, population, counts[at:at + n])
-            out.append(new)
-            stats.append(st)
-            at += n
-        return out, stats
-
-    def step(self, states):
-        """One generation of every run. Returns (states, stats), a list each."""
-        k_asks, episode_keys = self._keys(states)
-        # Typed and placed as the generation's outputs are, fresh or from a checkpoint: a weak
-        # type or another placement makes generation 2 trace and compile its calls again (on
-        # mjx the whole episode, tens of seconds; on cpu ask, the episode's calls and tell).
-        states = jax.device_put(pytree.strong(list(states)), self.backend.placement)
-        if self.trainers[0].backend_name == "mjx":
-            return self._generation_jit(states, k_asks, episode_keys)
-        populations, asked, params, keys = self._ask_jit(states, k_asks, episode_keys)
-        steps = self.trainers[0].config.episode_steps
-        result = self.backend.run(self.policy, params, keys, steps)
-        return self._tell_jit(populations, asked, result.counts)
-
-    @functools.cached_property
-    def _ask_jit(self):
-        return jax.jit(self._ask)
-
-    @functools.cached_property
-    def _tell_jit(self):
-        return jax.jit(self._tell)
-
-    @functools.cached_property
-    def _generation_jit(self):
-        def generation(states, k_asks, episode_keys):
-            self.traces += 1
-            populations, asked, params, keys = self._ask(states, k_asks, episode_keys)
-            steps = self.trainers[0].config.episode_steps
-            episode, _, _ = self.backend._run(self.policy, steps, False, params, keys)
-            return self._tell(populations, asked, episode.counts)
-        return jax.jit(generation)
 
 
 # ---------------------------------------------------------------------------- saving state

@@ -1,6 +1,8 @@
-"""Scripted policies and launches for tests."""
+"""Scripted policies and launches for tests, and a count of the programs JAX lowers."""
 
+import contextlib
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -33,3 +35,24 @@ def outcomes(result):
 def polygon_xz(scn: scene.Scene, qpos):
     """World x, z of the polygon's centre from qpos (..., nq)."""
     return scn.geometry.polygon_origin + qpos[..., scn.ids.polygon_qpos[:2]]
+
+
+# JAX reports each program it lowers: a call that missed its jit's cache (a fresh trace), also
+# where the compiled program then comes from the persistent cache.
+LOWERING_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
+
+
+@contextlib.contextmanager
+def lowerings():
+    """A list of the programs lowered while the block runs (one entry each)."""
+    seen = []
+
+    def listener(event, duration, **kw):
+        if event == LOWERING_EVENT:
+            seen.append(kw)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield seen
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)

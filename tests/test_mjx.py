@@ -13,7 +13,7 @@ from shaper import rules, scene
 from shaper.sim import cpu
 from shaper.sim import mjx as sim_mjx
 
-from helpers import aimed, outcomes
+from helpers import aimed, lowerings, outcomes
 from shaper.sim.episode import still_policy as still
 
 ARROW = scene.load(shapes=("arrow",))
@@ -113,11 +113,14 @@ def test_mjx_generations_trace_once():
         **run.GENTLE_MUTATION)) for name in ("ga", "openes", "sep_cmaes")]
     lockstep = run.Lockstep(trainers)
     states = [t.init() for t in trainers]
-    for _ in range(3):
-        states, stats = lockstep.step(states)
+    with lowerings() as first:
+        states, _ = lockstep.step(states)
+    with lowerings() as later:
+        for _ in range(2):
+            states, stats = lockstep.step(states)
     assert [int(s.generation) for s in states] == [3, 3, 3]
     assert all(np.isfinite(np.asarray(st["fitness"])).all() for st in stats)
-    assert lockstep.traces == 1
+    assert first and later == []
 
 
 def test_each_shape_collides_as_its_own_model():

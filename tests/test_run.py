@@ -14,6 +14,8 @@ import pytest
 
 from shaper import rules, run
 
+from helpers import lowerings
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 TINY = dict(population=6, parents=2, generations=4, episode_steps=120, curriculum="schedule",
             schedule=(2, 1, 1), window=2, checkpoint_every=2)
@@ -236,26 +238,22 @@ def test_sweep_cli_names_runs_and_resumes(tmp_path):
 
 def test_cpu_generations_compile_once():
     # On the cpu backend a generation is an ask call, the episode's start and per-step calls
-    # (the native loop: its one episode program) and a tell call. Each is compiled once: generation 2 compiled all four again when the
-    # first generation's states were not committed to a device and its outputs were.
-    trainers = [run.Trainer(run.RunConfig(
-        backend="cpu", population=4, parents=2, generations=3, episode_steps=8,
-        episodes_per_agent=1, curriculum="single", single_table="contact", strategy=name,
-        **run.GENTLE_MUTATION)) for name in ("ga", "openes")]
-    for trainer in trainers:
+    # (the native loop: its one episode program) and a tell call. Each is compiled once:
+    # generation 2 compiled all four again when the first generation's states were not
+    # committed to a device and its outputs were.
+    for name in ("ga", "openes"):
+        trainer = run.Trainer(run.RunConfig(
+            backend="cpu", population=4, parents=2, generations=3, episode_steps=8,
+            episodes_per_agent=1, curriculum="single", single_table="contact", strategy=name,
+            **run.GENTLE_MUTATION))
         lockstep = run.Lockstep([trainer])
-        backend = lockstep.backend
-        starts = backend._start._cache_size()   # one jit for every CpuBackend: count new ones
-        states = [trainer.init()]
-        for _ in range(3):
-            states, _ = lockstep.step(states)
+        with lowerings() as first:
+            states, _ = lockstep.step([trainer.init()])
+        with lowerings() as later:
+            for _ in range(2):
+                states, _ = lockstep.step(states)
         assert int(states[0].generation) == 3
-        # The batch loop's per-step call, or the native loop's whole-episode program.
-        episode_calls = backend._steps if backend.loop == "batch" else backend._episodes
-        assert [f._cache_size() for f in episode_calls.values()] == [1]
-        assert backend._start._cache_size() == starts + 1
-        assert lockstep._ask_jit._cache_size() == 1
-        assert lockstep._tell_jit._cache_size() == 1
+        assert first and later == []
 
 
 def _evolve_module():

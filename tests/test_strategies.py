@@ -85,3 +85,30 @@ def test_unknown_strategy_and_wrong_config():
     with pytest.raises(ValueError, match="even"):
         make_strategy("openes", ESConfig(population=15), G)
     assert STRATEGIES == ("ga", "openes", "cmaes", "sep_cmaes")
+
+
+@pytest.mark.parametrize("name", STRATEGIES)
+def test_a_milestone_switch_restarts_only_the_gas_doubling_window(name):
+    # After a switch the scores are on the new table's scale: the GA's plateau window starts
+    # empty, so the doubling rule cannot fire on a drop that only the new scale made.
+    config = GAConfig(population=16, parents=6, plateau_window=3) if name == "ga" else None
+    strategy = make_strategy(name, config, G)
+    state, _ = evolve(strategy, 5)
+    kept = strategy.milestone_switched(state, jnp.bool_(False))
+    switched = strategy.milestone_switched(state, jnp.bool_(True))
+    assert_same_state(kept, state)
+    if name == "ga":
+        assert int(switched.history_count) == 0
+        # A generation scored on a worse scale: a plateau for the full window, none after a switch.
+        def boost_after_a_fall(s):
+            genomes, s = strategy.ask(jax.random.key(9), s)
+            return float(strategy.tell(genomes, jnp.full(16, -1e4), s).boost)
+        assert boost_after_a_fall(state) == 2.0 and boost_after_a_fall(switched) == 1.0
+    else:
+        assert_same_state(switched, state)
+
+
+def assert_same_state(a, b):
+    data = lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(data(x), data(y))

@@ -406,6 +406,11 @@ class GA:
             best_fitness=jnp.where(improved, ranked[top], state.best_fitness),
         )
 
+    def milestone_switched(self, state: GAState, switched: jax.Array) -> GAState:
+        """The state after a generation that ended a milestone where `switched` (bool scalar):
+        the next table puts scores on a new scale, so the doubling rule's window restarts."""
+        return state.replace(history_count=jnp.where(switched, 0, state.history_count))
+
     def rates(self, state: GAState) -> dict[str, jax.Array]:
         """Loggable numbers: eta, gamma (rates of the next breeding) and boost."""
         return {"eta": state.eta, "gamma": state.gamma, "boost": state.boost}

@@ -5,6 +5,7 @@ Every strategy offers
     init(key, population_or_mean) -> state
     ask(key, state) -> (population (P, G), state)
     tell(population (P, G), fitness (P,), state) -> state     # fitness: HIGHER IS BETTER
+    milestone_switched(state, switched) -> state              # the scores' scale changed
     rates(state) -> dict of loggable scalars
     best(state) -> (genome (G,), fitness)                     # best ever told, higher is better
 so the training loop can swap the GA for another strategy without touching the simulator.
@@ -52,6 +53,8 @@ class Strategy(Protocol):
     def ask(self, key: jax.Array, state: Any) -> tuple[jax.Array, Any]: ...
 
     def tell(self, population: jax.Array, fitness: jax.Array, state: Any) -> Any: ...
+
+    def milestone_switched(self, state: Any, switched: jax.Array) -> Any: ...
 
     def rates(self, state: Any) -> dict[str, jax.Array]: ...
 
@@ -142,6 +145,11 @@ class EvosaxStrategy:
             state.tell_key, population, to_evosax_fitness(fitness), state.inner, self.params
         )
         return state.replace(inner=inner)
+
+    def milestone_switched(self, state: ESState, switched: jax.Array) -> ESState:
+        """Unchanged: evosax's algorithms keep no plateau window to restart."""
+        del switched
+        return state
 
     def rates(self, state: ESState) -> dict[str, jax.Array]:
         """Loggable numbers: the distribution's step size `std`."""

@@ -85,6 +85,7 @@ class CpuBackend:
     `loop`: "native", "batch" or "auto" (native where it builds), see the module's docstring."""
 
     name = "cpu"
+    traceable = False    # C MuJoCo steps between the jitted calls (or inside its custom call)
 
     def __init__(self, scene: scene_lib.Scene, config: rules.RulesConfig = rules.RulesConfig(),
                  threads: int | None = None, loop: str = "auto"):
@@ -241,6 +242,10 @@ class CpuBackend:
             shape = rows[:, _SLICES["shape"]][:, 0].astype(int)
             for field, (row, values) in self._shape_rows.items():
                 arrays[field][sims, row] = values[shape]
+
+    def episodes(self, policy, params, keys, steps: int):
+        """Event counts (P, E, n_events), as MjxBackend.episodes; not traceable."""
+        return self.run(policy, params, keys, steps).counts
 
     def run(self, policy, params, keys, steps: int, record: bool = False):
         """Same contract as MjxBackend.run: E episodes for each of P agents; keys (E,) are met

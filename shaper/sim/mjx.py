@@ -59,6 +59,7 @@ class MjxBackend:
     number of devices."""
 
     name = "mjx"
+    traceable = True
 
     def __init__(self, scene: scene_lib.Scene, config: rules.RulesConfig = rules.RulesConfig(),
                  mesh: Mesh | None = None):
@@ -168,6 +169,13 @@ class MjxBackend:
             starts, placement = jax.vmap(jax.vmap(self._start))(keys)
             episode, trace = jax.vmap(per_agent)(params, starts)
         return episode, trace, placement
+
+    def episodes(self, policy, params, keys, steps: int):
+        """Event counts (P, E, n_events) of E episodes for each of the P agents in `params`
+        (see `run`). Traceable: a generation calls it inside its own jitted program."""
+        episode_lib.check_keys(keys, jax.tree.leaves(params)[0].shape[0])
+        episode, _, _ = self._run(policy, int(steps), False, params, keys)
+        return episode.counts
 
     def run(self, policy, params, keys, steps: int, record: bool = False):
         """Run E episodes for each of the P agents in `params` (a pytree with a leading P axis).
