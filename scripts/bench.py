@@ -320,8 +320,8 @@ def _native_open_loop(population: int, width: int):
     """jit(fori_loop of the native step with ctrl 0), compiled once per size: -> the clocks."""
     import jax
     import jax.numpy as jnp
-    from shaper.sim import cpu, native
-    out = jnp.zeros((population, cpu.OUT_WIDTH), jnp.float32)
+    from shaper.sim import native
+    out = jnp.zeros((population, native.OUT_WIDTH), jnp.float32)
 
     @jax.jit
     def loop(handle, n):

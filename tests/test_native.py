@@ -156,9 +156,9 @@ def test_native_step_rejects_what_it_cannot_do():
     backend = cpu.CpuBackend(SCENE, loop="native")
     stepper = backend._stepper(2)
     width = native.state_width(SCENE.model)
-    out = np.zeros((2, cpu.OUT_WIDTH), np.float32)
-    out[1, cpu._SLICES["relaunch"]] = 1.0
-    out[1, cpu._SLICES["shape"]] = 99.0
+    out = np.zeros((2, native.OUT_WIDTH), np.float32)
+    out[1, native.OUT_SLICES["relaunch"]] = 1.0
+    out[1, native.OUT_SLICES["shape"]] = 99.0
     step = jax.jit(lambda h, o: native.step(h, o, width))
     with pytest.raises(Exception, match="simulation 1: shape 99.* not one of the 5 shapes"):
         jax.block_until_ready(step(jnp.int32(stepper.id), out))
@@ -166,3 +166,33 @@ def test_native_step_rejects_what_it_cannot_do():
         jax.block_until_ready(step(jnp.int32(12345), out))
     with pytest.raises(ValueError, match=r"mocap shapes \(3, 2, 3\)"):
         stepper.start(np.zeros((3, 2, 3)), np.zeros((2, 2, 4)))
+
+
+def test_the_packed_layout_is_one_list():
+    # OUT_FIELDS gives the slices, in order and without gaps, and the compiler's macros.
+    at = 0
+    for name, width in native.OUT_FIELDS:
+        assert native.OUT_SLICES[name] == slice(at, at + width)
+        at += width
+    assert at == native.OUT_WIDTH
+    flags = native.layout_flags()
+    assert f"-DSHAPER_OUT_CANNON_QUAT={native.OUT_SLICES['cannon_quat'].start}" in flags
+    assert "-DSHAPER_OUT_CANNON_QUAT_WIDTH=4" in flags
+    fields = {name: jnp.zeros(width) for name, width in native.OUT_FIELDS}
+    assert native.pack_out(fields).shape == (native.OUT_WIDTH,)
+    with pytest.raises(ValueError, match="cannon_quat: 3 values, the layout has 4"):
+        native.pack_out(dict(fields, cannon_quat=jnp.zeros(3)))
+
+
+@needs_native
+def test_native_cc_checks_the_layout_it_is_built_with(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHAPER_NATIVE_CACHE", str(tmp_path))
+    fields = tuple((n, 3 if n == "cannon_quat" else w) for n, w in native.OUT_FIELDS)
+    monkeypatch.setattr(native, "OUT_FIELDS", fields)
+    at, slices = 0, {}
+    for name, width in fields:
+        slices[name], at = slice(at, at + width), at + width
+    monkeypatch.setattr(native, "OUT_SLICES", slices)
+    monkeypatch.setattr(native, "OUT_WIDTH", at)
+    with pytest.raises(native.NativeUnavailable, match="cannon_quat is a quaternion"):
+        native._build()

@@ -40,14 +40,7 @@ from shaper.sim import native
 
 LOOPS = ("auto", "native", "batch")
 
-# Layout of the packed per-step output of one simulation.
-_OUT = {"ctrl": 3, "relaunch": 1, "revive": 1, "polygon_qpos": 3, "polygon_qvel": 3,
-        "cannon_quat": 4, "shape": 1, "aim": 1, "events": len(rules.EVENTS)}
-_SLICES, _at = {}, 0
-for _name, _size in _OUT.items():
-    _SLICES[_name] = slice(_at, _at + _size)
-    _at += _size
-OUT_WIDTH = _at
+_SLICES = native.OUT_SLICES   # the packed per-step output of one simulation
 
 # XLA's CPU compiler by default schedules a program for concurrency: its runtime then hands
 # independent kernels to a thread pool, a cross-thread handoff for each of the rules' ~60 tiny
@@ -147,11 +140,9 @@ class CpuBackend:
         """One native stepper per simulation count, made once and reused across generations."""
         if nsim not in self._steppers:
             ids = self.scene.ids
-            layout = [_SLICES[k].start for k in ("ctrl", "relaunch", "revive", "polygon_qpos",
-                                                 "polygon_qvel", "cannon_quat", "shape")] + [OUT_WIDTH]
             ids_ = [*ids.polygon_qpos, *ids.polygon_dof, ids.cannon_mocap]
             self._steppers[nsim] = native.Stepper(self._native_models, nsim, self.threads,
-                                                  self.scene.physics.substeps, layout, ids_)
+                                                  self.scene.physics.substeps, ids_)
         return self._steppers[nsim]
 
     def _rules_qpos(self, xp, state, t):
@@ -163,11 +154,11 @@ class CpuBackend:
 
     # ------------------------------------------------------------------ jitted rules
     def _pack_out(self, reset: rules.Reset, episode: rules.Episode, events, ctrl):
-        return jnp.concatenate([
-            ctrl, reset.relaunch[None].astype(jnp.float32), reset.revive[None].astype(jnp.float32),
-            reset.polygon_qpos, reset.polygon_qvel, reset.cannon_quat,
-            episode.launch.shape[None].astype(jnp.float32), episode.launch.angle[None],
-            events.astype(jnp.float32)])
+        return native.pack_out({
+            "ctrl": ctrl, "relaunch": reset.relaunch, "revive": reset.revive,
+            "polygon_qpos": reset.polygon_qpos, "polygon_qvel": reset.polygon_qvel,
+            "cannon_quat": reset.cannon_quat, "shape": episode.launch.shape,
+            "aim": episode.launch.angle, "events": events})
 
     @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3), compiler_options=_COMPILER_OPTIONS)
     def _start(self, policy, n_agents, shared, params, keys, qpos, qvel, sensordata):

@@ -30,16 +30,29 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-// Where the fields of one simulation's row of the rules' packed output are (cpu.py's _OUT).
-struct Layout {
-  int ctrl, relaunch, revive, polygon_qpos, polygon_qvel, cannon_quat, shape, width;
-};
+// Where the fields of one simulation's row of the rules' packed output are: native.py
+// compiles this file with the offsets and widths of its OUT_FIELDS, the layout's one definition.
+#ifndef SHAPER_OUT_WIDTH
+#error "build through shaper/sim/native.py: it defines the packed layout (OUT_FIELDS)"
+#endif
+namespace packed {
+constexpr int ctrl = SHAPER_OUT_CTRL, relaunch = SHAPER_OUT_RELAUNCH, revive = SHAPER_OUT_REVIVE,
+              polygon_qpos = SHAPER_OUT_POLYGON_QPOS, polygon_qvel = SHAPER_OUT_POLYGON_QVEL,
+              cannon_quat = SHAPER_OUT_CANNON_QUAT, shape = SHAPER_OUT_SHAPE,
+              width = SHAPER_OUT_WIDTH;
+constexpr int ctrl_width = SHAPER_OUT_CTRL_WIDTH;   // checked against the model's nu
+static_assert(SHAPER_OUT_RELAUNCH_WIDTH == 1 && SHAPER_OUT_REVIVE_WIDTH == 1 &&
+                  SHAPER_OUT_SHAPE_WIDTH == 1,
+              "relaunch, revive and shape are one float each");
+static_assert(SHAPER_OUT_POLYGON_QPOS_WIDTH == 3 && SHAPER_OUT_POLYGON_QVEL_WIDTH == 3,
+              "the polygon has three planar joints");
+static_assert(SHAPER_OUT_CANNON_QUAT_WIDTH == 4, "cannon_quat is a quaternion");
+}  // namespace packed
 
 struct Context {
   std::vector<mjModel*> models;  // [0]: the scene as compiled; [1 + s]: shape s in play
   std::vector<mjData*> data;
   std::vector<int> model_of;     // per simulation, an index into models
-  Layout out;
   int substeps;
   int nthread;
   int polygon_qpos[3], polygon_dof[3], cannon_mocap;
@@ -67,19 +80,19 @@ std::shared_ptr<Context> Find(int id) {
 bool WriteBack(Context& c, int sim, const float* row) {
   mjData* d = c.data[sim];
   const mjModel* m = c.models[c.model_of[sim]];
-  for (int k = 0; k < m->nu; ++k) d->ctrl[k] = row[c.out.ctrl + k];
-  if (row[c.out.revive] > 0) {  // a blown-up simulation starts over; its clock runs on
+  for (int k = 0; k < m->nu; ++k) d->ctrl[k] = row[packed::ctrl + k];
+  if (row[packed::revive] > 0) {  // a blown-up simulation starts over; its clock runs on
     double time = d->time;
     mj_resetData(m, d);
     d->time = time;
   }
-  if (row[c.out.relaunch] > 0) {
+  if (row[packed::relaunch] > 0) {
     for (int k = 0; k < 3; ++k) {
-      d->qpos[c.polygon_qpos[k]] = row[c.out.polygon_qpos + k];
-      d->qvel[c.polygon_dof[k]] = row[c.out.polygon_qvel + k];
+      d->qpos[c.polygon_qpos[k]] = row[packed::polygon_qpos + k];
+      d->qvel[c.polygon_dof[k]] = row[packed::polygon_qvel + k];
     }
-    for (int k = 0; k < 4; ++k) d->mocap_quat[4 * c.cannon_mocap + k] = row[c.out.cannon_quat + k];
-    const float shape = row[c.out.shape];
+    for (int k = 0; k < 4; ++k) d->mocap_quat[4 * c.cannon_mocap + k] = row[packed::cannon_quat + k];
+    const float shape = row[packed::shape];
     if (!(shape >= 0 && 1 + shape < static_cast<float>(c.models.size()))) return false;
     c.model_of[sim] = 1 + static_cast<int>(shape);
   }
@@ -117,7 +130,7 @@ ffi::Error Step(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> context, ffi::Buffer
     return ffi::Error::InvalidArgument("shaper_step: no native context " + std::to_string(id));
   }
   const int nsim = static_cast<int>(c->data.size());
-  const size_t want_out = static_cast<size_t>(nsim) * c->out.width;
+  const size_t want_out = static_cast<size_t>(nsim) * packed::width;
   const size_t want_state = static_cast<size_t>(nsim) * c->state_width;
   if (out.element_count() != want_out || state->element_count() != want_state) {
     return ffi::Error::InvalidArgument(
@@ -139,13 +152,13 @@ ffi::Error Step(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> context, ffi::Buffer
   };
   auto drain = [c, rows, states, nsim, fail](Shared& sh) {
     for (int sim = sh.next.fetch_add(1); sim < nsim; sim = sh.next.fetch_add(1)) {
-      const float* row = rows + static_cast<size_t>(sim) * c->out.width;
+      const float* row = rows + static_cast<size_t>(sim) * packed::width;
       try {
         if (WriteBack(*c, sim, row)) {
           const mjModel* m = c->models[c->model_of[sim]];
           for (int s = 0; s < c->substeps; ++s) mj_step(m, c->data[sim]);
         } else {
-          fail(sh, sim, "shape " + std::to_string(row[c->out.shape]) + " is not one of the " +
+          fail(sh, sim, "shape " + std::to_string(row[packed::shape]) + " is not one of the " +
                             std::to_string(c->models.size() - 1) + " shapes");
         }
       } catch (const std::exception& e) {  // a MuJoCo error, where its handler throws
@@ -183,10 +196,10 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(ShaperStep, Step,
 extern "C" {
 
 // A context of nsim simulations; models: the scene as compiled, then one per shape in play.
-// layout: the 8 Layout fields; ids: polygon qpos (3), polygon dofs (3), the cannon's mocap id.
-// Returns the context's id, or -1 with a message in err.
+// ids: polygon qpos (3), polygon dofs (3), the cannon's mocap id. Returns the context's id, or
+// -1 with a message in err.
 int shaper_create(const mjModel** models, int nmodel, int nsim, int nthread, int substeps,
-                  const int* layout, const int* ids, char* err, int nerr) {
+                  const int* ids, char* err, int nerr) {
   if (nmodel < 2 || nsim < 1 || nthread < 1 || substeps < 1) {
     std::snprintf(err, nerr, "nmodel=%d nsim=%d nthread=%d substeps=%d: need >= 2, >= 1, >= 1, >= 1",
                   nmodel, nsim, nthread, substeps);
@@ -202,19 +215,10 @@ int shaper_create(const mjModel** models, int nmodel, int nsim, int nthread, int
       return -1;
     }
   }
-  const Layout out{layout[0], layout[1], layout[2], layout[3],
-                   layout[4], layout[5], layout[6], layout[7]};
-  const int need[][3] = {{out.ctrl, m0->nu, 0}, {out.relaunch, 1, 1}, {out.revive, 1, 2},
-                         {out.polygon_qpos, 3, 3}, {out.polygon_qvel, 3, 4},
-                         {out.cannon_quat, 4, 5}, {out.shape, 1, 6}};
-  static const char* names[] = {"ctrl", "relaunch", "revive", "polygon_qpos", "polygon_qvel",
-                                "cannon_quat", "shape"};
-  for (const auto& n : need) {
-    if (n[0] < 0 || n[0] + n[1] > out.width) {
-      std::snprintf(err, nerr, "layout: %s at %d, %d wide, does not fit a row of %d", names[n[2]],
-                    n[0], n[1], out.width);
-      return -1;
-    }
+  if (packed::ctrl_width != m0->nu) {
+    std::snprintf(err, nerr, "layout: ctrl is %d wide, the model has nu=%d actuators",
+                  packed::ctrl_width, m0->nu);
+    return -1;
   }
   for (int k = 0; k < 3; ++k) {
     if (ids[k] < 0 || ids[k] >= m0->nq || ids[3 + k] < 0 || ids[3 + k] >= m0->nv) {
@@ -246,7 +250,6 @@ int shaper_create(const mjModel** models, int nmodel, int nsim, int nthread, int
     c->data.push_back(d);
   }
   c->model_of.assign(nsim, 0);
-  c->out = out;
   c->substeps = substeps;
   c->nthread = nthread;
   for (int k = 0; k < 3; ++k) {

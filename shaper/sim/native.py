@@ -24,8 +24,45 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from shaper import rules
+
 SOURCE = pathlib.Path(__file__).with_name("native.cc")
 TARGET = "shaper_step"
+
+# The rules' output for one simulation after a control step, packed into one float32 row: its
+# fields in order, with their widths. This list is the layout's one definition: the cpu
+# backend packs and reads rows by OUT_SLICES, and native.cc is compiled with each field's
+# offset and width as macros (SHAPER_OUT_<FIELD>, SHAPER_OUT_<FIELD>_WIDTH, SHAPER_OUT_WIDTH)
+# and checks the widths it needs.
+OUT_FIELDS = (("ctrl", 3), ("relaunch", 1), ("revive", 1), ("polygon_qpos", 3),
+              ("polygon_qvel", 3), ("cannon_quat", 4), ("shape", 1), ("aim", 1),
+              ("events", len(rules.EVENTS)))
+OUT_SLICES = {}
+OUT_WIDTH = 0
+for _name, _width in OUT_FIELDS:
+    OUT_SLICES[_name] = slice(OUT_WIDTH, OUT_WIDTH + _width)
+    OUT_WIDTH += _width
+
+
+def pack_out(fields: dict):
+    """One simulation's output row (OUT_WIDTH,) float32 from {field: value} of OUT_FIELDS
+    (traceable; each value flattened, its size checked against the field's width)."""
+    if set(fields) != set(OUT_SLICES):
+        raise ValueError(f"packed output fields {sorted(fields)}: need {sorted(OUT_SLICES)}")
+    parts = [jnp.reshape(fields[name], (-1,)).astype(jnp.float32) for name, _ in OUT_FIELDS]
+    for (name, width), part in zip(OUT_FIELDS, parts):
+        if part.shape != (width,):
+            raise ValueError(f"packed output field {name}: {part.shape[0]} values, the layout has {width}")
+    return jnp.concatenate(parts)
+
+
+def layout_flags() -> list:
+    """The compiler's -D flags that give native.cc the layout of OUT_FIELDS."""
+    flags = [f"-DSHAPER_OUT_WIDTH={OUT_WIDTH}"]
+    for name, where in OUT_SLICES.items():
+        flags += [f"-DSHAPER_OUT_{name.upper()}={where.start}",
+                  f"-DSHAPER_OUT_{name.upper()}_WIDTH={where.stop - where.start}"]
+    return flags
 
 
 class NativeUnavailable(RuntimeError):
@@ -50,7 +87,7 @@ def _cache_dir() -> pathlib.Path:
 
 def _command(cxx: str, out: str) -> list:
     mujoco_lib = _library()
-    return [cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-pthread",
+    return [cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-pthread", *layout_flags(),
             f"-I{_mujoco_dir() / 'include'}", f"-I{jax.ffi.include_dir()}", str(SOURCE),
             "-o", out, str(mujoco_lib), f"-Wl,-rpath,{mujoco_lib.parent}"]
 
@@ -120,7 +157,7 @@ def _load():
     lib.shaper_create.restype = ctypes.c_int
     lib.shaper_create.argtypes = [ctypes.POINTER(ctypes.c_void_p), ctypes.c_int, ctypes.c_int,
                                   ctypes.c_int, ctypes.c_int, ctypes.POINTER(ctypes.c_int),
-                                  ctypes.POINTER(ctypes.c_int), ctypes.c_char_p, ctypes.c_int]
+                                  ctypes.c_char_p, ctypes.c_int]
     lib.shaper_destroy.argtypes = [ctypes.c_int]
     lib.shaper_start.restype = ctypes.c_int
     lib.shaper_start.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
@@ -149,21 +186,20 @@ class Stepper:
     """nsim simulations of `models[0]` in C MuJoCo on `threads` threads.
 
     models: the scene as compiled, then the scene with each shape in play (a relaunch's shape
-    s runs on models[1 + s]). layout: offsets of ctrl, relaunch, revive, polygon_qpos,
-    polygon_qvel, cannon_quat and shape in a row of the rules' packed output, and its width.
+    s runs on models[1 + s]). ids: the polygon's qpos addresses (3) and dofs (3), and the
+    cannon's mocap id. Each step reads the rules' output rows as OUT_FIELDS lays them out.
     """
 
-    def __init__(self, models, nsim: int, threads: int, substeps: int, layout, ids):
+    def __init__(self, models, nsim: int, threads: int, substeps: int, ids):
         lib = _load()
         self._lib = lib
         base = models[0]
         self.nsim, self.nmocap = nsim, base.nmocap
         self.state_width = state_width(base)
         ptrs = (ctypes.c_void_p * len(models))(*[m._address for m in models])
-        layout = (ctypes.c_int * 8)(*map(int, layout))
         ids = (ctypes.c_int * 7)(*map(int, ids))
         err = ctypes.create_string_buffer(256)
-        self.id = lib.shaper_create(ptrs, len(models), nsim, threads, substeps, layout, ids, err, 256)
+        self.id = lib.shaper_create(ptrs, len(models), nsim, threads, substeps, ids, err, 256)
         if self.id < 0:
             raise NativeUnavailable(err.value.decode())
 
@@ -188,7 +224,7 @@ class Stepper:
 
 
 def step(handle, out, width: int):
-    """Traceable: write the rules' output (nsim, layout width) back into the simulations of the
+    """Traceable: write the rules' output (nsim, OUT_WIDTH) back into the simulations of the
     stepper `handle` (its `id` as an int32 array: an argument of the program, not a constant of
     it, so one compiled program serves every stepper of its sizes), run one control step, and
     return (nsim, width) float32: qpos, qvel, sensordata and the clock."""
