@@ -45,7 +45,6 @@ from shaper import rules
 from shaper import scene as scene_lib
 from shaper import sim
 from shaper import stats
-from shaper.sim import episode as episode_lib
 
 HELD_OUT_TAG = 0x48454C44  # "HELD"
 BACKENDS = ("cpu", "mjx")
@@ -139,32 +138,11 @@ def cached_policy(policy_config: policy_lib.PolicyConfig):
 
 @functools.lru_cache(maxsize=8)
 def mixed_policy(policy_config: policy_lib.PolicyConfig, rules_config: rules.RulesConfig):
-    """policy({"genome": (G,), "still": bool, "scripted": bool}, obs): the network, a still arm
-    where `still`, the scripted interceptor where `scripted`.
-
-    One policy function lets the champion and the baselines share one batch and one compile."""
+    """policy_lib.Mixed of the network and, where the observation allows, the scripted
+    interceptor (else a still arm): params {"genome": (G,), "still": bool, "scripted": bool}."""
     interceptor = (policy_lib.Interceptor(rules_config, max_rate=policy_config.max_rate)
-                   if policy_lib.interceptor_can_read(rules_config) else episode_lib.still_policy)
-    return MixedPolicy(cached_policy(policy_config), interceptor)
-
-
-@dataclasses.dataclass(frozen=True)
-class MixedPolicy:
-    """See `mixed_policy`. Prepares the network's genome once, as `policy_lib.Policy` does."""
-
-    net: policy_lib.Policy
-    interceptor: object
-
-    def prepare(self, params):
-        return dict(params, genome=self.net.prepare(params["genome"]))
-
-    def apply(self, prepared, obs):
-        ctrl = jnp.where(prepared["scripted"], self.interceptor(None, obs),
-                         self.net.apply(prepared["genome"], obs))
-        return jnp.where(prepared["still"], episode_lib.still_policy(None, obs), ctrl)
-
-    def __call__(self, params, obs):
-        return self.apply(self.prepare(params), obs)
+                   if policy_lib.interceptor_can_read(rules_config) else policy_lib.Still())
+    return policy_lib.Mixed(cached_policy(policy_config), interceptor)
 
 
 def held_out_keys(seed: int, episodes: int):

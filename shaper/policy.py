@@ -1,10 +1,18 @@
-"""The controller: a feedforward network 28 -> 100 -> 3, one flat genome per agent.
+"""Policies: what turns an observation into the arm's joint-rate commands.
 
-(28 inputs with the paper's observation, 32 with "sincos"; `inputs` follows the rules' observation.)
+Every policy is a `Policy`: `prepare(params)` once per agent and episode, `apply(prepared,
+obs)` at every control step (the backends call both; `policy(params, obs)` does both at once).
 
-The paper's network is linear on both layers with no biases: 28*100 + 100*3 = 3,100 genes,
-initialised uniform in [-1, 1]. Its three outputs are joint rates: scaled by `output_scale`
-(the original's earlier version used 2.5 to 4) and clipped to the actuators' range.
+- `Network`: the controller, a feedforward network 28 -> 100 -> 3 with one flat genome per
+  agent (28 inputs with the paper's observation, 32 with "sincos"; `inputs` follows the rules'
+  observation). The paper's network is linear on both layers with no biases: 28*100 + 100*3 =
+  3,100 genes, initialised uniform in [-1, 1]. Its three outputs are joint rates: scaled by
+  `output_scale` (the original's earlier version used 2.5 to 4) and clipped to the actuators'
+  range. With `base="interceptor"` it is a residual policy: its output adds to the Interceptor's.
+- `Still`: the arm held still (a baseline).
+- `Interceptor`: a scripted baseline that reads the "intercept" inputs.
+- `Mixed`: a network, a still arm or a scripted policy per agent, so that a champion and the
+  baselines fly in one batch (held-out evaluation).
 """
 
 from __future__ import annotations
@@ -79,14 +87,40 @@ def unflatten(config: PolicyConfig, genome):
     return layers
 
 
-@dataclasses.dataclass(frozen=True)
 class Policy:
-    """policy(genome, obs) -> joint-rate commands (3,) in the control range.
+    """What a backend flies for one agent. `prepare(params)` turns the agent's parameters
+    into what `apply(prepared, obs)` reads at every control step (obs: (inputs,) ->
+    joint-rate commands (3,) in the control range); backends prepare every agent once per
+    call, not every step. Policies are frozen dataclasses: hashable, so a jitted episode takes
+    one as a static argument."""
 
-    `prepare(genome) -> layers` and `apply(layers, obs)` split the call, so that backends
-    unflatten the genomes once per episode rather than every step. A linear network without
-    biases (the paper's) is one matrix, W1 @ W2 @ ...: `prepare` multiplies it out, and each
-    step costs one (inputs x 3) product instead of one per layer."""
+    def prepare(self, params):
+        """What `apply` reads (default: the parameters as given)."""
+        return params
+
+    def apply(self, prepared, obs):
+        raise NotImplementedError
+
+    def __call__(self, params, obs):
+        return self.apply(self.prepare(params), obs)
+
+
+@dataclasses.dataclass(frozen=True)
+class Still(Policy):
+    """A still arm: commands zero joint rates, whatever its parameters."""
+
+    def apply(self, prepared, obs):
+        del prepared
+        return jnp.zeros(N_OUTPUTS, obs.dtype)
+
+
+@dataclasses.dataclass(frozen=True)
+class Network(Policy):
+    """The evolved network: params are one genome (G,).
+
+    `prepare` unflattens it once per episode. A linear network without biases (the paper's)
+    is one matrix, W1 @ W2 @ ...: `prepare` multiplies it out, and each step costs one
+    (inputs x 3) product instead of one per layer."""
 
     config: PolicyConfig
 
@@ -106,13 +140,10 @@ class Policy:
             out = out + Interceptor(self.config.base_rules, max_rate=self.config.max_rate)(None, obs)
         return jnp.clip(out, -self.config.max_rate, self.config.max_rate)
 
-    def __call__(self, genome, obs):
-        return self.apply(self.prepare(genome), obs)
 
-
-def make_policy(config: PolicyConfig) -> Policy:
-    """policy(genome, obs) -> joint-rate commands in the control range."""
-    return Policy(config)
+def make_policy(config: PolicyConfig) -> Network:
+    """The network of `config`: policy(genome, obs) -> joint-rate commands in the control range."""
+    return Network(config)
 
 
 def uniform_genomes(key, size: int, n_genes: int):
@@ -132,7 +163,7 @@ def interceptor_can_read(rules_config) -> bool:
 
 
 @dataclasses.dataclass(frozen=True)
-class Interceptor:
+class Interceptor(Policy):
     """A scripted baseline, not evolved: what the arm does with the "intercept" inputs and a
     simple rule. The straight arm stands in the way: straight up while the flight will cross
     the vertical line through the base above it (`rules.crossing`), straight down while it
@@ -155,8 +186,8 @@ class Interceptor:
             raise ValueError(f"observation={observation!r}: the interceptor needs the "
                              "'intercept' observation")
 
-    def __call__(self, params, obs):
-        del params
+    def apply(self, prepared, obs):
+        del prepared
         names = rules.observation_names(self.rules_config)
         at = lambda name: obs[names.index(name)]
         world = rules.input_link_angles(self.rules_config, at)
@@ -171,3 +202,21 @@ class Interceptor:
         error = jnp.stack([target - shoulder, -wrap(world[1] - world[0]),
                            -wrap(world[2] - world[1])])
         return jnp.clip(self.gain * error, -self.max_rate, self.max_rate).astype(obs.dtype)
+
+
+@dataclasses.dataclass(frozen=True)
+class Mixed(Policy):
+    """Per agent, the network, a still arm or a scripted policy: params {"genome": (G,),
+    "still": bool, "scripted": bool}. One policy lets a champion and its baselines share one
+    batch and one compile."""
+
+    net: Network
+    scripted: Policy
+
+    def prepare(self, params):
+        return dict(params, genome=self.net.prepare(params["genome"]))
+
+    def apply(self, prepared, obs):
+        ctrl = jnp.where(prepared["scripted"], self.scripted(None, obs),
+                         self.net.apply(prepared["genome"], obs))
+        return jnp.where(prepared["still"], Still()(None, obs), ctrl)

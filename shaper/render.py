@@ -153,9 +153,8 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
 
     from shaper import rules
     from shaper.evaluate import cached_policy
-    from shaper.policy import init_population
+    from shaper.policy import Still, init_population
     from shaper.run import RunConfig, UsageError, load_champion
-    from shaper.sim.episode import still_policy
 
     policy = policy or ("champion" if checkpoint else "random")
     if policy not in POLICIES:
@@ -179,7 +178,7 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
     if policy == "still":
         if agents > 1:
             raise UsageError("still arms are all alike: use --grid-of episodes")
-        fn, params, name = still_policy, jnp.zeros((1, 1)), "still arm"
+        fn, params, name = Still(), jnp.zeros((1, 1)), "still arm"
     elif policy == "random":
         fn = cached_policy(config.policy_config())
         params = init_population(config.policy_config(), jax.random.fold_in(root, 1), agents)

@@ -1,11 +1,13 @@
 """Scripted policies and launches for tests, and a count of the programs JAX lowers."""
 
 import contextlib
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from shaper import policy as policy_lib
 from shaper import rules, scene
 
 FASTEST = rules.RulesConfig().speed[1]
@@ -18,12 +20,15 @@ def aimed(elevation, speed, height, side="left", **kw):
                              **{key: (elevation, elevation)}, **kw)
 
 
-def spin_policy(rate):
+@dataclasses.dataclass(frozen=True)
+class Spin(policy_lib.Policy):
     """Every joint at `rate` rad/s."""
-    def policy(params, obs):
-        del params
-        return jnp.full(3, rate, obs.dtype)
-    return policy
+
+    rate: float
+
+    def apply(self, prepared, obs):
+        del prepared
+        return jnp.full(3, self.rate, obs.dtype)
 
 
 def outcomes(result):

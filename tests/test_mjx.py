@@ -14,7 +14,6 @@ from shaper.sim import cpu
 from shaper.sim import mjx as sim_mjx
 
 from helpers import aimed, lowerings, outcomes
-from shaper.sim.episode import still_policy as still
 
 ARROW = scene.load(shapes=("arrow",))
 CONTACT = rules.table_weights("contact")
@@ -83,7 +82,7 @@ def test_nan_isolated_on_both(mixed):
 def test_scripted_goal_shot_same_events_on_both():
     config = aimed(30.0, 9.5, 0.0, aim_at_target=False)
     keys = jax.random.split(jax.random.key(0), 1)
-    (rc, tc), (rm, tm) = both(config, still, jnp.zeros((1, 1)), keys)
+    (rc, tc), (rm, tm) = both(config, policy_lib.Still(), jnp.zeros((1, 1)), keys)
     assert outcomes(rc)["goal_box"] >= 1
     np.testing.assert_array_equal(tc["events"], tm["events"])
     assert outcomes(rc) == outcomes(rm)

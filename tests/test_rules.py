@@ -7,9 +7,9 @@ import pytest
 
 from shaper import policy as policy_lib
 from shaper import rules, scene
-from shaper.sim import cpu, episode
+from shaper.sim import cpu
 
-from helpers import FASTEST, aimed, outcomes, polygon_xz, spin_policy
+from helpers import FASTEST, Spin, aimed, outcomes, polygon_xz
 
 CONTACT = rules.table_weights("contact")
 # The largest ratio (with 1 m/s of slack) over the energy test's 200-odd contacts was 1.6, one contact; the
@@ -18,7 +18,7 @@ BOUND_RATIO = 2.0
 ARROW = scene.load(shapes=("arrow",))
 
 
-def run(config, policy=episode.still_policy, params=None, episodes=1, steps=600, scn=ARROW,
+def run(config, policy=policy_lib.Still(), params=None, episodes=1, steps=600, scn=ARROW,
         seed=0, record=True):
     backend = cpu.CpuBackend(scn, config)
     params = jnp.zeros((1, 1)) if params is None else params
@@ -89,7 +89,7 @@ def test_fastest_launches_never_leave_the_arena():
     # with the arm spinning every joint at the limit.
     full = scene.load()
     config = rules.RulesConfig(speed=(FASTEST, FASTEST), aim_at_target=False)
-    result, trace = run(config, spin_policy(4.0), jnp.zeros((4, 1)), episodes=8, steps=5400, scn=full)
+    result, trace = run(config, Spin(4.0), jnp.zeros((4, 1)), episodes=8, steps=5400, scn=full)
     assert outcomes(result)["launches"] >= 1000
     xz = polygon_xz(full, trace["qpos"])
     g = full.geometry
@@ -172,7 +172,7 @@ def test_same_key_same_events():
 
 def test_agents_meet_the_same_launches():
     # Common random numbers: agents that fly the same way see the same flights.
-    result, trace = run(rules.RulesConfig(), episode.still_policy, jnp.zeros((3, 1)), episodes=2,
+    result, trace = run(rules.RulesConfig(), policy_lib.Still(), jnp.zeros((3, 1)), episodes=2,
                         steps=400, seed=2)
     np.testing.assert_array_equal(trace["qpos"][0], trace["qpos"][2])
     assert not np.array_equal(trace["qpos"][0, 0], trace["qpos"][0, 1])

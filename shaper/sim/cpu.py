@@ -250,7 +250,7 @@ class CpuBackend:
             # argument that differs only in being committed to a device.
             params, keys = jax.device_put((params, keys), cpu_device)
             # Unflatten the genomes once, not at every control step.
-            policy, params = episode_lib.prepared(policy, params)
+            params = jax.vmap(policy.prepare)(params)
             return self._run(policy, params, keys, steps, record)
 
     def _run(self, policy, params, keys, steps, record):

@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Callable
-
 import jax
 import jax.numpy as jnp
-from shaper import pytree
 
+from shaper import pytree
 from shaper import rules
 
-# policy(params, obs (28,)) -> joint-rate commands (3,), already in the control range.
-Policy = Callable[[object, jax.Array], jax.Array]
+# A policy (shaper.policy.Policy) is static: `prepare(params)` once per agent and call (the
+# backends vmap it), `apply(prepared, obs)` -> joint-rate commands (3,) in the control range.
 
 
 @pytree.dataclass
@@ -36,15 +33,16 @@ def check_keys(keys, n_agents: int):
                          f"agents or (P, E) keys with P = {n_agents} agents")
 
 
-def control_step(config: rules.RulesConfig, consts: rules.Consts, policy: Policy,
-                 params, episode: rules.Episode, pool: rules.Launch, qpos, qvel, sensordata):
-    """Rules after the physics of one control step, then the policy's next command.
+def control_step(config: rules.RulesConfig, consts: rules.Consts, policy, prepared,
+                 episode: rules.Episode, pool: rules.Launch, qpos, qvel, sensordata):
+    """Rules after the physics of one control step, then the policy's next command from the
+    agent's `prepared` parameters.
 
     Returns (episode, reset, events (E,), ctrl (3,))."""
     view = rules.make_view(consts, qpos, qvel, sensordata)
     episode, reset, events = rules.advance(config, consts, episode, view, pool)
     obs = rules.observe(config, consts, episode, rules.with_reset(view, reset, consts))
-    ctrl = policy(params, obs)
+    ctrl = policy.apply(prepared, obs)
     # A non-finite command is a blow-up too. (C MuJoCo would zero it, MJX would spread it:
     # deciding here keeps both backends to one rule.) The next step's view reports it.
     bad = ~jnp.isfinite(ctrl).all()
@@ -53,34 +51,9 @@ def control_step(config: rules.RulesConfig, consts: rules.Consts, policy: Policy
     return episode, reset, events, ctrl
 
 
-def first_command(config, consts, policy, params, episode, qpos, qvel, sensordata, reset):
+def first_command(config, consts, policy, prepared, episode, qpos, qvel, sensordata, reset):
     """The policy's command for the first step of an episode."""
     view = rules.with_reset(rules.make_view(consts, qpos, qvel, sensordata), reset, consts)
-    ctrl = policy(params, rules.observe(config, consts, episode, view))
+    ctrl = policy.apply(prepared, rules.observe(config, consts, episode, view))
     bad = ~jnp.isfinite(ctrl).all()
     return jnp.where(bad, 0.0, ctrl), episode.replace(command_ok=~bad)
-
-
-def still_policy(params, obs):
-    """A still arm: commands zero joint rates."""
-    del params
-    return jnp.zeros(3, obs.dtype)
-
-
-def prepared(policy, params):
-    """(policy, params) with every agent's genome prepared once (`policy.prepare`, (P, G) ->
-    per-layer (P, ...)), for a call per control step that skips it; a policy without
-    `prepare` as given. Traceable: both backends call it inside a jitted call."""
-    if not hasattr(policy, "prepare"):
-        return policy, params
-    return Prepared(policy), jax.vmap(policy.prepare)(params)
-
-
-@dataclasses.dataclass(frozen=True)
-class Prepared:
-    """A policy called with prepared parameters."""
-
-    policy: object
-
-    def __call__(self, layers, obs):
-        return self.policy.apply(layers, obs)

@@ -159,7 +159,7 @@ class MjxBackend:
             shard = NamedSharding(self.mesh, PartitionSpec("population"))
             params = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, shard), params)
         # Unflatten the genomes once per call, not at every control step.
-        policy, params = episode_lib.prepared(policy, params)
+        params = jax.vmap(policy.prepare)(params)
         one = functools.partial(self._episode, policy, steps, record)
         per_agent = jax.vmap(one, in_axes=(None, 0))          # episodes share the agent
         if keys.ndim == 1:      # every agent meets the same episodes
