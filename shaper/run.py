@@ -499,7 +499,7 @@ def load_champion(path) -> Champion:
         elif "population" in z.files:
             best = int(np.argmax(np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)))
             genome = z["population"][best]
-        elif ES_MEAN in z.files:   # an evosax run's checkpoint from before 0dc75b9
+        elif ES_MEAN in z.files:   # an evosax run's checkpoint from before populations were saved
             genome = z[ES_MEAN]
         else:
             raise UsageError(f"{str(path)!r} holds no genome or population")

@@ -22,7 +22,8 @@ def test_cpu_bench_writes_documented_json(tmp_path):
     bench = _load_bench()
     out = tmp_path / "bench.json"
     # A subprocess: bench.py sets JAX's global compilation-cache options.
-    run = subprocess.run([sys.executable, str(BENCH), "--backend", "cpu", "--steps", "60",
+    # 5 s episodes: long enough that flights end and the next polygons are fired.
+    run = subprocess.run([sys.executable, str(BENCH), "--backend", "cpu", "--steps", "600",
                           "--populations", "4", "--repeats", "1", "--threads", "1",
                           "--studies", "none", "--json", str(out)],
                          capture_output=True, text=True, timeout=300)
@@ -35,7 +36,7 @@ def test_cpu_bench_writes_documented_json(tmp_path):
     for key in ("cpu_count", "platform", "jax_devices", "versions"):
         assert key in machine
     assert set(machine["versions"]) >= {"mujoco", "mujoco-mjx", "jax"}
-    assert report["settings"]["steps"] == 60 and report["settings"]["populations"] == [4]
+    assert report["settings"]["steps"] == 600 and report["settings"]["populations"] == [4]
 
     from shaper.sim import native
     loops = ["native", "batch"] if native.available() is None else ["batch"]
@@ -52,12 +53,13 @@ def test_cpu_bench_writes_documented_json(tmp_path):
         assert set(record["ceiling_by_path"]) == paths
         assert record["ceiling_steps_per_second"] == max(record["ceiling_by_path"].values())
         assert "ceiling_sims_not_at_end" not in record
-        assert record["launches"] >= 4  # every episode launched at least once: the sims ran
+        # Each episode counts its first launch; more means flights ended: the physics ran.
+        assert record["launches"] > record["population"]
         # Where the time goes: the parts are timed inside the run and add up to less than it.
         parts = record["us_per_control_step"]
         expected = {"physics", "rules"} | ({"write_back"} if record["loop"] == "batch" else set())
         assert set(parts) == expected and min(parts.values()) > 0
-        assert sum(parts.values()) * 60 / 1e6 <= record["seconds"] * 1.001
+        assert sum(parts.values()) * 600 / 1e6 <= record["seconds"] * 1.001
     # Both loops ran the same episodes.
     assert len({(r["launches"], r["nan_episodes"], r["score_total"]) for r in report["results"]}) == 1
 

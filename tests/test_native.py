@@ -14,7 +14,7 @@ from shaper import policy as policy_lib
 from shaper import rules, scene
 from shaper.sim import cpu, native
 
-from helpers import aimed, outcomes
+from helpers import aimed, lowerings, outcomes
 
 CONTACT = rules.table_weights("contact")
 SCENE = scene.load()
@@ -112,11 +112,11 @@ def test_native_results_do_not_depend_on_threads_length_or_recording():
     two = cpu.CpuBackend(SCENE, rules.RulesConfig(), threads=2, loop="native")
     recorded, _ = one.run(policy, params, keys, 300, record=True)
     for backend in (one, two):
-        for steps in (100, 300):   # one compiled program for any length
-            r = backend.run(policy, params, keys, steps)
-            if steps == 300:
-                np.testing.assert_array_equal(np.asarray(r.counts), np.asarray(recorded.counts))
-    assert len(two._episodes) == 1
+        r = backend.run(policy, params, keys, 100)
+        with lowerings() as longer:   # one compiled program for any length
+            r = backend.run(policy, params, keys, 300)
+        assert longer == []
+        np.testing.assert_array_equal(np.asarray(r.counts), np.asarray(recorded.counts))
     assert set(two.timings) == {"physics", "rules"} and two.timings["physics"] > 0
 
 
@@ -153,8 +153,9 @@ def test_native_library_builds_once_and_says_why_a_build_fails(tmp_path, monkeyp
 
 @needs_native
 def test_native_step_rejects_what_it_cannot_do():
-    backend = cpu.CpuBackend(SCENE, loop="native")
-    stepper = backend._stepper(2)
+    ids = SCENE.ids
+    stepper = native.Stepper([SCENE.model, *SCENE.shape_models], 2, 1, SCENE.physics.substeps,
+                             [*ids.polygon_qpos, *ids.polygon_dof, ids.cannon_mocap])
     width = native.state_width(SCENE.model)
     out = np.zeros((2, native.OUT_WIDTH), np.float32)
     out[1, native.OUT_SLICES["relaunch"]] = 1.0

@@ -208,28 +208,45 @@ def test_observation_shape_and_scaling():
             # The arena's centre is pixel (750, 425) of a 1500 x 850 window; 25 m/s = 2500 px/s.
             np.testing.assert_allclose(obs[:2], [0.05, 0.05], atol=1e-6)
             np.testing.assert_allclose(obs[4], 0.1, atol=1e-6)
-            assert np.all(np.abs(obs) <= 0.1 + 1e-6)
+            # Inputs beyond the window's range clip: twice the speed reads the same.
+            fast = np.asarray(rules.observe(config, consts, ep, view.replace(
+                polygon_vel=jnp.array([50.0, 0.0]))))
+            np.testing.assert_allclose(fast[4], 0.1, atol=1e-6)
             # The hanging arm's first link ends 1.75 m below the base.
             np.testing.assert_allclose(obs[11], (425 + 175) / 850 / 10, atol=1e-6)
         else:
             np.testing.assert_allclose(obs[:2], [0.0, 0.0], atol=1e-6)
-        # Launch power in [0, 1] is the last input.
-        assert 0.0 <= obs[-1] <= 1.0
+            np.testing.assert_allclose(obs[4], 2.5, atol=1e-6)      # over 10 m/s, unclipped
+        # The launch's power is the last input: its speed over the speed range.
+        lo, hi = config.speed
+        power = (float(ep.launch.speed) - lo) / (hi - lo)
+        np.testing.assert_allclose(obs[-1], power / (10.0 if scaling == "program" else 1.0), atol=1e-6)
 
 
 def test_aimed_launches_reach_the_target_wall():
+    # The launches' free flights, sampled (not the closed form that chose them): each reaches
+    # the target wall's plane without touching the ceiling, the floor or the goal box first.
     scn = scene.load()
     consts = rules.make_consts(scn)
     config = rules.RulesConfig()
-    _, pool, _, _ = jax.vmap(lambda k: rules.reset_episode(config, consts, k))(
+    ep, pool, _, _ = jax.vmap(lambda k: rules.reset_episode(config, consts, k))(
         jax.random.split(jax.random.key(0), 64))
-    ep, _, _, _ = jax.vmap(lambda k: rules.reset_episode(config, consts, k))(
-        jax.random.split(jax.random.key(0), 64))
-    radius = consts.shape_radius[pool.shape]
-    ok = jax.vmap(jax.vmap(lambda fr, gc, s, v, r: rules.free_flight_hits_target(consts, fr, gc, s, v, r),
-                           in_axes=(None, None, 0, 0, 0)))(ep.fires_right, ep.goal_centre,
-                                                          pool.position, pool.velocity, radius)
-    assert float(ok.mean()) > 0.999
+    g, geo = float(consts.gravity), scn.geometry
+    radius = np.asarray(consts.shape_radius)[np.asarray(pool.shape)]              # (64, L)
+    (x0, z0), (vx, vz) = np.moveaxis(np.asarray(pool.position), -1, 0), np.moveaxis(
+        np.asarray(pool.velocity), -1, 0)
+    right = np.asarray(ep.fires_right)[:, None]
+    wall = np.where(right, geo.wall_right - radius, geo.wall_left + radius)
+    t = np.linspace(0.0, 1.0, 2000) * ((wall - x0) / vx)[..., None]             # (64, L, 2000)
+    x = x0[..., None] + vx[..., None] * t
+    z = z0[..., None] + vz[..., None] * t - 0.5 * g * t * t
+    r = radius[..., None]
+    in_arena = ((z < geo.wall_ceiling - r) & (z > geo.wall_floor + r)).all(-1)
+    goal = np.asarray(ep.goal_centre)[:, None, None, :]
+    half = np.asarray(geo.goal_half)
+    in_goal = ((np.abs(x - goal[..., 0]) < half[0] + r) & (np.abs(z - goal[..., 1]) < half[1] + r)).any(-1)
+    ok = (vx * np.where(right, 1.0, -1.0) > 0) & in_arena & ~in_goal
+    assert ok.mean() > 0.999, ok.mean()
 
 
 def test_bad_rules_config_named():

@@ -169,7 +169,7 @@ def test_learns_under_the_contact_table(tmp_path):
     # A few generations on short episodes, then the champion and the random first population
     # meet the same 24 held-out episodes: the champion scores above three quarters of the
     # random agents, a bar a random agent clears one time in four. (Chosen after an ad-hoc
-    # check over seeds 0-4, as of d961a67, where every champion cleared it; with 6 held-out
+    # check over seeds 0-4, where every champion cleared it; with 6 held-out
     # episodes and a margin of 100 over their mean, the outcome depended on the seed.)
     import jax
     # The paper's inputs: with 'sincos' (the default since) the bar was cleared by seed 1 and

@@ -70,7 +70,7 @@ def test_shape_models_differ_only_in_the_polygon_rows():
     fields (and the unused bounding volume), so a simulation that copies those rows at a
     relaunch is that shape's model; and set_shape makes the first model into each other."""
     s = scene.load()
-    rows = scene._shape_field_rows(s.ids)
+    rows = {field: row for field, (row, _) in s.shape_rows.items()}
     base = s.model
     for shaped in s.shape_models[1:]:
         for name in dir(base):

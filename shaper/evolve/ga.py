@@ -19,9 +19,10 @@ Mutation schedule (where each step happens, once):
     so the first children are bred with eta0 and gamma0 exactly;
   - doubling, in `tell`: the told population's mean score goes into a ring buffer, and when
     `curriculum.plateaued` says it has not risen by plateau_gain over plateau_window
-    generations, eta <- min(2 eta, 1) and gamma <- 2 gamma, and the window restarts (so the rule
-    cannot fire again before another full window). `state.boost` is 2.0 after a tell that
-    doubled, else 1.0.
+    generations, eta <- min(2 eta, eta0) and gamma <- min(2 gamma, gamma0), and the window
+    restarts (so the rule cannot fire again before another full window; a milestone switch
+    restarts it too, `milestone_switched`). `state.boost` is 2.0 after a tell that doubled,
+    else 1.0.
 After `tell`, `state.eta` and `state.gamma` are the rates the next breeding will use (log them).
 
 Operators are pure functions of one genome, lifted to the population with jax.vmap.

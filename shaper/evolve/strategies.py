@@ -201,7 +201,7 @@ def make_strategy(name: str, config: Any = None, n_genes: int = 3100) -> Strateg
         params = algorithm.default_params
     else:
         # cmaes: a full G x G covariance, eigendecomposed every ask (O(G^3): at the paper's
-        # 2,800 genes it costs seconds a generation on a CPU); sep_cmaes: its diagonal, O(G).
+        # 3,100 genes it costs seconds a generation on a CPU); sep_cmaes: its diagonal, O(G).
         cls = evosax_algorithms.CMA_ES if name == "cmaes" else evosax_algorithms.Sep_CMA_ES
         algorithm = cls(population_size=config.population, solution=solution)
         params = algorithm.default_params.replace(std_init=jnp.asarray(config.sigma, jnp.float32))

@@ -3,7 +3,8 @@
 // Python and no jitted call of its own (shaper/sim/native.py builds and loads this file).
 //
 // A context holds one mjData per simulation and the scene's model with each shape in play (a
-// relaunch picks one; geom_pos is the only field that differs). One call of
+// relaunch picks one; they differ only in the polygon's rows of shaper/scene.py's
+// SHAPE_GEOM_FIELDS and SHAPE_DOF_FIELDS). One call of
 // `shaper_step` does, for every simulation, what shaper/sim/cpu.py's Batch loop does between
 // two calls of the rules: write the rules' packed output back (commands, revival, relaunch),
 // run the physics substeps, and return qpos, qvel, sensordata and the clock as float32.
@@ -268,7 +269,7 @@ void shaper_destroy(int id) {
   if (id >= 0 && id < static_cast<int>(registry.size())) registry[id].reset();
 }
 
-// Every simulation back to the model's defaults at time 0, the scene's own geom_pos, and
+// Every simulation back to the model's defaults at time 0, the scene as compiled, and
 // mocap bodies where the episode places them: mocap_pos (nsim, nmocap, 3), mocap_quat
 // (nsim, nmocap, 4).
 int shaper_start(int id, const double* mocap_pos, const double* mocap_quat) {
