@@ -42,7 +42,7 @@ def control_step(config: rules.RulesConfig, consts: rules.Consts, policy, prepar
     view = rules.make_view(consts, qpos, qvel, sensordata)
     episode, reset, events = rules.advance(config, consts, episode, view, pool)
     obs = rules.observe(config, consts, episode, rules.with_reset(view, reset, consts))
-    ctrl = policy.apply(prepared, obs)
+    ctrl = rules.world_command(config, episode, policy.apply(prepared, obs))
     # A non-finite command is a blow-up too. (C MuJoCo would zero it, MJX would spread it:
     # deciding here keeps both backends to one rule.) The next step's view reports it.
     bad = ~jnp.isfinite(ctrl).all()
@@ -54,6 +54,7 @@ def control_step(config: rules.RulesConfig, consts: rules.Consts, policy, prepar
 def first_command(config, consts, policy, prepared, episode, qpos, qvel, sensordata, reset):
     """The policy's command for the first step of an episode."""
     view = rules.with_reset(rules.make_view(consts, qpos, qvel, sensordata), reset, consts)
-    ctrl = policy.apply(prepared, rules.observe(config, consts, episode, view))
+    ctrl = rules.world_command(config, episode,
+                               policy.apply(prepared, rules.observe(config, consts, episode, view)))
     bad = ~jnp.isfinite(ctrl).all()
     return jnp.where(bad, 0.0, ctrl), episode.replace(command_ok=~bad)

@@ -125,9 +125,13 @@ class MjxBackend:
         data = mjx.forward(self._shaped(shape), data)
         return (episode, pool, reset, data, shape), placement
 
+    def _physics(self, model, data):
+        """One control step's physics: the scene's substeps of mjx.step."""
+        return jax.lax.fori_loop(0, self.scene.physics.substeps,
+                                 lambda _, d: mjx.step(model, d), data)
+
     def _episode(self, policy, steps, record, params, start):
         config, consts = self.config, self.consts
-        substeps = self.scene.physics.substeps
         episode, pool, reset, data, shape = start
         ctrl, episode = episode_lib.first_command(config, consts, policy, params, episode,
                                                   data.qpos, data.qvel, data.sensordata, reset)
@@ -135,8 +139,7 @@ class MjxBackend:
         def body(carry, _):
             data, shape, episode, ctrl = carry
             m = self._shaped(shape)
-            data = data.replace(ctrl=ctrl)
-            data = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), data)
+            data = self._physics(m, data.replace(ctrl=ctrl))
             episode, reset, events, ctrl = episode_lib.control_step(
                 config, consts, policy, params, episode, pool,
                 data.qpos, data.qvel, data.sensordata)
@@ -170,9 +173,10 @@ class MjxBackend:
             episode, trace = jax.vmap(per_agent)(params, starts)
         return episode, trace, placement
 
+    @functools.partial(jax.jit, static_argnums=(0, 1, 4))
     def episodes(self, policy, params, keys, steps: int):
         """Event counts (P, E, n_events) of E episodes for each of the P agents in `params`
-        (see `run`). Traceable: a generation calls it inside its own jitted program."""
+        (see `run`). Jitted, and traceable: a generation calls it inside its own program."""
         episode_lib.check_keys(keys, jax.tree.leaves(params)[0].shape[0])
         episode, _, _ = self._run(policy, int(steps), False, params, keys)
         return episode.counts
