@@ -31,6 +31,14 @@ class Spin(policy_lib.Policy):
         return jnp.full(3, self.rate, obs.dtype)
 
 
+@dataclasses.dataclass(frozen=True)
+class Held(policy_lib.Policy):
+    """Each agent's params are its joint-rate commands (3,), held the whole episode."""
+
+    def apply(self, prepared, obs):
+        return prepared.astype(obs.dtype)
+
+
 def outcomes(result):
     """Completed flights per outcome, summed over agents and episodes."""
     counts = np.asarray(result.counts).reshape(-1, len(rules.EVENTS)).sum(0)

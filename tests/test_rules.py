@@ -9,7 +9,7 @@ from shaper import policy as policy_lib
 from shaper import rules, scene
 from shaper.sim import cpu
 
-from helpers import FASTEST, Spin, aimed, outcomes, polygon_xz
+from helpers import FASTEST, Held, Spin, aimed, outcomes, polygon_xz
 
 CONTACT = rules.table_weights("contact")
 # The largest ratio (with 1 m/s of slack) over the energy test's 200-odd contacts was 1.6, one contact; the
@@ -134,8 +134,7 @@ def test_no_pass_through_arm_links():
     full = scene.load()
     config = rules.RulesConfig(speed=(FASTEST, FASTEST))
     policies = jnp.array([[4.0, 0, 0], [-4.0, 0, 0], [0, 0, 4.0], [0, 0, -4.0]])
-    spin = lambda p, obs: p.astype(obs.dtype)
-    result, trace = run(config, spin, policies, episodes=4, steps=1200, scn=full)
+    result, trace = run(config, Held(), policies, episodes=4, steps=1200, scn=full)
     assert outcomes(result)["arm_contact"] >= 20
     cross, along = _side_of_links(full, trace["qpos"])
     relaunch = trace["events"][..., rules.EVENTS.index("launches")] > 0
@@ -151,8 +150,7 @@ def test_actuators_track_under_load():
     # Each joint alone at the limit, either way, the others held: 90 % of the command (joint
     # rates relative to the parent link) within 4 control steps, with the arm's weight on it.
     commands = jnp.concatenate([jnp.eye(3) * 4.0, -jnp.eye(3) * 4.0])
-    spin = lambda p, obs: p.astype(obs.dtype)
-    result, trace = run(aimed(5.0, FASTEST, 0.5), spin, commands, steps=16)
+    result, trace = run(aimed(5.0, FASTEST, 0.5), Held(), commands, steps=16)
     q = trace["qpos"][:, 0][..., ARROW.ids.arm_qpos]
     rate = np.diff(q, axis=1) / scene.CONTROL_DT
     moving = np.asarray(commands) != 0
