@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
     from shaper import evaluate
-    from shaper.run import UsageError
+    from shaper.settings import UsageError
     try:
         config = evaluate.EvalConfig(
             flights=args.flights, seed=args.seed, episode_steps=args.episode_steps,

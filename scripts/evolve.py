@@ -78,7 +78,7 @@ def parse_args(argv=None):
 
 
 def build_config(args):
-    from shaper import run, sim
+    from shaper import settings, sim
     given = {}
     for name in ("population", "parents", "generations", "episode_steps", "episodes_per_agent",
                  "crossover", "strategy", "window", "seed", "backend", "threads", "substeps",
@@ -92,11 +92,11 @@ def build_config(args):
         try:
             given["hidden"] = tuple(int(h) for h in args.hidden.split("/"))
         except ValueError:
-            raise run.UsageError(f"--hidden={args.hidden!r}: give layer sizes like 100 or 64/64") from None
+            raise settings.UsageError(f"--hidden={args.hidden!r}: give layer sizes like 100 or 64/64") from None
     modes = [m for m, on in (("schedule", args.schedule is not None), ("plateau", args.plateau),
                              ("single", args.single)) if on]
     if len(modes) > 1:
-        raise run.UsageError(f"--{' --'.join(modes)}: choose one of --schedule, --plateau, --single")
+        raise settings.UsageError(f"--{' --'.join(modes)}: choose one of --schedule, --plateau, --single")
     if modes:
         given["curriculum"] = modes[0]
     if args.schedule is not None:
@@ -104,7 +104,7 @@ def build_config(args):
         try:
             given["schedule"] = parse_schedule(args.schedule)
         except ValueError as e:
-            raise run.UsageError(f"--schedule={args.schedule!r}: {e}") from None
+            raise settings.UsageError(f"--schedule={args.schedule!r}: {e}") from None
         given.setdefault("generations", sum(given["schedule"]))
     if args.single_table is not None and not args.single:
         given["curriculum"] = "single"
@@ -113,25 +113,30 @@ def build_config(args):
     backend = given.get("backend", "auto")  # an unknown one is named by RunConfig below
     preset = args.preset or ("gpu" if backend in sim.BACKENDS and sim.resolve(backend) == "mjx"
                              else "cpu")
-    if preset not in run.PRESETS:
-        raise run.UsageError(f"--preset={preset!r}: choose one of {tuple(run.PRESETS)}")
-    settings = {**run.PRESETS[preset], **given}
-    return preset, run.RunConfig(**settings)
+    if preset not in settings.PRESETS:
+        raise settings.UsageError(f"--preset={preset!r}: choose one of {tuple(settings.PRESETS)}")
+    return preset, settings.RunConfig(**{**settings.PRESETS[preset], **given})
+
+
+def refresh_plot(out: pathlib.Path):
+    """The run's scores.png, redrawn after the generations that checkpoint."""
+    from shaper import plots
+    plots.scores_png(out, out / "scores.png")
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
-    from shaper import run, sim
+    from shaper import rundir, settings, sim, sweeps, training
     try:
         preset, config = build_config(args)
         if args.resume is not None:
             out = pathlib.Path(args.resume)
-            names = run.read_sweep(out)
+            names = sweeps.read_sweep(out)
             if args.vary or args.seeds is not None:
-                raise run.UsageError(f"--resume {str(out)!r}: --vary and --seeds belong to the "
-                                     "sweep's start; resume it with no settings")
+                raise settings.UsageError(f"--resume {str(out)!r}: --vary and --seeds belong to "
+                                          "the sweep's start; resume it with no settings")
             outs = [out / n for n in names] if names else [out]
             given, configs, resume = config, [None] * len(outs), True   # each run's own
         else:
@@ -139,25 +144,26 @@ def main(argv=None) -> int:
             names = []
             if args.seeds is not None or args.vary:
                 if args.seeds is not None and args.seeds < 1:
-                    raise run.UsageError(f"--seeds={args.seeds}: must be an integer >= 1")
-                vary = [run.parse_vary(v) for v in args.vary]
+                    raise settings.UsageError(f"--seeds={args.seeds}: must be an integer >= 1")
+                vary = [sweeps.parse_vary(v) for v in args.vary]
                 seeds = range(config.seed, config.seed + (args.seeds or 1))
-                sweep = run.sweep_configs(config, seeds, vary)
+                sweep = sweeps.sweep_configs(config, seeds, vary)
                 names, configs = list(sweep), list(sweep.values())
                 if out.exists() and any(out.iterdir()):
-                    raise run.UsageError(f"--out {str(out)!r} exists and is not empty: choose a "
-                                         "new directory for the sweep")
+                    raise settings.UsageError(f"--out {str(out)!r} exists and is not empty: "
+                                              "choose a new directory for the sweep")
                 outs = [out / n for n in names]
             else:
                 configs, outs = [config], [out]
             resume = False
         # Checks and locks all before writing. Flags given with --resume must be the run's
         # own, but --generations may extend it.
-        runs = run.open_runs(configs, outs, resume=resume, settings=given if resume else None)
+        runs = training.open_runs(configs, outs, resume=resume, settings=given if resume else None,
+                                  refresh_plot=refresh_plot)
         configs = [r.config for r in runs]
         if names and not resume:
-            run.write_sweep(out, dict(zip(names, configs)), vary)
-    except run.UsageError as e:
+            sweeps.write_sweep(out, dict(zip(names, configs)), vary)
+    except settings.UsageError as e:
         print(f"evolve.py: error: {e}", file=sys.stderr)
         return 2
     c = configs[0]
@@ -169,12 +175,12 @@ def main(argv=None) -> int:
           f"{' (resuming)' if resume else ''} -> {out}", flush=True)
     t0 = time.perf_counter()
     try:
-        run.train_runs(runs, progress=not args.no_progress)
-    except run.RunFailed as e:
+        training.train_runs(runs, progress=not args.no_progress)
+    except training.RunFailed as e:
         print(f"evolve.py: error: {e}", file=sys.stderr)
         return 1
     for o in outs:
-        rows = run.read_metrics(o / "metrics.csv")
+        rows = rundir.read_metrics(o / "metrics.csv")
         last = rows[-1] if rows else {}
         print(f"{o}: generation {last.get('generation')}, best {float(last.get('best', 'nan')):.1f}, "
               f"mean {float(last.get('mean', 'nan')):.1f} ({last.get('milestone')}); "

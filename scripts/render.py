@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     except render.GLUnavailable as e:
         print(f"render.py: error: {e}", file=sys.stderr)
         return 1
-    from shaper.run import UsageError
+    from shaper.settings import UsageError
     try:
         video = render.VideoConfig(seconds=args.seconds, fps=args.fps,
                                    size=render.parse_size(args.size), camera=args.camera,

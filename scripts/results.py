@@ -72,7 +72,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
-    from shaper import evaluate, report, run
+    from shaper import evaluate, report
+    from shaper.settings import UsageError
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     try:
         config = evaluate.EvalConfig(flights=args.flights, seed=args.seed, threads=args.threads,
@@ -83,7 +84,7 @@ def main(argv=None) -> int:
         trained = next(iter(champions.values())).config.substeps
         fine = 4 * trained if args.fine_substeps is None else args.fine_substeps
         if fine < 0:
-            raise run.UsageError(f"--fine-substeps={fine}: must be >= 1, or 0 for no re-check")
+            raise UsageError(f"--fine-substeps={fine}: must be >= 1, or 0 for no re-check")
         reports = {}
         for substeps in [trained] + ([fine] if fine else []):
             t0 = time.perf_counter()
@@ -92,7 +93,7 @@ def main(argv=None) -> int:
                 log(f"{len(runs)} champions at {label}")
             reports[label] = report.evaluate_runs(champions, config, substeps, log=log).to_json()
             reports[label]["wall_seconds"] = round(time.perf_counter() - t0, 1)
-    except (run.UsageError, ValueError) as e:
+    except (UsageError, ValueError) as e:
         print(f"results.py: error: {e}", file=sys.stderr)
         return 2
     summary = report.summarise(runs, reports)

@@ -162,7 +162,7 @@ def main(argv=None) -> int:
         return 2
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
-    from shaper.run import UsageError
+    from shaper.settings import UsageError
     try:
         video = render.VideoConfig(seconds=args.seconds)   # checks the length
         subject = render.subject("champion", args.checkpoint, seed=args.seed, table=args.table)

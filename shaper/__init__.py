@@ -2,7 +2,8 @@
 
 The pipeline, one module a stage:
   models/shaper.xml -> shaper.scene -> shaper.rules -> shaper.sim.{mjx,cpu}
-  -> shaper.policy -> shaper.evolve -> shaper.run -> scripts/
+  -> shaper.policy -> shaper.evolve -> shaper.settings -> shaper.rundir, shaper.sweeps
+  -> shaper.training -> scripts/
 """
 
 __version__ = "0.1.0"

@@ -45,6 +45,8 @@ from shaper import rules
 from shaper import scene as scene_lib
 from shaper import sim
 from shaper import stats
+from shaper.rundir import load_champion
+from shaper.settings import RunConfig
 
 HELD_OUT_TAG = 0x48454C44  # "HELD"
 BACKENDS = ("cpu", "mjx")
@@ -369,7 +371,6 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
     defaults; pass the champion's own). config.episode_steps None: RunConfig's default length
     (evaluate_checkpoint and report.evaluate_runs pass the champion's). log: called with
     progress lines, if given."""
-    from shaper.run import RunConfig
     defaults = RunConfig()
     physics = physics or defaults.physics()
     rules_config = rules_config or defaults.rules_config()
@@ -584,7 +585,6 @@ def evaluate_checkpoint(checkpoint, config: EvalConfig = EvalConfig(), substeps:
     """Evaluate a checkpoint's champion (None: only the baselines) under its own RunConfig's
     physics, rules, network and episode length; `substeps` overrides the physics step (a
     finer re-check), config.episode_steps the episode length."""
-    from shaper.run import RunConfig, load_champion
     champion, run_config = None, RunConfig()
     if checkpoint is not None:
         loaded = load_champion(checkpoint)

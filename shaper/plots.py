@@ -8,6 +8,9 @@ import pathlib
 
 import numpy as np
 
+from shaper import rules
+from shaper.rundir import read_metrics
+
 MILESTONE_COLOURS = {"contact": "#fde9c9", "safe_wall": "#d9ecf7", "goal_box": "#dff3dc",
                      "all": "#eeeeee"}
 
@@ -21,7 +24,6 @@ def _pyplot():
 
 def load_curves(run_dir) -> dict:
     """Columns of a run's metrics.csv as arrays: generation, best, mean, milestone (strings)."""
-    from shaper.run import read_metrics
     rows = read_metrics(pathlib.Path(run_dir) / "metrics.csv")
     out = {k: np.array([float(r[k]) for r in rows]) for k in ("generation", "best", "mean")}
     out["milestone"] = np.array([r["milestone"] for r in rows])
@@ -101,13 +103,11 @@ def metric_curve(run_dir, metric: str):
     (not comparable across runs with different curricula); or a score table's name, e.g.
     "all": the population's mean episode score under that table, recomputed from the logged
     event counts, so that runs trained under different tables compare on one scale."""
-    from shaper import rules
     c = load_curves(run_dir)
     if metric in METRICS:
         return c["generation"], c[metric]
     if metric not in rules.TABLES:
         raise ValueError(f"metric={metric!r}: choose one of {METRICS + tuple(rules.TABLES)}")
-    from shaper.run import read_metrics
     run_dir = pathlib.Path(run_dir)
     rows = read_metrics(run_dir / "metrics.csv")
     config = json.loads((run_dir / "config.json").read_text())

@@ -154,7 +154,8 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
     from shaper import rules
     from shaper.evaluate import cached_policy
     from shaper.policy import Still, init_population
-    from shaper.run import RunConfig, UsageError, load_champion
+    from shaper.rundir import load_champion
+    from shaper.settings import RunConfig, UsageError
 
     policy = policy or ("champion" if checkpoint else "random")
     if policy not in POLICIES:

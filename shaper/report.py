@@ -16,7 +16,7 @@ import re
 import numpy as np
 
 from shaper import evaluate as evaluate_lib
-from shaper import run as run_lib
+from shaper import rundir, settings, sweeps
 from shaper import stats
 
 # The outcome shares a results table shows, and what they sum.
@@ -28,14 +28,14 @@ def run_dirs(paths) -> dict:
     """{run name: directory} of the given sweep or run directories, in order."""
     out = {}
     for path in map(pathlib.Path, paths):
-        names = run_lib.read_sweep(path)
+        names = sweeps.read_sweep(path)
         if names:
             for n in names:
                 out[n if len(paths) == 1 else f"{path.name}/{n}"] = path / n
         elif (path / "config.json").exists():
             out[path.name] = path
         else:
-            raise run_lib.UsageError(f"{str(path)!r} is neither a run nor a sweep directory "
+            raise settings.UsageError(f"{str(path)!r} is neither a run nor a sweep directory "
                                      "(no config.json or sweep.json)")
     return out
 
@@ -55,17 +55,17 @@ def load_champions(runs: dict, which: str = "champion") -> dict:
     latest checkpoint (a run cut short). Refuses runs without one and runs that cannot fly in
     one batch."""
     if which not in CHAMPION_FILES:
-        raise run_lib.UsageError(f"agents from {which!r}: must be one of {sorted(CHAMPION_FILES)}")
+        raise settings.UsageError(f"agents from {which!r}: must be one of {sorted(CHAMPION_FILES)}")
     files = {n: pathlib.Path(d) / CHAMPION_FILES[which] for n, d in runs.items()}
     missing = [n for n, f in files.items() if not f.exists()]
     if missing:
         hint = " (unfinished? --agents latest takes their latest checkpoints)" if which == "champion" else ""
-        raise run_lib.UsageError(f"runs without {CHAMPION_FILES[which]}{hint}: {missing}")
-    champions = {name: run_lib.load_champion(f) for name, f in files.items()}
-    differ = run_lib.first_difference([c.config for c in champions.values()], run_lib.MODEL_SETTINGS)
+        raise settings.UsageError(f"runs without {CHAMPION_FILES[which]}{hint}: {missing}")
+    champions = {name: rundir.load_champion(f) for name, f in files.items()}
+    differ = settings.first_difference([c.config for c in champions.values()], settings.MODEL_SETTINGS)
     if differ:
         name, a, b = differ
-        raise run_lib.UsageError(f"the runs differ in {name} ({a!r} and {b!r}): evaluate them apart")
+        raise settings.UsageError(f"the runs differ in {name} ({a!r} and {b!r}): evaluate them apart")
     return champions
 
 
@@ -78,9 +78,9 @@ def evaluate_runs(champions: dict, config: evaluate_lib.EvalConfig, substeps: in
     configs = [c.config for c in champions.values()]
     first = configs[0]
     if config.episode_steps is None:
-        differ = run_lib.first_difference(configs, ("episode_steps",))
+        differ = settings.first_difference(configs, ("episode_steps",))
         if differ:
-            raise run_lib.UsageError(f"the runs trained on episodes of {differ[1]!r} and "
+            raise settings.UsageError(f"the runs trained on episodes of {differ[1]!r} and "
                                      f"{differ[2]!r} steps: give the held-out length "
                                      "(--episode-steps)")
     config = dataclasses.replace(config, episode_steps=config.steps(first.episode_steps))
@@ -109,7 +109,7 @@ def share_intervals(policy: dict) -> dict:
 
 def training_seconds(run_dir) -> float:
     """Wall-clock seconds of a run's generations (in a sweep: of the batch it was stepped in)."""
-    rows = run_lib.read_metrics(pathlib.Path(run_dir) / "metrics.csv")
+    rows = rundir.read_metrics(pathlib.Path(run_dir) / "metrics.csv")
     return float(sum(float(r["wall_seconds"]) for r in rows))
 
 

@@ -10,7 +10,8 @@ import pytest
 
 from shaper import evaluate, rules
 from shaper import policy as policy_lib
-from shaper.run import RunConfig, Trainer
+from shaper.settings import RunConfig
+from shaper.training import Trainer
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
 import evaluate as evaluate_script  # noqa: E402
@@ -26,7 +27,7 @@ def a_genome():
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    """champion.{json,npz} as shaper.run.save_champion writes them."""
+    """champion.{json,npz} as shaper.rundir.save_champion writes them."""
     run_dir = tmp_path_factory.mktemp("run")
     meta = {"score": 0.0, "generation": 7, "table": "contact", "run": RunConfig().to_json(),
             "n_genes": RunConfig().policy_config().n_genes}

@@ -105,18 +105,18 @@ def test_mjx_generations_trace_once():
     # reuses the first's trace (a trace costs ~40 s on a small CPU, and tens of seconds on a
     # GPU host). It traced twice when the first states were placed unlike the call's outputs,
     # and again for the evosax strategies, whose fresh state holds weak-typed floats.
-    from shaper import run
-    trainers = [run.Trainer(run.RunConfig(
+    from shaper import settings, training
+    trainers = [training.Trainer(settings.RunConfig(
         backend="mjx", population=4, parents=2, generations=3, episode_steps=8,
         episodes_per_agent=1, curriculum="single", single_table="contact", strategy=name,
-        **run.GENTLE_MUTATION)) for name in ("ga", "openes", "sep_cmaes")]
-    lockstep = run.Lockstep(trainers)
+        **settings.GENTLE_MUTATION)) for name in ("ga", "openes", "sep_cmaes")]
+    generation = training.make_generation(trainers, trainers[0].backend)
     states = [t.init() for t in trainers]
     with lowerings() as first:
-        states, _ = lockstep.step(states)
+        states, _ = generation(states)
     with lowerings() as later:
         for _ in range(2):
-            states, stats = lockstep.step(states)
+            states, stats = generation(states)
     assert [int(s.generation) for s in states] == [3, 3, 3]
     assert all(np.isfinite(np.asarray(st["fitness"])).all() for st in stats)
     assert first and later == []

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shaper import evaluate, policy as policy_lib, rules, run, scene
+from shaper import evaluate, policy as policy_lib, rules, scene, settings
 
 SCENE = scene.load()
 CONSTS = rules.make_consts(SCENE)
@@ -85,21 +85,21 @@ def test_link_angles_read_back_from_the_inputs(scaling):
 
 
 def test_network_inputs_follow_the_observation():
-    config = run.RunConfig(observation="intercept")
+    config = settings.RunConfig(observation="intercept")
     pc = config.policy_config()
     assert pc.inputs == len(rules.OBSERVATIONS["intercept"])
     assert pc.n_genes == pc.inputs * 100 + 100 * 3
-    assert run.RunConfig(observation="paper").policy_config().n_genes == 3100
-    assert run.RunConfig().observation == "sincos"          # new runs: 32 inputs
-    assert run.RunConfig().policy_config().n_genes == 32 * 100 + 300
+    assert settings.RunConfig(observation="paper").policy_config().n_genes == 3100
+    assert settings.RunConfig().observation == "sincos"          # new runs: 32 inputs
+    assert settings.RunConfig().policy_config().n_genes == 32 * 100 + 300
     # A run's config.json keeps the inputs it trained with; one from before the setting had
     # the paper's.
-    old = run.RunConfig(observation="paper").to_json()
-    assert run.RunConfig.from_json(old).observation == "paper"
+    old = settings.RunConfig(observation="paper").to_json()
+    assert settings.RunConfig.from_json(old).observation == "paper"
     del old["observation"]
-    assert run.RunConfig.from_json(old).observation == "paper"
-    with pytest.raises(run.UsageError, match="observation='radar'"):
-        run.RunConfig(observation="radar")
+    assert settings.RunConfig.from_json(old).observation == "paper"
+    with pytest.raises(settings.UsageError, match="observation='radar'"):
+        settings.RunConfig(observation="radar")
 
 
 def test_interceptor_stands_in_the_way():
@@ -121,7 +121,7 @@ def test_interceptor_stands_in_the_way():
 
 
 def test_interceptor_flies_beside_the_champion():
-    rc = run.RunConfig(observation="intercept")
+    rc = settings.RunConfig(observation="intercept")
     result = evaluate.evaluate(evaluate.EvalConfig(flights=40, episode_steps=1200, random_genomes=1), None,
                                physics=rc.physics(), rules_config=rc.rules_config(),
                                policy_config=rc.policy_config())
@@ -142,7 +142,7 @@ def test_interceptor_turns_through_the_far_side():
 
 
 def test_residual_policy_adds_the_network_to_the_interceptor():
-    rc = run.RunConfig(observation="intercept", base_policy="interceptor", output_scale=0.5)
+    rc = settings.RunConfig(observation="intercept", base_policy="interceptor", output_scale=0.5)
     pc = rc.policy_config()
     net = policy_lib.make_policy(pc)
     icpt = policy_lib.Interceptor(rc.rules_config())
@@ -150,11 +150,11 @@ def test_residual_policy_adds_the_network_to_the_interceptor():
                                                                joints=(0.3, 0.1, 0.0))).values()))
     np.testing.assert_allclose(net(jnp.zeros(pc.n_genes), obs), icpt(None, obs), atol=1e-6)
     genome = policy_lib.init_population(pc, jax.random.key(0), 1)[0]
-    plain = policy_lib.make_policy(run.RunConfig(observation="intercept", output_scale=0.5).policy_config())
+    plain = policy_lib.make_policy(settings.RunConfig(observation="intercept", output_scale=0.5).policy_config())
     expected = np.clip(np.asarray(plain(genome, obs)) + np.asarray(icpt(None, obs)), -4.0, 4.0)
     np.testing.assert_allclose(net(genome, obs), expected, atol=1e-5)
-    with pytest.raises(run.UsageError, match="base-policy='interceptor'.*observation intercept"):
-        run.RunConfig(base_policy="interceptor")
+    with pytest.raises(settings.UsageError, match="base-policy='interceptor'.*observation intercept"):
+        settings.RunConfig(base_policy="interceptor")
 
 
 @pytest.mark.parametrize("scaling", ("program", "metric"))
@@ -245,5 +245,5 @@ def test_the_interceptor_commands_alike_in_either_frame():
 def test_frame_is_checked():
     with pytest.raises(ValueError, match="frame='flipped'"):
         rules.RulesConfig(frame="flipped")
-    with pytest.raises(run.UsageError, match="frame='flipped'"):
-        run.RunConfig(frame="flipped")
+    with pytest.raises(settings.UsageError, match="frame='flipped'"):
+        settings.RunConfig(frame="flipped")

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from shaper import plots, rules
-from shaper.run import RunConfig
+from shaper.settings import RunConfig
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
 import plot as plot_script  # noqa: E402
@@ -98,10 +98,10 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
 
 
 def test_plots_a_real_run(tmp_path):
-    from shaper import run
+    from shaper import training
     config = RunConfig(population=4, parents=2, generations=3, episode_steps=120,
                        curriculum="schedule", schedule=(1, 1, 1), backend="cpu")
-    run.train(config, tmp_path / "run", progress=False)
+    training.train(config, tmp_path / "run", progress=False)
     assert plot_script.main([str(tmp_path / "run"), "--out", str(tmp_path / "scores.png")]) == 0
     assert png_size(tmp_path / "scores.png") == (800, 400)
     assert plot_script.main(["--compare", f"curriculum:{tmp_path / 'run'}",

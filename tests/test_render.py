@@ -11,7 +11,7 @@ from PIL import Image
 
 from shaper import render
 from shaper import scene as scene_lib
-from shaper.run import UsageError
+from shaper.settings import UsageError
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
 import render as render_script  # noqa: E402

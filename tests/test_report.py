@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from shaper import evaluate, report, run
+from shaper import evaluate, report, settings, sweeps, training
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -17,12 +17,12 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
-    base = run.RunConfig(population=4, parents=2, generations=2, episode_steps=60,
+    base = settings.RunConfig(population=4, parents=2, generations=2, episode_steps=60,
                          curriculum="single", window=2, backend="cpu")
     vary = [("crossover", ["uniform", "average"])]
-    runs = run.sweep_configs(base, range(2), vary)
-    run.write_sweep(out, runs, vary)
-    run.train_many(list(runs.values()), [out / n for n in runs], progress=False)
+    runs = sweeps.sweep_configs(base, range(2), vary)
+    sweeps.write_sweep(out, runs, vary)
+    training.train_many(list(runs.values()), [out / n for n in runs], progress=False)
     return out
 
 
@@ -84,9 +84,9 @@ def test_results_of_a_sweep(sweep, tmp_path):
 
 
 def test_results_refuse_an_unfinished_run(tmp_path):
-    config = run.RunConfig(population=4, parents=2, generations=3, episode_steps=30,
+    config = settings.RunConfig(population=4, parents=2, generations=3, episode_steps=30,
                            curriculum="single", window=2, backend="cpu")
-    run.train(config, tmp_path / "cut", progress=False, stop_after=1)
+    training.train(config, tmp_path / "cut", progress=False, stop_after=1)
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(tmp_path / "cut")],
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2 and "'cut'" in result.stderr and "unfinished" in result.stderr
@@ -135,5 +135,5 @@ def test_a_champion_flies_the_same_flights_through_evaluate_and_results(sweep):
     first = next(iter(champions))
     champions[first] = dataclasses.replace(champions[first], config=dataclasses.replace(
         champions[first].config, episode_steps=120))
-    with pytest.raises(run.UsageError, match="--episode-steps"):
+    with pytest.raises(settings.UsageError, match="--episode-steps"):
         report.evaluate_runs(champions, evaluate.EvalConfig(flights=2))

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from shaper import rules, run
+from shaper import rules, rundir, settings, training
 
 from helpers import lowerings
 
@@ -27,7 +27,7 @@ SMALL = dict(population=4, parents=2, generations=5, episode_steps=40, curriculu
 def rows(path):
     """metrics.csv rows without the wall-clock columns."""
     skip = {"wall_seconds", "steps_per_second", "physics_steps_per_second"}
-    return [{k: v for k, v in r.items() if k not in skip} for r in run.read_metrics(path / "metrics.csv")]
+    return [{k: v for k, v in r.items() if k not in skip} for r in rundir.read_metrics(path / "metrics.csv")]
 
 
 def final(path):
@@ -44,9 +44,10 @@ def assert_same_final(a, b):
 
 
 def test_same_seed_same_run(tmp_path):
-    config = run.RunConfig(**TINY)
-    run.train(config, tmp_path / "a", progress=False)
-    run.train(config, tmp_path / "b", progress=False)
+    config = settings.RunConfig(**TINY)
+    drawn = []
+    training.train(config, tmp_path / "a", progress=False, refresh_plot=drawn.append)
+    training.train(config, tmp_path / "b", progress=False)
     assert rows(tmp_path / "a") == rows(tmp_path / "b")
     a, b = final(tmp_path / "a"), final(tmp_path / "b")
     np.testing.assert_array_equal(a["population"], b["population"])
@@ -54,9 +55,11 @@ def test_same_seed_same_run(tmp_path):
     assert champion["generation"] == 4 and champion["run"]["population"] == 6
     # A milestone switch saved the whole population.
     assert (tmp_path / "a" / "checkpoints" / "switch_00002.npz").exists()
-    assert (tmp_path / "a" / "scores.png").stat().st_size > 1000
-    other = run.RunConfig(**{**TINY, "seed": 1})
-    run.train(other, tmp_path / "c", progress=False)
+    # The plot is refreshed after the checkpointed generations: 2 (a checkpoint and a switch),
+    # 3 (a switch) and 4 (the last).
+    assert drawn == [tmp_path / "a"] * 3
+    other = settings.RunConfig(**{**TINY, "seed": 1})
+    training.train(other, tmp_path / "c", progress=False)
     assert not np.array_equal(final(tmp_path / "c")["population"], a["population"])
 
 
@@ -65,12 +68,12 @@ def test_every_checkpoint_names_its_best_agent(tmp_path, strategy):
     # evaluate.py --checkpoint replays a checkpoint's best agent, also of a run cut short; an
     # evosax strategy keeps only its distribution, so the checkpoint saves the generation's
     # population and scores beside it. The last checkpoint's best is the run's champion.
-    config = run.RunConfig(**{**TINY, "strategy": strategy, "curriculum": "single"})
-    run.train(config, tmp_path, progress=False)
-    champion = run.load_champion(tmp_path)
-    latest = run.load_champion(tmp_path / "checkpoints" / "latest.json")
+    config = settings.RunConfig(**{**TINY, "strategy": strategy, "curriculum": "single"})
+    training.train(config, tmp_path, progress=False)
+    champion = rundir.load_champion(tmp_path)
+    latest = rundir.load_champion(tmp_path / "checkpoints" / "latest.json")
     np.testing.assert_array_equal(latest.genome, champion.genome)
-    early = run.load_champion(tmp_path / "checkpoints" / "gen_00002.json")
+    early = rundir.load_champion(tmp_path / "checkpoints" / "gen_00002.json")
     assert early.generation == 2 and early.genome.shape == champion.genome.shape
     assert early.config == champion.config
     if strategy == "openes":   # a checkpoint from before populations were saved: the mean
@@ -78,21 +81,21 @@ def test_every_checkpoint_names_its_best_agent(tmp_path, strategy):
         with np.load(path) as z:
             kept = {k: z[k] for k in z.files if k not in ("population", "scores")}
         np.savez(path, **kept)
-        np.testing.assert_array_equal(run.load_champion(path.with_suffix(".json")).genome,
-                                      kept[run.ES_MEAN])
+        np.testing.assert_array_equal(rundir.load_champion(path.with_suffix(".json")).genome,
+                                      kept[rundir.ES_MEAN])
 
 
 def test_resume_equals_uninterrupted(tmp_path):
-    config = run.RunConfig(**TINY)
-    run.train(config, tmp_path / "whole", progress=False)
-    run.train(config, tmp_path / "cut", progress=False, stop_after=3)
+    config = settings.RunConfig(**TINY)
+    training.train(config, tmp_path / "whole", progress=False)
+    training.train(config, tmp_path / "cut", progress=False, stop_after=3)
     # A kill between the metrics row and the checkpoint: the row of generation 3 is there
     # but the checkpoint is of generation 2. The resume drops the row and redoes it.
     ckpt = tmp_path / "cut" / "checkpoints"
     for ext in ("npz", "json"):
         (ckpt / f"gen_00002.{ext}").replace(ckpt / f"latest.{ext}")
     assert len(rows(tmp_path / "cut")) == 3
-    run.train(config, tmp_path / "cut", resume=True, progress=False)
+    training.train(config, tmp_path / "cut", resume=True, progress=False)
     assert rows(tmp_path / "cut") == rows(tmp_path / "whole")
     np.testing.assert_array_equal(final(tmp_path / "cut")["population"],
                                   final(tmp_path / "whole")["population"])
@@ -148,8 +151,8 @@ def test_bad_input_one_line_exit_2(tmp_path, flags, named):
 
 
 def test_bad_resume_and_out_leave_files_alone(tmp_path):
-    config = run.RunConfig(**TINY)
-    run.train(config, tmp_path / "a", progress=False)
+    config = settings.RunConfig(**TINY)
+    training.train(config, tmp_path / "a", progress=False)
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "a").rglob("*")}
     result = _evolve("--resume", str(tmp_path / "a"), "--population", "8")
     assert result.returncode == 2 and "population=6" in result.stderr
@@ -174,11 +177,11 @@ def test_learns_under_the_contact_table(tmp_path):
     import jax
     # The paper's inputs: with 'sincos' (the default since) the bar was cleared by seed 1 and
     # not by seed 0 in a check on the new scene, so that claim is not made here.
-    config = run.RunConfig(population=16, parents=4, generations=20, episode_steps=600,
+    config = settings.RunConfig(population=16, parents=4, generations=20, episode_steps=600,
                            episodes_per_agent=2, curriculum="single", single_table="contact",
-                           window=50, observation="paper", **run.GENTLE_MUTATION)
-    trainer, _ = run.train(config, tmp_path / "learn", progress=False)
-    champion = run.load_champion(tmp_path / "learn")
+                           window=50, observation="paper", **settings.GENTLE_MUTATION)
+    trainer, _ = training.train(config, tmp_path / "learn", progress=False)
+    champion = rundir.load_champion(tmp_path / "learn")
     random_population = trainer.init().strategy.population
     keys = jax.random.split(jax.random.key(777), 24)
     table = trainer.tables[0]
@@ -192,26 +195,26 @@ def test_learns_under_the_contact_table(tmp_path):
 def test_runs_stepped_together_equal_runs_alone(tmp_path):
     # Two runs of different seeds, populations and curricula in one batched call: each one's
     # generations are exactly those it has alone, and a cut sweep resumes to the same end.
-    a = run.RunConfig(**TINY)
-    b = run.RunConfig(**{**TINY, "seed": 1, "population": 4, "curriculum": "single"})
-    run.train_many([a, b], [tmp_path / "sa", tmp_path / "sb"], progress=False)
-    run.train(a, tmp_path / "a", progress=False)
-    run.train(b, tmp_path / "b", progress=False)
+    a = settings.RunConfig(**TINY)
+    b = settings.RunConfig(**{**TINY, "seed": 1, "population": 4, "curriculum": "single"})
+    training.train_many([a, b], [tmp_path / "sa", tmp_path / "sb"], progress=False)
+    training.train(a, tmp_path / "a", progress=False)
+    training.train(b, tmp_path / "b", progress=False)
     for x in "ab":
         assert rows(tmp_path / f"s{x}") == rows(tmp_path / x)
         np.testing.assert_array_equal(final(tmp_path / f"s{x}")["population"],
                                       final(tmp_path / x)["population"])
     assert not np.array_equal(final(tmp_path / "sa")["scores"][:4], final(tmp_path / "sb")["scores"])
     cut = [tmp_path / "ca", tmp_path / "cb"]
-    run.train_many([a, b], cut, progress=False, stop_after=2)
-    run.train_many([None, None], cut, resume=True, progress=False)
+    training.train_many([a, b], cut, progress=False, stop_after=2)
+    training.train_many([None, None], cut, resume=True, progress=False)
     assert rows(cut[1]) == rows(tmp_path / "b")
 
 
 def test_runs_that_cannot_share_a_call_are_refused(tmp_path):
-    a = run.RunConfig(**TINY)
-    with pytest.raises(run.UsageError, match="episode-steps"):
-        run.train_many([a, run.RunConfig(**{**TINY, "episode_steps": 60})],
+    a = settings.RunConfig(**TINY)
+    with pytest.raises(settings.UsageError, match="episode-steps"):
+        training.train_many([a, settings.RunConfig(**{**TINY, "episode_steps": 60})],
                        [tmp_path / "a", tmp_path / "b"], progress=False)
     assert not (tmp_path / "a").exists()
 
@@ -242,16 +245,16 @@ def test_cpu_generations_compile_once():
     # generation 2 compiled all four again when the first generation's states were not
     # committed to a device and its outputs were.
     for name in ("ga", "openes"):
-        trainer = run.Trainer(run.RunConfig(
+        trainer = training.Trainer(settings.RunConfig(
             backend="cpu", population=4, parents=2, generations=3, episode_steps=8,
             episodes_per_agent=1, curriculum="single", single_table="contact", strategy=name,
-            **run.GENTLE_MUTATION))
-        lockstep = run.Lockstep([trainer])
+            **settings.GENTLE_MUTATION))
+        generation = training.make_generation([trainer], trainer.backend)
         with lowerings() as first:
-            states, _ = lockstep.step([trainer.init()])
+            states, _ = generation([trainer.init()])
         with lowerings() as later:
             for _ in range(2):
-                states, _ = lockstep.step(states)
+                states, _ = generation(states)
         assert int(states[0].generation) == 3
         assert first and later == []
 
@@ -284,7 +287,7 @@ def test_generation_of_nan_scores_stops_the_run(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert status == 1, err
     assert "generation 1" in err and "--max-joint-rate" in err, err
-    assert [r["generation"] for r in run.read_metrics(out / "metrics.csv")] == ["1"]
+    assert [r["generation"] for r in rundir.read_metrics(out / "metrics.csv")] == ["1"]
     assert not (out / "checkpoints" / "latest.json").exists()
 
 
@@ -300,16 +303,16 @@ def test_damaged_checkpoint_resumes_from_the_newest_intact(tmp_path, capsys):
     # A run cut after generation 3 (latest: 3, gen_00002 on disk) whose latest checkpoint is
     # then damaged: the resume starts from gen_00002, says so, redoes generation 3 and ends
     # as the untouched run does.
-    config = run.RunConfig(**SMALL)
-    run.train(config, tmp_path / "whole", progress=False)
+    config = settings.RunConfig(**SMALL)
+    training.train(config, tmp_path / "whole", progress=False)
     for name, damage, file in (("truncated", _truncate, "latest.npz"),
                                ("garbled", _garble, "latest.npz"),
                                ("garbled-json", _garble, "latest.json")):
         cut = tmp_path / name
-        run.train(config, cut, progress=False, stop_after=3)
+        training.train(config, cut, progress=False, stop_after=3)
         damage(cut / "checkpoints" / file)
         capsys.readouterr()
-        run.train(config, cut, resume=True, progress=False)
+        training.train(config, cut, resume=True, progress=False)
         err = capsys.readouterr().err
         assert "latest" in err and "resuming from gen_00002 (generation 2)" in err, err
         assert rows(cut) == rows(tmp_path / "whole"), name
@@ -318,23 +321,23 @@ def test_damaged_checkpoint_resumes_from_the_newest_intact(tmp_path, capsys):
     for path in (cut / "checkpoints").glob("*.npz"):
         _garble(path)
     before = (cut / "metrics.csv").read_bytes()
-    with pytest.raises(run.UsageError, match=f"no intact checkpoint in '{cut / 'checkpoints'}'"):
-        run.train(config, cut, resume=True, progress=False)
+    with pytest.raises(settings.UsageError, match=f"no intact checkpoint in '{cut / 'checkpoints'}'"):
+        training.train(config, cut, resume=True, progress=False)
     assert (cut / "metrics.csv").read_bytes() == before
 
 
 def test_one_writer_per_run_dir(tmp_path):
-    config = run.RunConfig(**SMALL)
+    config = settings.RunConfig(**SMALL)
     out = tmp_path / "run"
-    run.train(config, out, progress=False, stop_after=2)
-    holder = run.RunLock(out)
+    training.train(config, out, progress=False, stop_after=2)
+    holder = rundir.RunLock(out)
     holder.acquire()
-    with pytest.raises(run.UsageError, match=f"pid {os.getpid()} on"):
-        run.train(config, out, resume=True, progress=False)
+    with pytest.raises(settings.UsageError, match=f"pid {os.getpid()} on"):
+        training.train(config, out, resume=True, progress=False)
     holder.release()
     # Another process holds it: evolve.py names it and exits 2. Killed with SIGKILL, it
     # leaves run.lock behind, which blocks nothing.
-    take = ("import sys, time; from shaper import run; run.RunLock(sys.argv[1]).acquire(); "
+    take = ("import sys, time; from shaper import rundir; rundir.RunLock(sys.argv[1]).acquire(); "
             "print('locked', flush=True); time.sleep(300)")
     proc = subprocess.Popen([sys.executable, "-c", take, str(out)], cwd=ROOT, text=True,
                             stdout=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -346,42 +349,42 @@ def test_one_writer_per_run_dir(tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     assert (out / "run.lock").exists()
-    run.train(config, out, resume=True, progress=False)
+    training.train(config, out, resume=True, progress=False)
     assert rows(out)[-1]["generation"] == "5"
     # A sweep locks each of its runs: one held refuses them all and leaves none locked.
-    holder = run.RunLock(tmp_path / "b")
+    holder = rundir.RunLock(tmp_path / "b")
     holder.acquire()
-    with pytest.raises(run.UsageError, match=f"'{tmp_path / 'b'}' is in use"):
-        run.open_runs([config, config], [tmp_path / "a", tmp_path / "b"])
+    with pytest.raises(settings.UsageError, match=f"'{tmp_path / 'b'}' is in use"):
+        training.open_runs([config, config], [tmp_path / "a", tmp_path / "b"])
     holder.release()
-    run.RunLock(tmp_path / "a").acquire()
+    rundir.RunLock(tmp_path / "a").acquire()
 
 
 def test_resume_extends_a_finished_run(tmp_path):
     # A finished 4-generation run resumed to 6 is the 6-generation run of the same seed.
-    short = run.RunConfig(**{**SMALL, "generations": 4})
-    longer = run.RunConfig(**{**SMALL, "generations": 6})
-    run.train(short, tmp_path / "ext", progress=False)
-    run.train(longer, tmp_path / "ext", resume=True, progress=False)
-    run.train(longer, tmp_path / "fresh", progress=False)
+    short = settings.RunConfig(**{**SMALL, "generations": 4})
+    longer = settings.RunConfig(**{**SMALL, "generations": 6})
+    training.train(short, tmp_path / "ext", progress=False)
+    training.train(longer, tmp_path / "ext", resume=True, progress=False)
+    training.train(longer, tmp_path / "fresh", progress=False)
     assert rows(tmp_path / "ext") == rows(tmp_path / "fresh")
     assert_same_final(tmp_path / "ext", tmp_path / "fresh")
     assert json.loads((tmp_path / "ext" / "config.json").read_text())["generations"] == 6
     assert json.loads((tmp_path / "ext" / "champion.json").read_text())["generation"] == 6
-    np.testing.assert_array_equal(run.load_champion(tmp_path / "ext").genome,
-                                  run.load_champion(tmp_path / "fresh").genome)
+    np.testing.assert_array_equal(rundir.load_champion(tmp_path / "ext").genome,
+                                  rundir.load_champion(tmp_path / "fresh").genome)
     # Shortening, or any other setting, is refused by name.
     for bad, named in (({"generations": 5}, "generations=5"), ({"generations": 8, "seed": 1}, "seed=0")):
-        with pytest.raises(run.UsageError, match=named):
-            run.train(run.RunConfig(**{**SMALL, **bad}), tmp_path / "ext", resume=True, progress=False)
+        with pytest.raises(settings.UsageError, match=named):
+            training.train(settings.RunConfig(**{**SMALL, **bad}), tmp_path / "ext", resume=True, progress=False)
     # In schedule mode the last milestone grows: 2,1,1 extended by 2 is the run of 2,1,3.
     sched = dict(SMALL, curriculum="schedule", schedule=(2, 1, 1), generations=4)
-    run.train(run.RunConfig(**sched), tmp_path / "sched", progress=False)
+    training.train(settings.RunConfig(**sched), tmp_path / "sched", progress=False)
     result = _evolve("--resume", str(tmp_path / "sched"), "--generations", "6", "--no-progress")
     assert result.returncode == 0, result.stderr
     stored = json.loads((tmp_path / "sched" / "config.json").read_text())
     assert (stored["generations"], stored["schedule"]) == (6, [2, 1, 3])
-    run.train(run.RunConfig(**{**sched, "schedule": (2, 1, 3), "generations": 6}),
+    training.train(settings.RunConfig(**{**sched, "schedule": (2, 1, 3), "generations": 6}),
               tmp_path / "sched-fresh", progress=False)
     assert rows(tmp_path / "sched") == rows(tmp_path / "sched-fresh")
     assert_same_final(tmp_path / "sched", tmp_path / "sched-fresh")

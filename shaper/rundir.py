@@ -1,0 +1,445 @@
+"""A run directory, written and read: its config, checkpoints, champion, metrics and lock.
+
+  config.json                 every setting (RunConfig), so a run can be resumed or replayed
+  metrics.csv                 one row per generation
+  checkpoints/latest.{npz,json}          after every generation (a killed run loses at most one)
+  checkpoints/gen_NNNNN.{npz,json}       every `checkpoint_every` generations
+  checkpoints/switch_NNNNN.{npz,json}    the whole population at each milestone switch
+  champion.{npz,json}         the best agent of the last generation, with what replays it
+  scores.png                  best and mean score per generation, milestones shaded (drawn by
+                              the refresh the script passes in)
+  run.lock                    flock'ed by the one process writing the run (pid, host, since)
+
+Reading a run (load_champion, read_metrics) needs no trainer. Writing one takes the run's
+trainer (shaper.training.Trainer) as an argument: its key, strategy, tables and first state.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import fcntl
+import io
+import json
+import math
+import os
+import pathlib
+import socket
+import sys
+import time
+import zipfile
+import zlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from shaper import policy as policy_lib
+from shaper import rules
+from shaper.settings import RunConfig, UsageError
+
+
+def _flatten(tree):
+    """A pytree -> {path: numpy array}, PRNG keys as their key data."""
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        name = jax.tree_util.keystr(path)
+        if jnp.issubdtype(getattr(leaf, "dtype", np.float32), jax.dtypes.prng_key):
+            out["key:" + name] = np.asarray(jax.random.key_data(leaf))
+        else:
+            out[name] = np.asarray(leaf)
+    return out
+
+
+def _unflatten(template, arrays):
+    """Inverse of _flatten into the structure of `template`."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+    values = []
+    for path, leaf in leaves:
+        name = jax.tree_util.keystr(path)
+        if "key:" + name in arrays:
+            data = jnp.asarray(arrays["key:" + name])
+            if data.shape != jax.random.key_data(leaf).shape:
+                raise UsageError(f"checkpoint key {name} has shape {data.shape}, "
+                                 f"this run needs {jax.random.key_data(leaf).shape}")
+            values.append(jax.random.wrap_key_data(data))
+        elif name in arrays:
+            value = jnp.asarray(arrays[name])
+            if value.shape != np.shape(leaf):
+                raise UsageError(f"checkpoint field {name} has shape {value.shape}, "
+                                 f"this run needs {np.shape(leaf)}")
+            values.append(value.astype(leaf.dtype))
+        else:
+            raise UsageError(f"checkpoint lacks field {name}")
+    return jax.tree_util.tree_unflatten(treedef, values)
+
+
+def atomic_write(path: pathlib.Path, data: bytes):
+    """Write `path` whole or not at all: a reader never sees half of it."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _npz_bytes(arrays: dict) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def save_checkpoint(path: pathlib.Path, trainer, state, info: dict, stats):
+    """Write `path`.npz (every array of the state, and the generation's population and scores
+    from `stats`, whatever the strategy keeps, so that any checkpoint names its best agent) and
+    `path`.json (what it is), atomically: the .json is written last and names the .npz, so a
+    reader never sees half a checkpoint."""
+    arrays = {"state/" + k: v for k, v in _flatten(state).items()}
+    arrays["population"] = np.asarray(stats["population"])
+    arrays["scores"] = _champion_scores(stats)
+    arrays["rng_key"] = np.asarray(jax.random.key_data(trainer.key))
+    atomic_write(path.with_suffix(".npz"), _npz_bytes(arrays))
+    meta = {"generation": int(state.generation),
+            "milestone": trainer.table_names[int(state.curriculum.milestone)],
+            "npz": path.with_suffix(".npz").name, **info}
+    atomic_write(path.with_suffix(".json"), json.dumps(meta, indent=1).encode())
+
+
+def _champion_scores(stats) -> np.ndarray:
+    """A generation's scores with failed episodes (non-finite) at -inf: the champion is their
+    argmax, in the champion file and in any checkpoint alike."""
+    return np.where(np.asarray(stats["finite"]), np.asarray(stats["fitness"]), -np.inf)
+
+
+def load_checkpoint(path: pathlib.Path, template):
+    """The state saved at `path`, in the structure (and shapes) of `template`, a fresh state
+    of the run's trainer."""
+    with np.load(path.with_suffix(".npz")) as z:
+        arrays = {k[len("state/"):]: z[k] for k in z.files if k.startswith("state/")}
+    return _unflatten(template, arrays)
+
+
+def save_champion(run_dir: pathlib.Path, trainer, genome, score: float, generation: int,
+                  table: str):
+    """champion.npz (the genome) and champion.json (everything that replays it). `score` is
+    its mean episode score in the last generation, under `table`."""
+    meta = {"score": float(score), "generation": int(generation), "table": table,
+            "run": trainer.config.to_json(), "n_genes": int(np.size(genome))}
+    atomic_write(run_dir / "champion.npz", _npz_bytes({"genome": np.asarray(genome, np.float32)}))
+    atomic_write(run_dir / "champion.json", json.dumps(meta, indent=1).encode())
+
+
+@dataclasses.dataclass(frozen=True)
+class Champion:
+    """A trained agent and the settings it was trained under."""
+
+    genome: np.ndarray
+    config: RunConfig
+    score: float
+    generation: int
+    table: str          # the score table of its last generation
+    path: pathlib.Path  # the .json it was loaded from (its .npz lies beside it)
+
+    def policy(self):
+        return policy_lib.make_policy(self.config.policy_config())
+
+
+ES_MEAN = "state/.strategy.inner.mean"
+
+
+def load_champion(path) -> Champion:
+    """Load a champion from a run directory, its champion.{npz,json}, or any checkpoint
+    (the best agent of that checkpoint's population; in an evosax strategy's checkpoint
+    written before populations were saved, the distribution's mean)."""
+    path = pathlib.Path(path)
+    if path.is_dir():
+        path = path / "champion.json"
+    path = path.with_suffix(".json")
+    if not path.exists():
+        raise UsageError(f"checkpoint {str(path)!r} does not exist: give a run directory, its "
+                         "champion.json or a checkpoint .json")
+    meta = json.loads(path.read_text())
+    run_dir = path.parent if path.name == "champion.json" else path.parent.parent
+    if "run" in meta:
+        config = RunConfig.from_json(meta["run"])
+    else:
+        config = RunConfig.from_json(json.loads((run_dir / "config.json").read_text()))
+    with np.load(path.with_suffix(".npz")) as z:
+        if "genome" in z.files:
+            genome = z["genome"]
+        elif "population" in z.files:
+            best = int(np.argmax(np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)))
+            genome = z["population"][best]
+        elif ES_MEAN in z.files:   # an evosax run's checkpoint from before populations were saved
+            genome = z[ES_MEAN]
+        else:
+            raise UsageError(f"{str(path)!r} holds no genome or population")
+    return Champion(genome=np.asarray(genome, np.float32), config=config,
+                    score=float(meta.get("score", math.nan)), generation=int(meta.get("generation", -1)),
+                    table=meta.get("table") or meta.get("milestone") or "all", path=path)
+
+
+# ---------------------------------------------------------------------------------- metrics
+
+def metric_names(trainer) -> list:
+    rates = list(trainer.strategy.rates(trainer.init().strategy))
+    return (["generation", "milestone", "best", "mean", "median", *rates,
+             *[f"n_{e}" for e in rules.EVENTS], "switched", "wall_seconds",
+             "steps_per_second", "physics_steps_per_second"])
+
+
+def metric_row(trainer, state_before, state, stats, seconds,
+               steps: int | None = None) -> dict:
+    """One metrics.csv row. `steps`: control steps simulated in `seconds` (default this run's
+    generation; in a sweep, every run's generation, as they were stepped together)."""
+    fitness = np.asarray(stats["fitness"])
+    finite = np.asarray(stats["finite"])
+    ok = fitness[finite] if finite.any() else np.array([np.nan])
+    counts = np.asarray(stats["counts"])
+    steps = trainer.steps_per_generation if steps is None else steps
+    row = {"generation": int(state.generation), 
+           "milestone": trainer.table_names[int(state_before.curriculum.milestone)],
+           "best": float(ok.max()), "mean": float(ok.mean()), "median": float(np.median(ok))}
+    row.update({k: float(v) for k, v in trainer.strategy.rates(state.strategy).items()})
+    row.update({f"n_{e}": int(c) for e, c in zip(rules.EVENTS, counts)})
+    row.update({"switched": int(bool(stats["switched"])), "wall_seconds": round(seconds, 4),
+                "steps_per_second": round(steps / seconds, 1),
+                "physics_steps_per_second": round(steps * trainer.scene.physics.substeps / seconds, 1)})
+    return row
+
+
+def read_metrics(path) -> list:
+    path = pathlib.Path(path)
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ------------------------------------------------------------------------------ run directory
+
+LOCK_NAME = "run.lock"
+
+
+class RunLock:
+    """An exclusive flock on `run.lock` in a run directory, held while one process writes the
+    run. The file says who holds it (pid, host, since when); the kernel drops the lock when its
+    process dies, so a file left by a killed run blocks nothing."""
+
+    def __init__(self, directory: pathlib.Path):
+        self.directory = pathlib.Path(directory)
+        self.path = self.directory / LOCK_NAME
+        self._fd = None
+
+    def acquire(self):
+        """Take the lock, or raise UsageError naming its holder."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = dict(line.partition(" ")[::2] for line in
+                          os.pread(fd, 4096, 0).decode(errors="replace").splitlines())
+            os.close(fd)
+            who = (f"pid {holder['pid']} on {holder.get('host', '?')}, since {holder.get('since', '?')}"
+                   if "pid" in holder else "a process that has not yet written its pid")
+            raise UsageError(f"{str(self.directory)!r} is in use: {who} holds {LOCK_NAME}. One "
+                             "process writes a run at a time: wait for it to end, or stop it") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (f"pid {os.getpid()}\nhost {socket.gethostname()}\n"
+                       f"since {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n").encode(), 0)
+        self._fd = fd
+
+    def release(self):
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+def resumed_config(out: pathlib.Path, stored: RunConfig, asked: dict) -> RunConfig:
+    """The config a resume of the run in `out` goes on with. `asked`: settings given with the
+    resume. Each must be the run's own (UsageError names the first that is not), except
+    `generations`, which may extend the run: in schedule mode the last milestone's entry grows
+    by as many (it is never left, so its entry only says how long the run goes on)."""
+    generations = asked.get("generations", stored.generations)
+    if not (isinstance(generations, int) and generations >= stored.generations):
+        raise UsageError(f"--resume {str(out)!r}: generations={generations!r}: a resume can extend "
+                         f"the run's {stored.generations} generations, not shorten them")
+    config = stored
+    if generations > stored.generations:
+        schedule = tuple(stored.schedule)
+        if stored.curriculum == "schedule":
+            schedule = (*schedule[:-1], schedule[-1] + generations - stored.generations)
+        config = dataclasses.replace(stored, generations=generations, schedule=schedule)
+    for name, value in asked.items():
+        have = getattr(config, name)
+        if isinstance(have, tuple):
+            value = tuple(value)
+        if name == "schedule" and config.curriculum == "schedule":
+            same = len(value) == len(have) and value[:-1] == have[:-1]
+        else:
+            same = name == "generations" or value == have
+        if not same:
+            raise UsageError(f"--resume {str(out)!r}: its config has {name}={have!r} but this run "
+                             f"asks for {value!r}; resume with the run's own settings (only "
+                             "--generations may grow)")
+    return config
+
+
+def prepare_run_dir(out: pathlib.Path, config: RunConfig | None, resume: bool,
+                    settings: dict | None = None):
+    """Check `out` before anything is written. Returns the config to use. On resume the
+    settings asked for are `config`'s, or `settings` (the flags given) where config is None."""
+    cfg_path = out / "config.json"
+    if resume:
+        if not cfg_path.exists():
+            raise UsageError(f"--resume {str(out)!r}: no config.json there, so it is not a run")
+        stored = RunConfig.from_json(json.loads(cfg_path.read_text()))
+        asked = dataclasses.asdict(config) if config is not None else dict(settings or {})
+        config = resumed_config(out, stored, asked)
+        if not _checkpoint_paths(out / "checkpoints"):
+            raise UsageError(f"--resume {str(out)!r}: no checkpoint yet (checkpoints/latest.json)")
+        return config
+    # A run.lock alone is what a run killed before its first write leaves.
+    if out.exists() and (not out.is_dir() or any(p.name != LOCK_NAME for p in out.iterdir())):
+        if cfg_path.exists():
+            raise UsageError(f"--out {str(out)!r} already holds a run: pass --resume {str(out)!r} "
+                             "to continue it, or choose a new --out")
+        raise UsageError(f"--out {str(out)!r} exists and is not a run directory: choose a new or "
+                         "empty directory")
+    return config
+
+
+def _checkpoint_paths(ckpt_dir: pathlib.Path) -> list:
+    """The checkpoints (paths without suffix) a resume may start from, in the order it tries
+    them: latest, then gen_NNNNN and switch_NNNNN, latest generation first."""
+    stems = {p.stem for p in ckpt_dir.glob("*.npz")} | {p.stem for p in ckpt_dir.glob("*.json")}
+    numbered = sorted((s for s in stems if s.partition("_")[0] in ("gen", "switch")
+                       and s.partition("_")[2].isdigit()),
+                      key=lambda s: (-int(s.partition("_")[2]), s))
+    return [ckpt_dir / s for s in (["latest"] if "latest" in stems else []) + numbered]
+
+
+def _intact_state(path: pathlib.Path, template) -> tuple:
+    """(state, None) if the checkpoint at `path` is intact: its .json parses, its .npz loads
+    with every field of `template` (a fresh state) at the right shape, and both name the same
+    generation; else (None, why)."""
+    try:
+        generation = int(json.loads(path.with_suffix(".json").read_text())["generation"])
+    except FileNotFoundError:
+        return None, "no .json"
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return None, f".json: {type(e).__name__}: {e}"
+    npz = path.with_suffix(".npz")
+    if not npz.exists():
+        return None, "no .npz"
+    if not zipfile.is_zipfile(npz):   # np.load would take it for a pickle
+        return None, ".npz: not a zip archive (cut short or overwritten)"
+    try:
+        state = load_checkpoint(path, template)
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        return None, f".npz: {type(e).__name__}: {e}"
+    if int(state.generation) != generation:
+        return None, f".json says generation {generation}, .npz holds {int(state.generation)}"
+    return state, None
+
+
+class RunDir:
+    """One run's directory: its config, metrics.csv, checkpoints and champion, written for the
+    run's `trainer` (its config already checked against the directory: prepare_run_dir).
+    refresh_plot(out): called after the generations that checkpoint (None: no plot)."""
+
+    def __init__(self, out, trainer, resume: bool, refresh_plot=None):
+        self.out = pathlib.Path(out)
+        self.trainer = trainer
+        self.config = trainer.config
+        self.resume = resume
+        self.refresh_plot = refresh_plot
+        self.ckpt_dir = self.out / "checkpoints"
+        self.names = metric_names(self.trainer)
+        self.lock = RunLock(self.out)
+        self._resumed = None
+
+    def take(self):
+        """Lock the directory; on resume, then find the state to go on from (nothing written
+        but run.lock). Raises UsageError if another process holds it or no checkpoint is intact."""
+        self.lock.acquire()
+        if self.resume:
+            try:
+                self._resumed = self._newest_intact()
+            except BaseException:
+                self.lock.release()
+                raise
+
+    def _newest_intact(self):
+        """The newest intact checkpoint's state; says on stderr which ones it skipped and why."""
+        skipped, template = [], self.trainer.init()
+        for path in _checkpoint_paths(self.ckpt_dir):
+            state, why = _intact_state(path, template)
+            if state is None:
+                skipped.append(f"{path.name} ({why})")
+                continue
+            if skipped:
+                print(f"resume {str(self.out)!r}: skipped damaged checkpoints {'; '.join(skipped)}; "
+                      f"resuming from {path.name} (generation {int(state.generation)})",
+                      file=sys.stderr, flush=True)
+            return state
+        raise UsageError(f"--resume {str(self.out)!r}: no intact checkpoint in {str(self.ckpt_dir)!r}: "
+                         + "; ".join(skipped))
+
+    def open(self):
+        """The state to go on from: the newest intact checkpoint, or a fresh start (written
+        out). Call after take()."""
+        if self.resume:
+            state = self._resumed
+            done = int(state.generation)
+            # Rows past the checkpoint (a kill between the two writes, or a damaged latest
+            # checkpoint) are redone.
+            rows = [r for r in read_metrics(self.out / "metrics.csv") if int(r["generation"]) <= done]
+            buf = io.StringIO()
+            w = csv.DictWriter(buf, fieldnames=self.names)
+            w.writeheader()
+            w.writerows(rows)
+            atomic_write(self.out / "metrics.csv", buf.getvalue().encode())
+            if RunConfig.from_json(json.loads((self.out / "config.json").read_text())) != self.config:
+                # Extended (--generations): the new count, written whole or not at all.
+                atomic_write(self.out / "config.json",
+                              json.dumps(self.config.to_json(), indent=1).encode())
+            return state
+        self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write(self.out / "config.json", json.dumps(self.config.to_json(), indent=1).encode())
+        with open(self.out / "metrics.csv", "w", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.names).writeheader()
+        return self.trainer.init()
+
+    def done(self, state) -> bool:
+        return int(state.generation) >= self.config.generations
+
+    def record(self, before, state, stats, seconds: float, steps: int) -> dict:
+        """The metrics row, then the checkpoints of this generation (in that order: a kill
+        between them costs only the redone generation), then the champion after the last."""
+        row = metric_row(self.trainer, before, state, stats, seconds, steps)
+        with open(self.out / "metrics.csv", "a", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.names).writerow(row)
+            f.flush()
+            os.fsync(f.fileno())
+        if not np.asarray(stats["finite"]).any():
+            return row   # nothing to keep: train_runs stops, and a resume would redo it
+        g, trainer, config = int(state.generation), self.trainer, self.config
+        info = {"best": row["best"], "mean": row["mean"]}
+        save_checkpoint(self.ckpt_dir / "latest", trainer, state, info, stats)
+        if row["switched"]:
+            save_checkpoint(self.ckpt_dir / f"switch_{g:05d}", trainer, state, info, stats)
+        if g % config.checkpoint_every == 0 or row["switched"] or g == config.generations:
+            if g % config.checkpoint_every == 0:
+                save_checkpoint(self.ckpt_dir / f"gen_{g:05d}", trainer, state, info, stats)
+            if self.refresh_plot is not None:
+                self.refresh_plot(self.out)
+        if g == config.generations:
+            fitness = _champion_scores(stats)
+            best = int(np.argmax(fitness))
+            save_champion(self.out, trainer, np.asarray(stats["population"])[best], fitness[best],
+                          g, row["milestone"])
+        return row
