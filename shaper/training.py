@@ -57,12 +57,8 @@ class Trainer:
         self.backend = backend or sim.make_backend(config.backend, self.scene, self.rules_config,
                                                    threads=config.threads or None)
         n_genes = self.policy_config.n_genes
-        if config.strategy == "ga":
-            strategy_config = config.ga_config()
-        else:
-            strategy_config = strategies_lib.ESConfig(population=config.population, sigma=config.sigma,
-                                                      learning_rate=config.learning_rate)
-        self.strategy = strategies_lib.make_strategy(config.strategy, strategy_config, n_genes)
+        self.strategy = strategies_lib.make_strategy(config.strategy, config.strategy_config(),
+                                                     n_genes)
         self.curriculum_config = config.curriculum_config()
         self.table_names = curriculum_lib.tables(self.curriculum_config)
         self.tables = jnp.stack([jnp.asarray(rules.table_weights(t)) for t in self.table_names])
@@ -136,11 +132,11 @@ def make_generation(trainers, backend):
 
     ask_jit, tell_jit = jax.jit(ask), jax.jit(tell)
 
-    def step(states, k_asks, episode_keys):
+    def one_generation(states, k_asks, episode_keys):
         populations, asked, params, keys = ask_jit(states, k_asks, episode_keys)
         return tell_jit(populations, asked, backend.episodes(policy, params, keys, steps))
 
-    step = jax.jit(step) if backend.traceable else step
+    step = jax.jit(one_generation) if backend.traceable else one_generation
 
     def generation(states):
         pairs = [t.generation_keys(int(s.generation)) for t, s in zip(trainers, states)]

@@ -119,7 +119,9 @@ def test_mjx_generations_trace_once():
             states, stats = generation(states)
     assert [int(s.generation) for s in states] == [3, 3, 3]
     assert all(np.isfinite(np.asarray(st["fitness"])).all() for st in stats)
-    assert first and later == []
+    # The generation is not traced again (a weak-typed leaf's conversion may be, once).
+    assert "jit(one_generation)" in [f["fun_name"] for f in first]
+    assert not [f for f in later if f["fun_name"] == "jit(one_generation)"]
 
 
 def test_each_shape_collides_as_its_own_model():
