@@ -23,12 +23,32 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 
+def default_used(field: str) -> str | None:
+    """What a setting is when its flag is not given: the preset's value, or RunConfig's where
+    the preset sets none; per preset where they differ. None for what is not a setting."""
+    from shaper import settings
+    base = settings.RunConfig()
+    if not hasattr(base, field):
+        return None
+    show = lambda v: (",".join if field == "schedule" else "/".join)(map(str, v)) \
+        if isinstance(v, tuple) else str(v)
+    values = {name: show(preset.get(field, getattr(base, field)))
+              for name, preset in settings.PRESETS.items()}
+    if len(set(values.values())) == 1:
+        return next(iter(values.values()))
+    return "presets " + ", ".join(f"{name} {v}" for name, v in values.items())
+
+
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+
     # Every flag defaults to None: only what is given overrides the preset (and, on --resume,
-    # must agree with the run's own settings).
-    add = lambda name, **kw: p.add_argument(name, default=None, **kw)
+    # must agree with the run's own settings). Its help shows what is used when it is not given.
+    def add(name, **kw):
+        shown = default_used(name.lstrip("-").replace("-", "_"))
+        if shown is not None:
+            kw["help"] = f"{kw.get('help', '')} (default: {shown})".lstrip()
+        return p.add_argument(name, default=None, **kw)
     add("--preset", choices=None, help="paper, cpu or gpu; default: gpu if JAX sees one, else cpu")
     add("--population", type=int, help="agents per generation")
     add("--parents", type=int, help="agents kept each generation (truncation selection)")
@@ -39,29 +59,33 @@ def parse_args(argv=None):
     add("--strategy", help="ga, openes, cmaes or sep_cmaes")
     add("--schedule", help="generations per milestone, e.g. 300,300,100 (fixed schedule)")
     p.add_argument("--plateau", action="store_true",
-                   help="switch milestones when the mean score plateaus (the paper's rule)")
+                   help="switch milestones when the mean score plateaus (the paper's rule); "
+                        f"default: curriculum {default_used('curriculum')}")
     p.add_argument("--single", action="store_true", help="one score table for the whole run")
     add("--single-table", help="the table of --single: all, contact, safe_wall, goal_box or defend")
     add("--window", type=int, help="the plateau rule's window in generations")
     add("--seed", type=int)
-    add("--seeds", type=int, help="a sweep over this many seeds, from --seed (default 0) on")
+    add("--seeds", type=int, help="a sweep over this many seeds, from --seed on")
     p.add_argument("--vary", action="append", default=[], metavar="SETTING=V1,V2",
                    help="a sweep over these values of a setting (repeatable; every combination "
-                        "runs, times --seeds), e.g. curriculum=schedule,single or eta0=0.05,0.5")
+                        "runs, times --seeds), e.g. curriculum.mode=schedule,single or "
+                        "strategy.eta0=0.05,0.5 (dotted names, or the flags' own)")
+    p.add_argument("--set", action="append", default=[], metavar="SETTING=VALUE",
+                   help="any setting, by its dotted name or its flag's (repeatable), e.g. "
+                        "strategy.mutation=swap or rules.count_per_step=true")
     add("--backend", help="auto, mjx or cpu")
     add("--threads", type=int, help="cpu backend threads (0: all cores)")
     add("--substeps", type=int, help="physics steps per 1/120 s control step")
     add("--gravity", type=float, help="m/s^2 (the original 5, the paper 10)")
     add("--max-joint-rate", type=float, help="rad/s")
-    add("--observation", help="the policy's inputs: sincos (the default: the original's 28 with "
-                              "each angle as sine and cosine, 32), paper (the original's 28) or intercept "
+    add("--observation", help="the policy's inputs: sincos (the original's 28 with each angle "
+                              "as sine and cosine, 32), paper (the original's 28) or intercept "
                               "(paper +5: where and when the flight crosses the arm's vertical, the direction where it "
                               "comes within reach, its age) or sincos_intercept (sincos, the 5 "
                               "predictions, the elbow's and wrist's joint angles)")
     add("--frame", help="world (the scene as it is) or cannon (mirrored when the cannon fires "
                         "left, so every flight comes from the left; commands mirrored back)")
-    p.add_argument("--biases", action="store_true", default=None,
-                   help="the network's layers have biases")
+    add("--biases", action="store_true", help="the network's layers have biases")
     add("--sigma", type=float, help="openes / cmaes / sep_cmaes: the search distribution's spread")
     add("--learning-rate", type=float, help="openes: Adam's step size")
     add("--activation", help="hidden-layer activation: linear (the paper's), tanh or relu")
@@ -88,6 +112,17 @@ def build_config(args):
         value = getattr(args, name)
         if value is not None:
             given[name] = value
+    for spec in args.set:
+        name, sep, text = spec.partition("=")
+        if not sep:
+            raise settings.UsageError(f"--set={spec!r}: write SETTING=VALUE, e.g. strategy.eta0=0.05")
+        field = settings.setting_name(name)
+        if field in given:
+            raise settings.UsageError(f"--set={spec!r}: {field} is given twice")
+        try:
+            given[field] = settings.parse_value(field, text.strip())
+        except ValueError:
+            raise settings.UsageError(f"--set={spec!r}: {text!r} is not a valid {name}") from None
     if args.hidden is not None:
         try:
             given["hidden"] = tuple(int(h) for h in args.hidden.split("/"))

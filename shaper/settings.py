@@ -24,16 +24,24 @@ class UsageError(ValueError):
     """Bad settings or a bad run directory: the message names the value and what is valid."""
 
 
+# The run's names of the stage settings whose stage names them otherwise.
+STAGE_NAMES = {"mode": "curriculum", "plateau_window": "window", "base": "base_policy",
+               "max_rate": "max_joint_rate"}
+
+
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """Every setting of a training run. Defaults: the paper's GA at its size."""
+    """Every setting of a training run: the run's own (generations, episodes, seed, backend,
+    checkpoints) and the stages' (physics, rules, policy, strategy, curriculum), whose defaults
+    and checks are the stages' own; the derived settings below make each stage's config, the
+    links between them resolved there. Defaults: the paper's GA at its size."""
 
-    population: int = 16
-    parents: int = 6
+    population: int = ga_lib.GAConfig.population
+    parents: int = ga_lib.GAConfig.parents
     generations: int = 700
     episode_steps: int = 7200
     episodes_per_agent: int = 1
-    crossover: str = "uniform"
+    crossover: str = ga_lib.GAConfig.crossover
     mutation: str = ga_lib.GAConfig.mutation
     eta0: float = ga_lib.GAConfig.eta0
     eta_decay: float = ga_lib.GAConfig.eta_decay
@@ -42,10 +50,10 @@ class RunConfig:
     gamma_decay: float = ga_lib.GAConfig.gamma_decay
     gamma_floor: float = ga_lib.GAConfig.gamma_floor
     strategy: str = "ga"
-    curriculum: str = "plateau"            # plateau | schedule | single
-    schedule: tuple = (300, 300, 100)      # generations per milestone, schedule mode
-    single_table: str = "all"              # the table of single mode
-    window: int = 100                      # the plateau rule's window (milestones and mutation)
+    curriculum: str = curriculum_lib.CurriculumConfig.mode   # plateau | schedule | single
+    schedule: tuple = curriculum_lib.CurriculumConfig.schedule   # generations per milestone
+    single_table: str = curriculum_lib.CurriculumConfig.single_table   # single mode's table
+    window: int = curriculum_lib.CurriculumConfig.window   # the plateau rule's (milestones, mutation)
     seed: int = 0
     backend: str = "auto"
     threads: int = 0                       # cpu backend; 0: all cores
@@ -55,58 +63,43 @@ class RunConfig:
     obs_scaling: str = rules.RulesConfig.obs_scaling
     observation: str = rules.RulesConfig.observation
     frame: str = rules.RulesConfig.frame
-    count_per_step: bool = False
-    hidden: tuple = (100,)
-    activation: str = "linear"
-    biases: bool = False
-    base_policy: str = "none"              # "interceptor": the network adds to the scripted one
+    count_per_step: bool = rules.RulesConfig.count_per_step
+    hidden: tuple = policy_lib.PolicyConfig.hidden
+    activation: str = policy_lib.PolicyConfig.activation
+    biases: bool = policy_lib.PolicyConfig.biases
+    base_policy: str = policy_lib.PolicyConfig.base   # "interceptor": a residual policy
     output_scale: float = 0.0              # rad/s per unit of network output; 0: max_joint_rate
-    sigma: float = 0.1                     # openes / cmaes / sep_cmaes
-    learning_rate: float = 0.05            # openes
+    sigma: float = strategies_lib.ESConfig.sigma   # openes / cmaes / sep_cmaes
+    learning_rate: float = strategies_lib.ESConfig.learning_rate   # openes
     checkpoint_every: int = 25
 
     def __post_init__(self):
+        # The run's own settings, and the links between the stages' settings, are checked
+        # here; every other setting is checked once, by its stage's config (built below).
         def need(ok, name, valid):
             if not ok:
-                raise UsageError(f"{name.replace('_', '-')}={getattr(self, name)!r}: {valid}")
-        need(isinstance(self.population, int) and self.population >= 2, "population", "must be an integer >= 2")
-        need(isinstance(self.parents, int) and 1 <= self.parents < self.population, "parents",
-             f"must be an integer with 1 <= parents < population ({self.population})")
-        need(isinstance(self.generations, int) and self.generations > 0, "generations", "must be an integer > 0")
-        need(isinstance(self.episode_steps, int) and self.episode_steps > 0, "episode_steps", "must be an integer > 0")
-        need(isinstance(self.episodes_per_agent, int) and self.episodes_per_agent > 0,
-             "episodes_per_agent", "must be an integer > 0")
-        need(self.crossover in ga_lib.CROSSOVERS, "crossover", f"choose one of {tuple(ga_lib.CROSSOVERS)}")
-        need(self.strategy in strategies_lib.STRATEGIES, "strategy", f"choose one of {strategies_lib.STRATEGIES}")
-        need(self.curriculum in CURRICULA, "curriculum", f"choose one of {CURRICULA}")
-        need(self.backend in BACKENDS, "backend", f"choose one of {BACKENDS}")
-        need(self.single_table in rules.TABLES, "single_table", f"choose one of {tuple(rules.TABLES)}")
-        need(isinstance(self.window, int) and self.window >= 1, "window", "must be an integer >= 1")
+                raise UsageError(f"--{name.replace('_', '-')}={getattr(self, name)!r}: {valid}")
+        for name in ("generations", "episode_steps", "episodes_per_agent", "checkpoint_every"):
+            need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name,
+                 "must be an integer >= 1")
         need(isinstance(self.threads, int) and self.threads >= 0, "threads", "must be an integer >= 0 (0: all cores)")
-        need(isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1, "checkpoint_every",
-             "must be an integer >= 1")
+        need(self.backend in BACKENDS, "backend", f"choose one of {BACKENDS}")
+        need(self.strategy in strategies_lib.STRATEGIES, "strategy", f"choose one of {strategies_lib.STRATEGIES}")
         need(self.strategy != "openes" or self.population % 2 == 0, "population",
              "openes samples antithetic pairs: use an even population")
-        need(self.activation in policy_lib.ACTIVATIONS, "activation", f"choose one of {tuple(policy_lib.ACTIVATIONS)}")
-        need(self.obs_scaling in ("program", "metric"), "obs_scaling", "choose 'program' or 'metric'")
-        need(self.observation in rules.OBSERVATIONS, "observation", f"choose one of {tuple(rules.OBSERVATIONS)}")
-        need(self.base_policy in policy_lib.BASES, "base_policy", f"choose one of {policy_lib.BASES}")
-        need(self.frame in rules.FRAMES, "frame", f"choose one of {rules.FRAMES}")
-        need(self.base_policy == "none" or policy_lib.interceptor_can_read(self.rules_config()),
-             "base_policy", "the interceptor reads the predicted crossing: add --observation "
-             "intercept (or sincos_intercept)")
+        need(self.single_table in rules.TABLES, "single_table", f"choose one of {tuple(rules.TABLES)}")
         need(self.output_scale >= 0, "output_scale", "must be >= 0 rad/s (0: the joint-rate limit)")
         try:
-            self.physics()
-        except ValueError as e:   # Physics checks its own settings: name them as the flags
-            name, _, rest = str(e).partition("=")
-            raise UsageError(f"--{name.replace('_', '-')}={rest}") from None
-        try:
-            self.curriculum_config(), self.policy_config(), self.ga_config()
+            rules_config = self.rules_config()
+            need(self.base_policy != "interceptor" or policy_lib.interceptor_can_read(rules_config),
+                 "base_policy", "the interceptor reads the predicted crossing: add --observation "
+                 "intercept (or sincos_intercept)")
+            self.physics(), self.curriculum_config(), self.policy_config(), self.strategy_config()
         except UsageError:
             raise
-        except ValueError as e:
-            raise UsageError(str(e)) from None
+        except ValueError as e:   # a stage's "name=value: why", named as the run's flag
+            name, _, rest = str(e).partition("=")
+            raise UsageError(f"--{STAGE_NAMES.get(name, name).replace('_', '-')}={rest}") from None
 
     # ------------------------------------------------------------------ derived settings
     def physics(self) -> scene_lib.Physics:
@@ -127,6 +120,13 @@ class RunConfig:
                                        inputs=len(rules.observation_names(rules_config)),
                                        base=self.base_policy,
                                        base_rules=rules_config if self.base_policy != "none" else None)
+
+    def strategy_config(self):
+        """The strategy's own settings: a GAConfig for the GA, an ESConfig for evosax's."""
+        if self.strategy == "ga":
+            return self.ga_config()
+        return strategies_lib.ESConfig(population=self.population, sigma=self.sigma,
+                                       learning_rate=self.learning_rate)
 
     def ga_config(self) -> ga_lib.GAConfig:
         return ga_lib.GAConfig(population=self.population, parents=self.parents,
@@ -156,6 +156,48 @@ class RunConfig:
             if name in d:
                 d[name] = tuple(d[name])
         return cls(**d)
+
+
+# Every stage setting of a run by its dotted name, stage.setting (the stage's own name for it):
+# the RunConfig field it is. `--vary` and `--set` take these or the fields' own names.
+SECTIONS = {
+    "physics": {"substeps": "substeps", "gravity": "gravity", "max_joint_rate": "max_joint_rate"},
+    "rules": {n: n for n in ("obs_scaling", "observation", "frame", "count_per_step")},
+    "policy": {"hidden": "hidden", "activation": "activation", "biases": "biases",
+               "base": "base_policy", "output_scale": "output_scale"},
+    "strategy": {"name": "strategy", **{n: n for n in (
+        "population", "parents", "crossover", "mutation", "eta0", "eta_decay", "eta_floor",
+        "gamma0", "gamma_decay", "gamma_floor", "sigma", "learning_rate")}},
+    "curriculum": {"mode": "curriculum", "schedule": "schedule", "single_table": "single_table",
+                   "window": "window"},
+}
+
+
+def setting_name(name: str) -> str:
+    """The RunConfig field of a setting's name: a field's own ('eta0', 'max-joint-rate') or a
+    dotted one ('strategy.eta0', 'curriculum.mode'). UsageError naming the valid ones."""
+    fields = {f.name for f in dataclasses.fields(RunConfig)}
+    stage, dot, rest = name.strip().replace("-", "_").partition(".")
+    if dot and rest in SECTIONS.get(stage, {}):
+        return SECTIONS[stage][rest]
+    if not dot and stage in fields:
+        return stage
+    dotted = [f"{st}.{n}" for st, names in SECTIONS.items() for n in names]
+    raise UsageError(f"{name!r} is not a setting: give one of {dotted} or a run setting "
+                     f"({sorted(fields - set().union(*[set(v.values()) for v in SECTIONS.values()]))})")
+
+
+def parse_value(field: str, text: str):
+    """A setting's value from text, of the RunConfig field's type (tuples split on '/':
+    'schedule=300/300/100'). ValueError if it is not one."""
+    default = next(f.default for f in dataclasses.fields(RunConfig) if f.name == field)
+    if isinstance(default, bool):
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(text)
+        return text.lower() in ("true", "1")
+    if isinstance(default, tuple):
+        return tuple(int(x) for x in text.split("/"))
+    return type(default)(text)
 
 
 # Mutation gentler than the original's: its swap mutation shuffles 50-90 % of a child's genes,

@@ -11,7 +11,7 @@ import json
 import pathlib
 
 from shaper.rundir import atomic_write
-from shaper.settings import RunConfig, UsageError, first_difference
+from shaper.settings import RunConfig, UsageError, first_difference, parse_value, setting_name
 
 
 def check_shared(configs):
@@ -26,29 +26,26 @@ def check_shared(configs):
 
 def parse_vary(spec: str) -> tuple:
     """'curriculum=schedule,single' -> ('curriculum', ['schedule', 'single']), each value
-    converted to the RunConfig field's type (tuples split on '/': 'schedule=300/300/100')."""
-    fields = {f.name: f for f in dataclasses.fields(RunConfig)}
+    converted to the setting's type (tuples split on '/': 'schedule=300/300/100'). A setting
+    is named as a RunConfig field or by its dotted name ('strategy.eta0=0.05,0.5'); the name is
+    returned as given (it labels the runs)."""
     name, sep, values = spec.partition("=")
-    name = name.strip().replace("-", "_")
+    name = name.strip()
     if not sep or not values:
         raise UsageError(f"--vary={spec!r}: write SETTING=VALUE[,VALUE...], e.g. curriculum=schedule,single")
-    if name not in fields or name in ("seed",):
-        valid = sorted(set(fields) - {"seed"})
-        raise UsageError(f"--vary={spec!r}: {name!r} is not a setting that can vary; "
-                         f"use --seeds for seeds, or one of {valid}")
-    default = fields[name].default
+    if name.replace("-", "_") == "seed":
+        raise UsageError(f"--vary={spec!r}: use --seeds for seeds")
+    try:
+        field = setting_name(name)
+    except UsageError as e:
+        raise UsageError(f"--vary={spec!r}: {e}") from None
+
     def convert(text):
         try:
-            if isinstance(default, bool):
-                if text.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError(text)
-                return text.lower() in ("true", "1")
-            if isinstance(default, tuple):
-                return tuple(int(x) for x in text.split("/"))
-            return type(default)(text)
+            return parse_value(field, text)
         except ValueError:
             raise UsageError(f"--vary={spec!r}: {text!r} is not a valid {name} "
-                             f"(like {default!r})") from None
+                             f"(like {getattr(RunConfig(), field)!r})") from None
     return name, [convert(v.strip()) for v in values.split(",")]
 
 
@@ -56,16 +53,18 @@ def sweep_configs(base: RunConfig, seeds, vary=()) -> dict:
     """{run name: RunConfig} of every combination of the `vary` settings and the seeds.
     A run name lists what differs from `base`, e.g. 'curriculum=single-seed=3'."""
     names = [n for n, _ in vary]
-    if len(set(names)) != len(names):
+    fields = [setting_name(n) for n in names]
+    if len(set(fields)) != len(fields):
         raise UsageError(f"--vary names a setting twice: {names}")
     runs = {}
     for combo in itertools.product(*[values for _, values in vary]):
         for seed in seeds:
             settings = dict(zip(names, combo), seed=int(seed))
-            if settings.get("curriculum") == "schedule" and "schedule" in settings:
-                settings.setdefault("generations", sum(settings["schedule"]))
+            changes = dict(zip(fields, combo), seed=int(seed))
+            if changes.get("curriculum") == "schedule" and "schedule" in changes:
+                changes.setdefault("generations", sum(changes["schedule"]))
             try:
-                config = dataclasses.replace(base, **settings)
+                config = dataclasses.replace(base, **changes)
             except UsageError as e:
                 raise UsageError(f"run {settings}: {e}") from None
             label = "-".join(f"{k}={'/'.join(map(str, v)) if isinstance(v, tuple) else v}"

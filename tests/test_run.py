@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from shaper import rules, rundir, settings, training
+from shaper import rules, rundir, settings, sweeps, training
 
 from helpers import lowerings
 
@@ -388,3 +388,22 @@ def test_resume_extends_a_finished_run(tmp_path):
               tmp_path / "sched-fresh", progress=False)
     assert rows(tmp_path / "sched") == rows(tmp_path / "sched-fresh")
     assert_same_final(tmp_path / "sched", tmp_path / "sched-fresh")
+
+
+def test_settings_by_dotted_name_and_help_shows_the_defaults_used():
+    assert sweeps.parse_vary("strategy.eta0=0.05,0.5") == ("strategy.eta0", [0.05, 0.5])
+    assert settings.setting_name("curriculum.mode") == "curriculum"
+    assert settings.setting_name("max-joint-rate") == settings.setting_name("physics.max_joint_rate")
+    runs = sweeps.sweep_configs(settings.RunConfig(**TINY), [0], [sweeps.parse_vary("strategy.eta0=0.05,0.5")])
+    assert {name: c.eta0 for name, c in runs.items()} == {"strategy.eta0=0.05-seed=0": 0.05,
+                                                          "strategy.eta0=0.5-seed=0": 0.5}
+    with pytest.raises(settings.UsageError, match="twice"):
+        sweeps.sweep_configs(settings.RunConfig(**TINY), [0], [sweeps.parse_vary("eta0=0.1"),
+                                                               sweeps.parse_vary("strategy.eta0=0.2")])
+    evolve = _evolve_module()
+    _, config = evolve.build_config(evolve.parse_args(
+        ["--preset", "paper", "--set", "strategy.mutation=swap", "--set", "rules.count_per_step=true"]))
+    assert config.mutation == "swap" and config.count_per_step and config.population == 16
+    shown = _evolve("--help").stdout
+    assert "(default: presets paper 16, cpu 32, gpu 1024)" in " ".join(shown.split())
+    assert "None" not in shown

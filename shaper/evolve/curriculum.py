@@ -143,33 +143,33 @@ class CurriculumConfig:
 
     def __post_init__(self):
         if self.mode not in MODES:
-            raise ValueError(f"unknown curriculum mode {self.mode!r}; valid modes: {MODES}")
+            raise ValueError(f"mode={self.mode!r}: choose one of {MODES}")
         milestones = tuple(self.milestones)
         if not milestones or not all(isinstance(m, str) and m for m in milestones):
             raise ValueError(f"milestones must be non-empty table names, got {self.milestones!r}")
         object.__setattr__(self, "milestones", milestones)
-        if int(self.window) < 1:
-            raise ValueError(f"window must be >= 1, got {self.window!r}")
+        if not isinstance(self.window, int) or self.window < 1:
+            raise ValueError(f"window={self.window!r}: must be an integer >= 1")
         if not self.gain >= 0:
-            raise ValueError(f"gain must be >= 0, got {self.gain!r}")
+            raise ValueError(f"gain={self.gain!r}: must be >= 0")
         min_gens = self.window if self.min_generations is None else self.min_generations
         if int(min_gens) < 0:
-            raise ValueError(f"min_generations must be >= 0, got {self.min_generations!r}")
+            raise ValueError(f"min_generations={self.min_generations!r}: must be >= 0")
         object.__setattr__(self, "min_generations", int(min_gens))
         schedule = self.schedule
         if isinstance(schedule, str):
             schedule = parse_schedule(schedule)
         schedule = tuple(schedule)
         if any(not isinstance(n, int) or isinstance(n, bool) or n < 1 for n in schedule):
-            raise ValueError(f"schedule entries must be whole numbers >= 1, got {self.schedule!r}")
+            raise ValueError(f"schedule={self.schedule!r}: entries must be whole numbers >= 1")
         if self.mode == "schedule" and len(schedule) != len(milestones):
             raise ValueError(
-                f"schedule {schedule!r} has {len(schedule)} entries but there are "
-                f"{len(milestones)} milestones {milestones!r}; give one count per milestone"
+                f"schedule={schedule!r}: {len(schedule)} entries for the {len(milestones)} "
+                f"milestones {milestones!r}; give one count per milestone"
             )
         object.__setattr__(self, "schedule", schedule)
         if self.mode == "single" and not (isinstance(self.single_table, str) and self.single_table):
-            raise ValueError(f"single_table must be a table name, got {self.single_table!r}")
+            raise ValueError(f"single_table={self.single_table!r}: must be a table name")
 
 
 @pytree.dataclass

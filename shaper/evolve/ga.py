@@ -79,7 +79,7 @@ CROSSOVERS = {
 def get_crossover(name: str):
     """Look up a crossover by name; ValueError naming the value and the valid choices."""
     if name not in CROSSOVERS:
-        raise ValueError(f"unknown crossover {name!r}; valid choices: {tuple(CROSSOVERS)}")
+        raise ValueError(f"crossover={name!r}: choose one of {tuple(CROSSOVERS)}")
     return CROSSOVERS[name]
 
 
@@ -126,7 +126,7 @@ def normalise(x: jax.Array, mode: str = "scale") -> jax.Array:
     Non-finite genes are zeroed first (except in "none") so a NaN can never spread.
     """
     if mode not in NORMALISATIONS:
-        raise ValueError(f"unknown normalisation {mode!r}; valid choices: {NORMALISATIONS}")
+        raise ValueError(f"normalisation={mode!r}: choose one of {NORMALISATIONS}")
     if mode == "none":
         return x
     x = jnp.where(jnp.isfinite(x), x, 0.0)
@@ -228,31 +228,28 @@ class GAConfig:
     plateau_gain: float = 0.10
 
     def __post_init__(self):
+        # Each message starts "name=value:", as the run's settings name them (shaper.settings).
         if not isinstance(self.population, int) or self.population < 2:
-            raise ValueError(f"population must be an integer >= 2, got {self.population!r}")
+            raise ValueError(f"population={self.population!r}: must be an integer >= 2")
         if not isinstance(self.parents, int) or not 1 <= self.parents < self.population:
-            raise ValueError(
-                f"parents must be an integer with 1 <= parents < population "
-                f"({self.population}), got {self.parents!r}"
-            )
+            raise ValueError(f"parents={self.parents!r}: must be an integer with 1 <= parents < "
+                             f"population ({self.population})")
         get_crossover(self.crossover)
         if self.mutation not in MUTATIONS:
-            raise ValueError(f"unknown mutation {self.mutation!r}; valid choices: {MUTATIONS}")
+            raise ValueError(f"mutation={self.mutation!r}: choose one of {MUTATIONS}")
         if self.normalisation not in NORMALISATIONS:
-            raise ValueError(
-                f"unknown normalisation {self.normalisation!r}; valid choices: {NORMALISATIONS}"
-            )
+            raise ValueError(f"normalisation={self.normalisation!r}: choose one of {NORMALISATIONS}")
         for name in ("eta0", "eta_floor"):
             if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)!r}")
+                raise ValueError(f"{name}={getattr(self, name)!r}: must lie in [0, 1]")
         for name in ("eta_decay", "gamma_decay"):
             if not 0.0 < getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must lie in (0, 1], got {getattr(self, name)!r}")
+                raise ValueError(f"{name}={getattr(self, name)!r}: must lie in (0, 1]")
         for name in ("gamma0", "gamma_floor", "plateau_gain"):
             if not getattr(self, name) >= 0.0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+                raise ValueError(f"{name}={getattr(self, name)!r}: must be >= 0")
         if not isinstance(self.plateau_window, int) or self.plateau_window < 1:
-            raise ValueError(f"plateau_window must be an integer >= 1, got {self.plateau_window!r}")
+            raise ValueError(f"plateau_window={self.plateau_window!r}: must be an integer >= 1")
 
 
 @pytree.dataclass

@@ -90,11 +90,11 @@ class ESConfig:
 
     def __post_init__(self):
         if not isinstance(self.population, int) or self.population < 2:
-            raise ValueError(f"population must be an integer >= 2, got {self.population!r}")
+            raise ValueError(f"population={self.population!r}: must be an integer >= 2")
         if not self.sigma > 0:
-            raise ValueError(f"sigma must be > 0, got {self.sigma!r}")
+            raise ValueError(f"sigma={self.sigma!r}: must be > 0")
         if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate!r}")
+            raise ValueError(f"learning_rate={self.learning_rate!r}: must be > 0")
 
 
 @pytree.dataclass
