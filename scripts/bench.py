@@ -326,8 +326,8 @@ def _native_open_loop(population: int, width: int):
     """jit(fori_loop of the native step with ctrl 0), compiled once per size: -> the clocks."""
     import jax
     import jax.numpy as jnp
-    from shaper.sim import cpu, native
-    out = jnp.zeros((population, cpu.OUT_WIDTH), jnp.float32)
+    from shaper.sim import native
+    out = jnp.zeros((population, native.OUT_WIDTH), jnp.float32)
 
     @jax.jit
     def loop(handle, n):
@@ -354,13 +354,11 @@ def measure_cpu(scene, threads: int, population: int, args) -> list:
     with jax.default_device(cpu):
         policy, params, keys = make_agents(population, 1, args.seed)
         params, keys = jax.device_put((params, keys), cpu)
-        table = rules.table_weights(SCORE_TABLE)
         for loop in args.loops:
             t0 = time.perf_counter()
             backends[loop] = CpuBackend(scene, rules.RulesConfig(observation=BENCH_OBSERVATION),
                                         threads=threads, loop=loop)
-            jax.block_until_ready(backends[loop].run(policy, params, keys, table,
-                                                     min(args.steps, 10)))
+            jax.block_until_ready(backends[loop].run(policy, params, keys, min(args.steps, 10)))
             warmup[loop] = time.perf_counter() - t0
     any_backend = next(iter(backends.values()))
     b, arrays = any_backend._batch(population)
@@ -391,7 +389,7 @@ def measure_cpu(scene, threads: int, population: int, args) -> list:
         for loop, backend in backends.items():
             with jax.default_device(cpu):
                 t, results[loop] = timed(
-                    lambda: backend.run(policy, params, keys, table, args.steps), 1)
+                    lambda: backend.run(policy, params, keys, args.steps), 1)
             times[loop] += t
             for part, spent in backend.timings.items():
                 parts[loop].setdefault(part, []).append(spent)
@@ -411,7 +409,7 @@ def measure_cpu(scene, threads: int, population: int, args) -> list:
         record = dict(base, loop=loop, warmup_seconds=warmup[loop], seconds=seconds,
                       times=times[loop], steps_per_second=sims_steps / seconds,
                       physics_steps_per_second=sims_steps * substeps / seconds,
-                      **_evidence(results[loop]))
+                      **_evidence(results[loop].counts))
         # Where a control step's time goes, microseconds (medians over the repeats). Batch
         # loop: the rest of `seconds` is the loop's own Python. Native loop: physics is the
         # custom call (its write-back included), rules all the rest of the XLA program.
@@ -426,14 +424,15 @@ def measure_cpu(scene, threads: int, population: int, args) -> list:
     return records
 
 
-def _evidence(result) -> dict:
-    """What the timed episodes did, to show they ran: launches and blown-up episodes."""
+def _evidence(counts) -> dict:
+    """What the timed episodes did, to show they ran: launches and blown-up episodes, from
+    their event counts (P, E, len(EVENTS))."""
     import numpy as np
     from shaper import rules
-    counts = np.asarray(result.counts)
+    counts = np.asarray(counts)
     return {"launches": int(counts[..., rules.EVENTS.index("launches")].sum()),
             "nan_episodes": int((counts[..., rules.EVENTS.index("nan")] > 0).sum()),
-            "score_total": float(np.asarray(result.score, np.float64).sum())}
+            "score_total": float(rules.score(counts, rules.table_weights(SCORE_TABLE)).sum())}
 
 
 def cpu_plan(args):
@@ -607,10 +606,9 @@ def mjx_episode(scene, sims: int, args, physics: bool = True) -> dict:
 
     backend_cls = MjxBackend if physics else NoPhysics
     backend = backend_cls(scene, rules.RulesConfig(observation=BENCH_OBSERVATION))
-    table = jax.numpy.asarray(rules.table_weights(SCORE_TABLE))
-    phases = compile_phases(backend, policy, params, keys, table, args.mjx_steps)
+    phases = compile_phases(backend, policy, params, keys, args.mjx_steps)
     record = _time_first_and_steady(
-        lambda: backend.run(policy, params, keys, table, args.mjx_steps),
+        lambda: backend.episodes(policy, params, keys, args.mjx_steps),
         sims * args.mjx_steps, scene.physics.substeps, args.repeats)
     # The jitted call reuses the program compile_phases made: its wait is the phases'.
     record["compile_seconds"] += sum(phases.values())
@@ -619,12 +617,12 @@ def mjx_episode(scene, sims: int, args, physics: bool = True) -> dict:
     return record
 
 
-def compile_phases(backend, policy, params, keys, table, steps: int) -> dict:
+def compile_phases(backend, policy, params, keys, steps: int) -> dict:
     """Seconds to trace, lower and compile the episodes' program (the compile a cache hit when
     the persistent cache holds it): where a first call's wait goes."""
     import time as time_lib
     t0 = time_lib.perf_counter()
-    traced = type(backend)._run.trace(backend, policy, int(steps), False, params, keys, table)
+    traced = type(backend).episodes.trace(backend, policy, params, keys, int(steps))
     t1 = time_lib.perf_counter()
     lowered = traced.lower()
     t2 = time_lib.perf_counter()

@@ -23,12 +23,32 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 
+def default_used(field: str) -> str | None:
+    """What a setting is when its flag is not given: the preset's value, or RunConfig's where
+    the preset sets none; per preset where they differ. None for what is not a setting."""
+    from shaper import settings
+    base = settings.RunConfig()
+    if not hasattr(base, field):
+        return None
+    show = lambda v: (",".join if field == "schedule" else "/".join)(map(str, v)) \
+        if isinstance(v, tuple) else str(v)
+    values = {name: show(preset.get(field, getattr(base, field)))
+              for name, preset in settings.PRESETS.items()}
+    if len(set(values.values())) == 1:
+        return next(iter(values.values()))
+    return "presets " + ", ".join(f"{name} {v}" for name, v in values.items())
+
+
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+
     # Every flag defaults to None: only what is given overrides the preset (and, on --resume,
-    # must agree with the run's own settings).
-    add = lambda name, **kw: p.add_argument(name, default=None, **kw)
+    # must agree with the run's own settings). Its help shows what is used when it is not given.
+    def add(name, **kw):
+        shown = default_used(name.lstrip("-").replace("-", "_"))
+        if shown is not None:
+            kw["help"] = f"{kw.get('help', '')} (default: {shown})".lstrip()
+        return p.add_argument(name, default=None, **kw)
     add("--preset", choices=None, help="paper, cpu or gpu; default: gpu if JAX sees one, else cpu")
     add("--population", type=int, help="agents per generation")
     add("--parents", type=int, help="agents kept each generation (truncation selection)")
@@ -39,22 +59,27 @@ def parse_args(argv=None):
     add("--strategy", help="ga, openes, cmaes or sep_cmaes")
     add("--schedule", help="generations per milestone, e.g. 300,300,100 (fixed schedule)")
     p.add_argument("--plateau", action="store_true",
-                   help="switch milestones when the mean score plateaus (the paper's rule)")
+                   help="switch milestones when the mean score plateaus (the paper's rule); "
+                        f"default: curriculum {default_used('curriculum')}")
     p.add_argument("--single", action="store_true", help="one score table for the whole run")
     add("--single-table", help="the table of --single: all, contact, safe_wall, goal_box or defend")
     add("--window", type=int, help="the plateau rule's window in generations")
     add("--seed", type=int)
-    add("--seeds", type=int, help="a sweep over this many seeds, from --seed (default 0) on")
+    add("--seeds", type=int, help="a sweep over this many seeds, from --seed on")
     p.add_argument("--vary", action="append", default=[], metavar="SETTING=V1,V2",
                    help="a sweep over these values of a setting (repeatable; every combination "
-                        "runs, times --seeds), e.g. curriculum=schedule,single or eta0=0.05,0.5")
+                        "runs, times --seeds), e.g. curriculum.mode=schedule,single or "
+                        "strategy.eta0=0.05,0.5 (dotted names, or the flags' own)")
+    p.add_argument("--set", action="append", default=[], metavar="SETTING=VALUE",
+                   help="any setting, by its dotted name or its flag's (repeatable), e.g. "
+                        "strategy.mutation=swap or rules.count_per_step=true")
     add("--backend", help="auto, mjx or cpu")
     add("--threads", type=int, help="cpu backend threads (0: all cores)")
     add("--substeps", type=int, help="physics steps per 1/120 s control step")
     add("--gravity", type=float, help="m/s^2 (the original 5, the paper 10)")
     add("--max-joint-rate", type=float, help="rad/s")
-    add("--observation", help="the policy's inputs: sincos (the default: the original's 28 with "
-                              "each angle as sine and cosine, 32), paper (the original's 28) or intercept "
+    add("--observation", help="the policy's inputs: sincos (the original's 28 with each angle "
+                              "as sine and cosine, 32), paper (the original's 28) or intercept "
                               "(paper +5: where and when the flight crosses the arm's vertical, the direction where it "
                               "comes within reach, its age) or sincos_intercept (sincos, the 5 "
                               "predictions, the elbow's and wrist's joint angles)")
@@ -63,8 +88,7 @@ def parse_args(argv=None):
                               "arena's half sizes, inputs in [-1, 1])")
     add("--frame", help="world (the scene as it is) or cannon (mirrored when the cannon fires "
                         "left, so every flight comes from the left; commands mirrored back)")
-    p.add_argument("--biases", action="store_true", default=None,
-                   help="the network's layers have biases")
+    add("--biases", action="store_true", help="the network's layers have biases")
     add("--sigma", type=float, help="openes / cmaes / sep_cmaes: the search distribution's spread")
     add("--learning-rate", type=float, help="openes: Adam's step size")
     add("--activation", help="hidden-layer activation: linear (the paper's), tanh or relu")
@@ -84,7 +108,7 @@ def parse_args(argv=None):
 
 
 def build_config(args):
-    from shaper import run
+    from shaper import settings, sim
     given = {}
     for name in ("population", "parents", "generations", "episode_steps", "episodes_per_agent",
                  "crossover", "strategy", "window", "seed", "backend", "threads", "substeps",
@@ -94,15 +118,26 @@ def build_config(args):
         value = getattr(args, name)
         if value is not None:
             given[name] = value
+    for spec in args.set:
+        name, sep, text = spec.partition("=")
+        if not sep:
+            raise settings.UsageError(f"--set={spec!r}: write SETTING=VALUE, e.g. strategy.eta0=0.05")
+        field = settings.setting_name(name)
+        if field in given:
+            raise settings.UsageError(f"--set={spec!r}: {field} is given twice")
+        try:
+            given[field] = settings.parse_value(field, text.strip())
+        except ValueError:
+            raise settings.UsageError(f"--set={spec!r}: {text!r} is not a valid {name}") from None
     if args.hidden is not None:
         try:
             given["hidden"] = tuple(int(h) for h in args.hidden.split("/"))
         except ValueError:
-            raise run.UsageError(f"--hidden={args.hidden!r}: give layer sizes like 100 or 64/64") from None
+            raise settings.UsageError(f"--hidden={args.hidden!r}: give layer sizes like 100 or 64/64") from None
     modes = [m for m, on in (("schedule", args.schedule is not None), ("plateau", args.plateau),
                              ("single", args.single)) if on]
     if len(modes) > 1:
-        raise run.UsageError(f"--{' --'.join(modes)}: choose one of --schedule, --plateau, --single")
+        raise settings.UsageError(f"--{' --'.join(modes)}: choose one of --schedule, --plateau, --single")
     if modes:
         given["curriculum"] = modes[0]
     if args.schedule is not None:
@@ -110,36 +145,41 @@ def build_config(args):
         try:
             given["schedule"] = parse_schedule(args.schedule)
         except ValueError as e:
-            raise run.UsageError(f"--schedule={args.schedule!r}: {e}") from None
+            raise settings.UsageError(f"--schedule={args.schedule!r}: {e}") from None
         given.setdefault("generations", sum(given["schedule"]))
     if args.single_table is not None and not args.single:
         given["curriculum"] = "single"
     if args.resume is not None:
         return None, given
     backend = given.get("backend", "auto")  # an unknown one is named by RunConfig below
-    preset = args.preset or ("gpu" if backend in run.BACKENDS and run.resolve_backend(backend) == "mjx"
+    preset = args.preset or ("gpu" if backend in sim.BACKENDS and sim.resolve(backend) == "mjx"
                              else "cpu")
-    if preset not in run.PRESETS:
-        raise run.UsageError(f"--preset={preset!r}: choose one of {tuple(run.PRESETS)}")
-    settings = {**run.PRESETS[preset], **given}
-    return preset, run.RunConfig(**settings)
+    if preset not in settings.PRESETS:
+        raise settings.UsageError(f"--preset={preset!r}: choose one of {tuple(settings.PRESETS)}")
+    return preset, settings.RunConfig(**{**settings.PRESETS[preset], **given})
+
+
+def refresh_plot(out: pathlib.Path):
+    """The run's scores.png, redrawn after the generations that checkpoint."""
+    from shaper import plots
+    plots.scores_png(out, out / "scores.png")
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
-    from shaper import run
+    from shaper import rundir, settings, sim, sweeps, training
     try:
         if args.final_flights < 0:
-            raise run.UsageError(f"--final-flights={args.final_flights}: must be >= 0 (0: none)")
+            raise settings.UsageError(f"--final-flights={args.final_flights}: must be >= 0 (0: none)")
         preset, config = build_config(args)
         if args.resume is not None:
             out = pathlib.Path(args.resume)
-            names = run.read_sweep(out)
+            names = sweeps.read_sweep(out)
             if args.vary or args.seeds is not None:
-                raise run.UsageError(f"--resume {str(out)!r}: --vary and --seeds belong to the "
-                                     "sweep's start; resume it with no settings")
+                raise settings.UsageError(f"--resume {str(out)!r}: --vary and --seeds belong to "
+                                          "the sweep's start; resume it with no settings")
             outs = [out / n for n in names] if names else [out]
             given, configs, resume = config, [None] * len(outs), True   # each run's own
         else:
@@ -147,29 +187,30 @@ def main(argv=None) -> int:
             names = []
             if args.seeds is not None or args.vary:
                 if args.seeds is not None and args.seeds < 1:
-                    raise run.UsageError(f"--seeds={args.seeds}: must be an integer >= 1")
-                vary = [run.parse_vary(v) for v in args.vary]
+                    raise settings.UsageError(f"--seeds={args.seeds}: must be an integer >= 1")
+                vary = [sweeps.parse_vary(v) for v in args.vary]
                 seeds = range(config.seed, config.seed + (args.seeds or 1))
-                sweep = run.sweep_configs(config, seeds, vary)
+                sweep = sweeps.sweep_configs(config, seeds, vary)
                 names, configs = list(sweep), list(sweep.values())
                 if out.exists() and any(out.iterdir()):
-                    raise run.UsageError(f"--out {str(out)!r} exists and is not empty: choose a "
-                                         "new directory for the sweep")
+                    raise settings.UsageError(f"--out {str(out)!r} exists and is not empty: "
+                                              "choose a new directory for the sweep")
                 outs = [out / n for n in names]
             else:
                 configs, outs = [config], [out]
             resume = False
         # Checks and locks all before writing. Flags given with --resume must be the run's
         # own, but --generations may extend it.
-        runs = run.open_runs(configs, outs, resume=resume, settings=given if resume else None)
+        runs = training.open_runs(configs, outs, resume=resume, settings=given if resume else None,
+                                  refresh_plot=refresh_plot)
         configs = [r.config for r in runs]
         if names and not resume:
-            run.write_sweep(out, dict(zip(names, configs)), vary)
-    except run.UsageError as e:
+            sweeps.write_sweep(out, dict(zip(names, configs)), vary)
+    except settings.UsageError as e:
         print(f"evolve.py: error: {e}", file=sys.stderr)
         return 2
     c = configs[0]
-    backend = run.resolve_backend(c.backend)
+    backend = sim.resolve(c.backend)
     what = (f"{len(configs)} runs of " if len(configs) > 1 else "")
     print(f"shaper: {what}{c.population} agents x {c.episodes_per_agent} episodes x "
           f"{c.episode_steps} steps, {c.generations} generations, strategy "
@@ -177,14 +218,14 @@ def main(argv=None) -> int:
           f"{' (resuming)' if resume else ''} -> {out}", flush=True)
     t0 = time.perf_counter()
     try:
-        run.train_runs(runs, progress=not args.no_progress)
-    except run.RunFailed as e:
+        training.train_runs(runs, progress=not args.no_progress)
+    except training.RunFailed as e:
         print(f"evolve.py: error: {e}", file=sys.stderr)
         return 1
     for o in outs:
-        rows = run.read_metrics(o / "metrics.csv")
+        rows = rundir.read_metrics(o / "metrics.csv")
         last = rows[-1] if rows else {}
-        share = run.outcome_share(last) if last else float("nan")
+        share = rundir.outcome_share(last) if last else float("nan")
         print(f"{o}: generation {last.get('generation')}, best {float(last.get('best', 'nan')):.1f}, "
               f"mean {float(last.get('mean', 'nan')):.1f} ({last.get('milestone')}), "
               f"{share:.1%} of its flights to the target wall; "

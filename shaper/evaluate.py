@@ -43,8 +43,10 @@ import numpy as np
 from shaper import policy as policy_lib
 from shaper import rules
 from shaper import scene as scene_lib
+from shaper import sim
 from shaper import stats
-from shaper.sim import episode as episode_lib
+from shaper.rundir import load_champion
+from shaper.settings import RunConfig
 
 HELD_OUT_TAG = 0x48454C44  # "HELD"
 BACKENDS = ("cpu", "mjx")
@@ -127,12 +129,7 @@ def parse_episode_steps(text: str) -> int:
 def cached_backend(name: str, physics: scene_lib.Physics, rules_config: rules.RulesConfig,
                    threads: int | None = None):
     """One backend per setting, reused: its jitted steps are compiled for the instance."""
-    scene = scene_lib.load(physics)
-    if name == "mjx":
-        from shaper.sim.mjx import MjxBackend
-        return MjxBackend(scene, rules_config)
-    from shaper.sim.cpu import CpuBackend
-    return CpuBackend(scene, rules_config, threads=threads)
+    return sim.make_backend(name, scene_lib.load(physics), rules_config, threads=threads)
 
 
 @functools.lru_cache(maxsize=8)
@@ -143,32 +140,11 @@ def cached_policy(policy_config: policy_lib.PolicyConfig):
 
 @functools.lru_cache(maxsize=8)
 def mixed_policy(policy_config: policy_lib.PolicyConfig, rules_config: rules.RulesConfig):
-    """policy({"genome": (G,), "still": bool, "scripted": bool}, obs): the network, a still arm
-    where `still`, the scripted interceptor where `scripted`.
-
-    One policy function lets the champion and the baselines share one batch and one compile."""
+    """policy_lib.Mixed of the network and, where the observation allows, the scripted
+    interceptor (else a still arm): params {"genome": (G,), "still": bool, "scripted": bool}."""
     interceptor = (policy_lib.Interceptor(rules_config, max_rate=policy_config.max_rate)
-                   if policy_lib.interceptor_can_read(rules_config) else episode_lib.still_policy)
-    return MixedPolicy(cached_policy(policy_config), interceptor)
-
-
-@dataclasses.dataclass(frozen=True)
-class MixedPolicy:
-    """See `mixed_policy`. Prepares the network's genome once, as `policy_lib.Policy` does."""
-
-    net: policy_lib.Policy
-    interceptor: object
-
-    def prepare(self, params):
-        return dict(params, genome=self.net.prepare(params["genome"]))
-
-    def apply(self, prepared, obs):
-        ctrl = jnp.where(prepared["scripted"], self.interceptor(None, obs),
-                         self.net.apply(prepared["genome"], obs))
-        return jnp.where(prepared["still"], episode_lib.still_policy(None, obs), ctrl)
-
-    def __call__(self, params, obs):
-        return self.apply(self.prepare(params), obs)
+                   if policy_lib.interceptor_can_read(rules_config) else policy_lib.Still())
+    return policy_lib.Mixed(cached_policy(policy_config), interceptor)
 
 
 def held_out_keys(seed: int, episodes: int):
@@ -329,7 +305,8 @@ class Evaluation:
                   for family, (labels, codes) in self.slice_codes().items()}
         return {"agents": len(rows), **summary,
                 "arm_contacts_per_flight": per_flight(counts[_ARM]),
-                "mean_score": {t: per_flight(counts @ rules.table_weights(t)) for t in rules.TABLES},
+                "mean_score": {t: per_flight(rules.points(counts, rules.table_weights(t)))
+                               for t in rules.TABLES},
                 "slices": slices}
 
     def compare(self, a: str, b: str, outcome: str = COMPARED) -> dict:
@@ -394,7 +371,6 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
     defaults; pass the champion's own). config.episode_steps None: RunConfig's default length
     (evaluate_checkpoint and report.evaluate_runs pass the champion's). log: called with
     progress lines, if given."""
-    from shaper.run import RunConfig
     defaults = RunConfig()
     physics = physics or defaults.physics()
     rules_config = rules_config or defaults.rules_config()
@@ -423,7 +399,6 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
 
     steps, E = config.episode_steps, config.episodes(config.episode_steps)
     keys = held_out_keys(config.seed, E)
-    table = rules.table_weights("all")  # the trace's events do not depend on it
     chunks = []   # per backend call: (episodes, flights dict, fires_right, height, launch)
     for side, episodes in zip(SIDES, np.split(np.arange(E), 2)):
         side_rules = dataclasses.replace(rules_config, cannon_side=side)
@@ -434,7 +409,7 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
             these = episodes[at: at + chunk]
             n = len(these)
             # Pad to the chunk size with repeats: one batch shape, one compile.
-            _, trace = backend.run(policy, params, keys[np.resize(these, chunk)], table, steps,
+            _, trace = backend.run(policy, params, keys[np.resize(these, chunk)], steps,
                                    record=True)
             flights = split_flights(trace["events"][:, :n])          # (A, n, F)
             fires_right, height, launch = flight_launches(side_rules, consts, keys[these],
@@ -610,8 +585,7 @@ def evaluate_checkpoint(checkpoint, config: EvalConfig = EvalConfig(), substeps:
     """Evaluate a checkpoint's champion (None: only the baselines) under its own RunConfig's
     physics, rules, network and episode length; `substeps` overrides the physics step (a
     finer re-check), config.episode_steps the episode length. genome: "best" (the champion)
-    or "mean" (an evolution strategy's distribution mean; run.load_champion)."""
-    from shaper.run import RunConfig, load_champion
+    or "mean" (an evolution strategy's distribution mean; rundir.load_champion)."""
     champion, run_config = None, RunConfig()
     if checkpoint is not None:
         loaded = load_champion(checkpoint, genome)

@@ -1,9 +1,13 @@
-"""Scripted policies and launches for tests."""
+"""Scripted policies and launches for tests, and a count of the programs JAX lowers."""
 
+import contextlib
+import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from shaper import policy as policy_lib
 from shaper import rules, scene
 
 FASTEST = rules.RulesConfig().speed[1]
@@ -16,12 +20,23 @@ def aimed(elevation, speed, height, side="left", **kw):
                              **{key: (elevation, elevation)}, **kw)
 
 
-def spin_policy(rate):
+@dataclasses.dataclass(frozen=True)
+class Spin(policy_lib.Policy):
     """Every joint at `rate` rad/s."""
-    def policy(params, obs):
-        del params
-        return jnp.full(3, rate, obs.dtype)
-    return policy
+
+    rate: float
+
+    def apply(self, prepared, obs):
+        del prepared
+        return jnp.full(3, self.rate, obs.dtype)
+
+
+@dataclasses.dataclass(frozen=True)
+class Held(policy_lib.Policy):
+    """Each agent's params are its joint-rate commands (3,), held the whole episode."""
+
+    def apply(self, prepared, obs):
+        return prepared.astype(obs.dtype)
 
 
 def outcomes(result):
@@ -33,3 +48,24 @@ def outcomes(result):
 def polygon_xz(scn: scene.Scene, qpos):
     """World x, z of the polygon's centre from qpos (..., nq)."""
     return scn.geometry.polygon_origin + qpos[..., scn.ids.polygon_qpos[:2]]
+
+
+# JAX reports each program it lowers: a call that missed its jit's cache (a fresh trace), also
+# where the compiled program then comes from the persistent cache.
+LOWERING_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
+
+
+@contextlib.contextmanager
+def lowerings():
+    """A list of the programs lowered while the block runs (one entry each)."""
+    seen = []
+
+    def listener(event, duration, **kw):
+        if event == LOWERING_EVENT:
+            seen.append(kw)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield seen
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)

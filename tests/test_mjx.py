@@ -13,8 +13,7 @@ from shaper import rules, scene
 from shaper.sim import cpu
 from shaper.sim import mjx as sim_mjx
 
-from helpers import aimed, outcomes
-from shaper.sim.episode import still_policy as still
+from helpers import aimed, lowerings, outcomes
 
 ARROW = scene.load(shapes=("arrow",))
 CONTACT = rules.table_weights("contact")
@@ -32,8 +31,8 @@ def mjx_backend(config):
 
 
 def both(config, policy, params, keys, steps=STEPS):
-    c = cpu.CpuBackend(ARROW, config).run(policy, params, keys, CONTACT, steps, record=True)
-    m = mjx_backend(config).run(policy, params, keys, CONTACT, steps, record=True)
+    c = cpu.CpuBackend(ARROW, config).run(policy, params, keys, steps, record=True)
+    m = mjx_backend(config).run(policy, params, keys, steps, record=True)
     return c, m
 
 
@@ -74,16 +73,16 @@ def test_contact_free_events_identical(mixed):
 def test_nan_isolated_on_both(mixed):
     (rc, _), (rm, _) = mixed
     for r in (rc, rm):
-        assert np.all(np.asarray(r.score[2]) == rules.NAN_SCORE)
+        assert np.all(np.asarray(r.score(CONTACT)[2]) == rules.NAN_SCORE)
         assert np.all(np.asarray(r.count("nan")[2]) == 1)
         assert np.all(np.asarray(r.count("nan")[:2]) == 0)
-        assert np.all(np.isfinite(np.asarray(r.score[:2])))
+        assert np.all(np.isfinite(np.asarray(r.score(CONTACT)[:2])))
 
 
 def test_scripted_goal_shot_same_events_on_both():
     config = aimed(30.0, 9.5, 0.0, aim_at_target=False)
     keys = jax.random.split(jax.random.key(0), 1)
-    (rc, tc), (rm, tm) = both(config, still, jnp.zeros((1, 1)), keys)
+    (rc, tc), (rm, tm) = both(config, policy_lib.Still(), jnp.zeros((1, 1)), keys)
     assert outcomes(rc)["goal_box"] >= 1
     np.testing.assert_array_equal(tc["events"], tm["events"])
     assert outcomes(rc) == outcomes(rm)
@@ -96,9 +95,9 @@ def test_mjx_deterministic(mixed):
     genomes = genomes.at[0].set(0.0).at[2].set(jnp.nan)
     keys = jax.random.split(jax.random.key(9), 2)
     again = mjx_backend(rules.RulesConfig()).run(
-        policy_lib.make_policy(pc), genomes, keys, CONTACT, STEPS, record=True)
+        policy_lib.make_policy(pc), genomes, keys, STEPS, record=True)
     np.testing.assert_array_equal(again[1]["events"], tm["events"])
-    np.testing.assert_array_equal(np.asarray(again[0].score), np.asarray(rm.score))
+    np.testing.assert_array_equal(np.asarray(again[0].counts), np.asarray(rm.counts))
 
 
 def test_mjx_generations_trace_once():
@@ -106,18 +105,23 @@ def test_mjx_generations_trace_once():
     # reuses the first's trace (a trace costs ~40 s on a small CPU, and tens of seconds on a
     # GPU host). It traced twice when the first states were placed unlike the call's outputs,
     # and again for the evosax strategies, whose fresh state holds weak-typed floats.
-    from shaper import run
-    trainers = [run.Trainer(run.RunConfig(
+    from shaper import settings, training
+    trainers = [training.Trainer(settings.RunConfig(
         backend="mjx", population=4, parents=2, generations=3, episode_steps=8,
         episodes_per_agent=1, curriculum="single", single_table="contact", strategy=name,
-        **run.GENTLE_MUTATION)) for name in ("ga", "openes", "sep_cmaes")]
-    lockstep = run.Lockstep(trainers)
+        **settings.GENTLE_MUTATION)) for name in ("ga", "openes", "sep_cmaes")]
+    generation = training.make_generation(trainers, trainers[0].backend)
     states = [t.init() for t in trainers]
-    for _ in range(3):
-        states, stats = lockstep.step(states)
+    with lowerings() as first:
+        states, _ = generation(states)
+    with lowerings() as later:
+        for _ in range(2):
+            states, stats = generation(states)
     assert [int(s.generation) for s in states] == [3, 3, 3]
     assert all(np.isfinite(np.asarray(st["fitness"])).all() for st in stats)
-    assert lockstep.traces == 1
+    # The generation is not traced again (a weak-typed leaf's conversion may be, once).
+    assert "jit(one_generation)" in [f["fun_name"] for f in first]
+    assert not [f for f in later if f["fun_name"] == "jit(one_generation)"]
 
 
 def test_each_shape_collides_as_its_own_model():

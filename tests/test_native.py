@@ -14,7 +14,7 @@ from shaper import policy as policy_lib
 from shaper import rules, scene
 from shaper.sim import cpu, native
 
-from helpers import aimed, outcomes
+from helpers import aimed, lowerings, outcomes
 
 CONTACT = rules.table_weights("contact")
 SCENE = scene.load()
@@ -34,15 +34,14 @@ def agents(n, seed=0, poison=()):
     return policy_lib.make_policy(pc), params
 
 
-def both(scn, config, policy, params, keys, steps, table=CONTACT, record=True, **kw):
-    return {loop: cpu.CpuBackend(scn, config, loop=loop, **kw).run(policy, params, keys, table,
-                                                                    steps, record=record)
+def both(scn, config, policy, params, keys, steps, record=True, **kw):
+    return {loop: cpu.CpuBackend(scn, config, loop=loop, **kw).run(policy, params, keys, steps,
+                                                                    record=record)
             for loop in ("batch", "native")}
 
 
 def assert_same(a, b):
     (ra, ta), (rb, tb) = a, b
-    np.testing.assert_array_equal(np.asarray(ra.score), np.asarray(rb.score))
     np.testing.assert_array_equal(np.asarray(ra.counts), np.asarray(rb.counts))
     for name in ("qpos", "events", "shape", "aim"):
         assert ta[name].dtype == tb[name].dtype, name
@@ -67,11 +66,10 @@ def test_native_loop_gives_the_batch_loops_episodes_bitwise():
 
 
 @needs_native
-def test_native_loop_with_each_agents_own_keys_and_tables():
+def test_native_loop_with_each_agents_own_keys():
     policy, params = agents(3, seed=2)
     keys = jax.random.split(jax.random.key(3), 6).reshape(3, 2)
-    tables = jnp.stack([rules.table_weights(m) for m in ("contact", "safe_wall", "goal_box")])
-    runs = both(SCENE, rules.RulesConfig(), policy, params, keys, 400, table=tables)
+    runs = both(SCENE, rules.RulesConfig(), policy, params, keys, 400)
     assert_same(runs["batch"], runs["native"])
 
 
@@ -87,7 +85,7 @@ def test_native_physics_blow_ups_read_as_the_batch_loops(tmp_path, monkeypatch):
     assert_same(runs["batch"], runs["native"])
     result, trace = runs["native"]
     assert np.all(np.asarray(result.count("nan")) == 1)
-    assert np.all(np.asarray(result.score) == rules.NAN_SCORE)
+    assert np.all(np.asarray(result.score(CONTACT)) == rules.NAN_SCORE)
     assert np.isnan(trace["qpos"]).all()          # from the first control step on
 
 
@@ -112,14 +110,13 @@ def test_native_results_do_not_depend_on_threads_length_or_recording():
     keys = jax.random.split(jax.random.key(5), 2)
     one = cpu.CpuBackend(SCENE, rules.RulesConfig(), threads=1, loop="native")
     two = cpu.CpuBackend(SCENE, rules.RulesConfig(), threads=2, loop="native")
-    recorded, _ = one.run(policy, params, keys, CONTACT, 300, record=True)
+    recorded, _ = one.run(policy, params, keys, 300, record=True)
     for backend in (one, two):
-        for steps in (100, 300):   # one compiled program for any length
-            r = backend.run(policy, params, keys, CONTACT, steps)
-            if steps == 300:
-                np.testing.assert_array_equal(np.asarray(r.score), np.asarray(recorded.score))
-                np.testing.assert_array_equal(np.asarray(r.counts), np.asarray(recorded.counts))
-    assert len(two._episodes) == 1
+        r = backend.run(policy, params, keys, 100)
+        with lowerings() as longer:   # one compiled program for any length
+            r = backend.run(policy, params, keys, 300)
+        assert longer == []
+        np.testing.assert_array_equal(np.asarray(r.counts), np.asarray(recorded.counts))
     assert set(two.timings) == {"physics", "rules"} and two.timings["physics"] > 0
 
 
@@ -156,12 +153,13 @@ def test_native_library_builds_once_and_says_why_a_build_fails(tmp_path, monkeyp
 
 @needs_native
 def test_native_step_rejects_what_it_cannot_do():
-    backend = cpu.CpuBackend(SCENE, loop="native")
-    stepper = backend._stepper(2)
+    ids = SCENE.ids
+    stepper = native.Stepper([SCENE.model, *SCENE.shape_models], 2, 1, SCENE.physics.substeps,
+                             [*ids.polygon_qpos, *ids.polygon_dof, ids.cannon_mocap])
     width = native.state_width(SCENE.model)
-    out = np.zeros((2, cpu.OUT_WIDTH), np.float32)
-    out[1, cpu._SLICES["relaunch"]] = 1.0
-    out[1, cpu._SLICES["shape"]] = 99.0
+    out = np.zeros((2, native.OUT_WIDTH), np.float32)
+    out[1, native.OUT_SLICES["relaunch"]] = 1.0
+    out[1, native.OUT_SLICES["shape"]] = 99.0
     step = jax.jit(lambda h, o: native.step(h, o, width))
     with pytest.raises(Exception, match="simulation 1: shape 99.* not one of the 5 shapes"):
         jax.block_until_ready(step(jnp.int32(stepper.id), out))
@@ -169,3 +167,33 @@ def test_native_step_rejects_what_it_cannot_do():
         jax.block_until_ready(step(jnp.int32(12345), out))
     with pytest.raises(ValueError, match=r"mocap shapes \(3, 2, 3\)"):
         stepper.start(np.zeros((3, 2, 3)), np.zeros((2, 2, 4)))
+
+
+def test_the_packed_layout_is_one_list():
+    # OUT_FIELDS gives the slices, in order and without gaps, and the compiler's macros.
+    at = 0
+    for name, width in native.OUT_FIELDS:
+        assert native.OUT_SLICES[name] == slice(at, at + width)
+        at += width
+    assert at == native.OUT_WIDTH
+    flags = native.layout_flags()
+    assert f"-DSHAPER_OUT_CANNON_QUAT={native.OUT_SLICES['cannon_quat'].start}" in flags
+    assert "-DSHAPER_OUT_CANNON_QUAT_WIDTH=4" in flags
+    fields = {name: jnp.zeros(width) for name, width in native.OUT_FIELDS}
+    assert native.pack_out(fields).shape == (native.OUT_WIDTH,)
+    with pytest.raises(ValueError, match="cannon_quat: 3 values, the layout has 4"):
+        native.pack_out(dict(fields, cannon_quat=jnp.zeros(3)))
+
+
+@needs_native
+def test_native_cc_checks_the_layout_it_is_built_with(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHAPER_NATIVE_CACHE", str(tmp_path))
+    fields = tuple((n, 3 if n == "cannon_quat" else w) for n, w in native.OUT_FIELDS)
+    monkeypatch.setattr(native, "OUT_FIELDS", fields)
+    at, slices = 0, {}
+    for name, width in fields:
+        slices[name], at = slice(at, at + width), at + width
+    monkeypatch.setattr(native, "OUT_SLICES", slices)
+    monkeypatch.setattr(native, "OUT_WIDTH", at)
+    with pytest.raises(native.NativeUnavailable, match="cannon_quat is a quaternion"):
+        native._build()

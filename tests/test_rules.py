@@ -7,9 +7,9 @@ import pytest
 
 from shaper import policy as policy_lib
 from shaper import rules, scene
-from shaper.sim import cpu, episode
+from shaper.sim import cpu
 
-from helpers import FASTEST, aimed, outcomes, polygon_xz, spin_policy
+from helpers import FASTEST, Held, Spin, aimed, outcomes, polygon_xz
 
 CONTACT = rules.table_weights("contact")
 # The largest ratio (with 1 m/s of slack) over the energy test's 200-odd contacts was 1.6, one contact; the
@@ -18,12 +18,12 @@ BOUND_RATIO = 2.0
 ARROW = scene.load(shapes=("arrow",))
 
 
-def run(config, policy=episode.still_policy, params=None, episodes=1, steps=600, scn=ARROW,
+def run(config, policy=policy_lib.Still(), params=None, episodes=1, steps=600, scn=ARROW,
         seed=0, record=True):
     backend = cpu.CpuBackend(scn, config)
     params = jnp.zeros((1, 1)) if params is None else params
     keys = jax.random.split(jax.random.key(seed), episodes)
-    return backend.run(policy, params, keys, CONTACT, steps, record=record)
+    return backend.run(policy, params, keys, steps, record=record)
 
 
 def flights_ended(counts):
@@ -41,7 +41,7 @@ def test_clear_shot_hits_target_once_per_flight():
     # One target event per flight: every event step is a distinct flight end.
     ev = trace["events"][0, 0, :, rules.EVENTS.index("target_wall")]
     assert ev.max() == 1
-    assert float(result.score[0, 0]) == -250.0 * c["target_wall"]
+    assert float(result.score(CONTACT)[0, 0]) == -250.0 * c["target_wall"]
 
 
 def test_shot_into_goal_box():
@@ -65,7 +65,7 @@ def test_shot_into_the_arm_counts_once_per_contact():
     ev = trace["events"][0, 0, :, rules.EVENTS.index("arm_contact")]
     assert not np.any(ev[1:] & ev[:-1])
     assert outcomes(per_step)["arm_contact"] >= arm
-    assert float(once.score[0, 0]) == 10.0 * arm - 250.0 * outcomes(once)["target_wall"]
+    assert float(once.score(CONTACT)[0, 0]) == 10.0 * arm - 250.0 * outcomes(once)["target_wall"]
 
 
 def test_return_shot_into_the_cannon():
@@ -74,7 +74,7 @@ def test_return_shot_into_the_cannon():
     result, _ = run(config, steps=400)
     c = outcomes(result)
     assert c["cannon"] >= 1 and c["cannon"] == flights_ended(c)
-    assert float(result.score[0, 0]) == 250.0 * c["cannon"]
+    assert float(result.score(CONTACT)[0, 0]) == 250.0 * c["cannon"]
 
 
 def test_timeout_ends_a_stuck_flight():
@@ -89,7 +89,7 @@ def test_fastest_launches_never_leave_the_arena():
     # with the arm spinning every joint at the limit.
     full = scene.load()
     config = rules.RulesConfig(speed=(FASTEST, FASTEST), aim_at_target=False)
-    result, trace = run(config, spin_policy(4.0), jnp.zeros((4, 1)), episodes=8, steps=5400, scn=full)
+    result, trace = run(config, Spin(4.0), jnp.zeros((4, 1)), episodes=8, steps=5400, scn=full)
     assert outcomes(result)["launches"] >= 1000
     xz = polygon_xz(full, trace["qpos"])
     g = full.geometry
@@ -134,8 +134,7 @@ def test_no_pass_through_arm_links():
     full = scene.load()
     config = rules.RulesConfig(speed=(FASTEST, FASTEST))
     policies = jnp.array([[4.0, 0, 0], [-4.0, 0, 0], [0, 0, 4.0], [0, 0, -4.0]])
-    spin = lambda p, obs: p.astype(obs.dtype)
-    result, trace = run(config, spin, policies, episodes=4, steps=1200, scn=full)
+    result, trace = run(config, Held(), policies, episodes=4, steps=1200, scn=full)
     assert outcomes(result)["arm_contact"] >= 20
     cross, along = _side_of_links(full, trace["qpos"])
     relaunch = trace["events"][..., rules.EVENTS.index("launches")] > 0
@@ -151,8 +150,7 @@ def test_actuators_track_under_load():
     # Each joint alone at the limit, either way, the others held: 90 % of the command (joint
     # rates relative to the parent link) within 4 control steps, with the arm's weight on it.
     commands = jnp.concatenate([jnp.eye(3) * 4.0, -jnp.eye(3) * 4.0])
-    spin = lambda p, obs: p.astype(obs.dtype)
-    result, trace = run(aimed(5.0, FASTEST, 0.5), spin, commands, steps=16)
+    result, trace = run(aimed(5.0, FASTEST, 0.5), Held(), commands, steps=16)
     q = trace["qpos"][:, 0][..., ARROW.ids.arm_qpos]
     rate = np.diff(q, axis=1) / scene.CONTROL_DT
     moving = np.asarray(commands) != 0
@@ -167,12 +165,12 @@ def test_same_key_same_events():
     b = run(config, policy_lib.make_policy(pc), params, episodes=2, steps=300, seed=4)
     np.testing.assert_array_equal(a[1]["events"], b[1]["events"])
     np.testing.assert_array_equal(a[1]["qpos"], b[1]["qpos"])
-    np.testing.assert_array_equal(np.asarray(a[0].score), np.asarray(b[0].score))
+    np.testing.assert_array_equal(np.asarray(a[0].counts), np.asarray(b[0].counts))
 
 
 def test_agents_meet_the_same_launches():
     # Common random numbers: agents that fly the same way see the same flights.
-    result, trace = run(rules.RulesConfig(), episode.still_policy, jnp.zeros((3, 1)), episodes=2,
+    result, trace = run(rules.RulesConfig(), policy_lib.Still(), jnp.zeros((3, 1)), episodes=2,
                         steps=400, seed=2)
     np.testing.assert_array_equal(trace["qpos"][0], trace["qpos"][2])
     assert not np.array_equal(trace["qpos"][0, 0], trace["qpos"][0, 1])
@@ -185,10 +183,10 @@ def test_nan_in_one_simulation_stays_there():
     pol = policy_lib.make_policy(pc)
     clean, _ = run(rules.RulesConfig(), pol, params, episodes=2, steps=200, seed=3)
     dirty, _ = run(rules.RulesConfig(), pol, poisoned, episodes=2, steps=200, seed=3)
-    assert np.all(np.asarray(dirty.score[1]) == rules.NAN_SCORE)
+    assert np.all(np.asarray(dirty.score(CONTACT)[1]) == rules.NAN_SCORE)
     assert np.all(np.asarray(dirty.count("nan")[1]) == 1)
     for agent in (0, 2):
-        np.testing.assert_array_equal(np.asarray(dirty.score[agent]), np.asarray(clean.score[agent]))
+        np.testing.assert_array_equal(np.asarray(dirty.counts[agent]), np.asarray(clean.counts[agent]))
         assert np.all(np.asarray(dirty.count("nan")[agent]) == 0)
 
 
@@ -208,28 +206,45 @@ def test_observation_shape_and_scaling():
             # The arena's centre is pixel (750, 425) of a 1500 x 850 window; 25 m/s = 2500 px/s.
             np.testing.assert_allclose(obs[:2], [0.05, 0.05], atol=1e-6)
             np.testing.assert_allclose(obs[4], 0.1, atol=1e-6)
-            assert np.all(np.abs(obs) <= 0.1 + 1e-6)
+            # Inputs beyond the window's range clip: twice the speed reads the same.
+            fast = np.asarray(rules.observe(config, consts, ep, view.replace(
+                polygon_vel=jnp.array([50.0, 0.0]))))
+            np.testing.assert_allclose(fast[4], 0.1, atol=1e-6)
             # The hanging arm's first link ends 1.75 m below the base.
             np.testing.assert_allclose(obs[11], (425 + 175) / 850 / 10, atol=1e-6)
         else:
             np.testing.assert_allclose(obs[:2], [0.0, 0.0], atol=1e-6)
-        # Launch power in [0, 1] is the last input.
-        assert 0.0 <= obs[-1] <= 1.0
+            np.testing.assert_allclose(obs[4], 2.5, atol=1e-6)      # over 10 m/s, unclipped
+        # The launch's power is the last input: its speed over the speed range.
+        lo, hi = config.speed
+        power = (float(ep.launch.speed) - lo) / (hi - lo)
+        np.testing.assert_allclose(obs[-1], power / (10.0 if scaling == "program" else 1.0), atol=1e-6)
 
 
 def test_aimed_launches_reach_the_target_wall():
+    # The launches' free flights, sampled (not the closed form that chose them): each reaches
+    # the target wall's plane without touching the ceiling, the floor or the goal box first.
     scn = scene.load()
     consts = rules.make_consts(scn)
     config = rules.RulesConfig()
-    _, pool, _, _ = jax.vmap(lambda k: rules.reset_episode(config, consts, k))(
+    ep, pool, _, _ = jax.vmap(lambda k: rules.reset_episode(config, consts, k))(
         jax.random.split(jax.random.key(0), 64))
-    ep, _, _, _ = jax.vmap(lambda k: rules.reset_episode(config, consts, k))(
-        jax.random.split(jax.random.key(0), 64))
-    radius = consts.shape_radius[pool.shape]
-    ok = jax.vmap(jax.vmap(lambda fr, gc, s, v, r: rules.free_flight_hits_target(consts, fr, gc, s, v, r),
-                           in_axes=(None, None, 0, 0, 0)))(ep.fires_right, ep.goal_centre,
-                                                          pool.position, pool.velocity, radius)
-    assert float(ok.mean()) > 0.999
+    g, geo = float(consts.gravity), scn.geometry
+    radius = np.asarray(consts.shape_radius)[np.asarray(pool.shape)]              # (64, L)
+    (x0, z0), (vx, vz) = np.moveaxis(np.asarray(pool.position), -1, 0), np.moveaxis(
+        np.asarray(pool.velocity), -1, 0)
+    right = np.asarray(ep.fires_right)[:, None]
+    wall = np.where(right, geo.wall_right - radius, geo.wall_left + radius)
+    t = np.linspace(0.0, 1.0, 2000) * ((wall - x0) / vx)[..., None]             # (64, L, 2000)
+    x = x0[..., None] + vx[..., None] * t
+    z = z0[..., None] + vz[..., None] * t - 0.5 * g * t * t
+    r = radius[..., None]
+    in_arena = ((z < geo.wall_ceiling - r) & (z > geo.wall_floor + r)).all(-1)
+    goal = np.asarray(ep.goal_centre)[:, None, None, :]
+    half = np.asarray(geo.goal_half)
+    in_goal = ((np.abs(x - goal[..., 0]) < half[0] + r) & (np.abs(z - goal[..., 1]) < half[1] + r)).any(-1)
+    ok = (vx * np.where(right, 1.0, -1.0) > 0) & in_arena & ~in_goal
+    assert ok.mean() > 0.999, ok.mean()
 
 
 def test_bad_rules_config_named():
@@ -254,9 +269,24 @@ def test_arm_contacts_make_no_energy_and_nothing_leaves_the_arena():
     genomes = jnp.asarray(evaluate.random_genomes(pc, 7, 16))
     keys = jax.random.split(jax.random.key(11), 2)
     _, trace = cpu.CpuBackend(full, config).run(policy_lib.make_policy(pc), genomes, keys,
-                                                CONTACT, 900, record=True)
+                                                900, record=True)
     assert checks.escapes(full, trace["qpos"]) == 0
     speeds = checks.contact_speeds(full, trace["qpos"], trace["events"])
     assert speeds.incoming.size >= 200
     ratio = speeds.ratio(slack=1.0)
     assert ratio.max() <= BOUND_RATIO, (ratio.max(), np.sort(ratio)[-5:])
+
+
+def test_score_is_the_counts_points_or_the_nan_score():
+    counts = np.zeros((2, 3, len(rules.EVENTS)), np.int32)
+    counts[..., rules.EVENTS.index("arm_contact")] = 4
+    counts[..., rules.EVENTS.index("target_wall")] = 1
+    counts[1, 2, rules.EVENTS.index("nan")] = 1      # this episode blew up after scoring
+    for xs in (counts, jnp.asarray(counts)):
+        score = np.asarray(rules.score(xs, CONTACT))
+        assert score.dtype == (np.float64 if isinstance(xs, np.ndarray) else np.float32)
+        expected = np.full((2, 3), 10.0 * 4 - 250.0)
+        expected[1, 2] = rules.NAN_SCORE
+        np.testing.assert_array_equal(score, expected)
+        # Points have no NaN rule: pooled counts of many episodes.
+        assert float(rules.points(xs.sum(axis=(0, 1)), CONTACT)) == 6 * (10.0 * 4 - 250.0)

@@ -19,9 +19,10 @@ Mutation schedule (where each step happens, once):
     so the first children are bred with eta0 and gamma0 exactly;
   - doubling, in `tell`: the told population's mean score goes into a ring buffer, and when
     `curriculum.plateaued` says it has not risen by plateau_gain over plateau_window
-    generations, eta <- min(2 eta, 1) and gamma <- 2 gamma, and the window restarts (so the rule
-    cannot fire again before another full window). `state.boost` is 2.0 after a tell that
-    doubled, else 1.0.
+    generations, eta <- min(2 eta, eta0) and gamma <- min(2 gamma, gamma0), and the window
+    restarts (so the rule cannot fire again before another full window; a milestone switch
+    restarts it too, `milestone_switched`). `state.boost` is 2.0 after a tell that doubled,
+    else 1.0.
 After `tell`, `state.eta` and `state.gamma` are the rates the next breeding will use (log them).
 
 Operators are pure functions of one genome, lifted to the population with jax.vmap.
@@ -78,7 +79,7 @@ CROSSOVERS = {
 def get_crossover(name: str):
     """Look up a crossover by name; ValueError naming the value and the valid choices."""
     if name not in CROSSOVERS:
-        raise ValueError(f"unknown crossover {name!r}; valid choices: {tuple(CROSSOVERS)}")
+        raise ValueError(f"crossover={name!r}: choose one of {tuple(CROSSOVERS)}")
     return CROSSOVERS[name]
 
 
@@ -125,7 +126,7 @@ def normalise(x: jax.Array, mode: str = "scale") -> jax.Array:
     Non-finite genes are zeroed first (except in "none") so a NaN can never spread.
     """
     if mode not in NORMALISATIONS:
-        raise ValueError(f"unknown normalisation {mode!r}; valid choices: {NORMALISATIONS}")
+        raise ValueError(f"normalisation={mode!r}: choose one of {NORMALISATIONS}")
     if mode == "none":
         return x
     x = jnp.where(jnp.isfinite(x), x, 0.0)
@@ -227,31 +228,28 @@ class GAConfig:
     plateau_gain: float = 0.10
 
     def __post_init__(self):
+        # Each message starts "name=value:", as the run's settings name them (shaper.settings).
         if not isinstance(self.population, int) or self.population < 2:
-            raise ValueError(f"population must be an integer >= 2, got {self.population!r}")
+            raise ValueError(f"population={self.population!r}: must be an integer >= 2")
         if not isinstance(self.parents, int) or not 1 <= self.parents < self.population:
-            raise ValueError(
-                f"parents must be an integer with 1 <= parents < population "
-                f"({self.population}), got {self.parents!r}"
-            )
+            raise ValueError(f"parents={self.parents!r}: must be an integer with 1 <= parents < "
+                             f"population ({self.population})")
         get_crossover(self.crossover)
         if self.mutation not in MUTATIONS:
-            raise ValueError(f"unknown mutation {self.mutation!r}; valid choices: {MUTATIONS}")
+            raise ValueError(f"mutation={self.mutation!r}: choose one of {MUTATIONS}")
         if self.normalisation not in NORMALISATIONS:
-            raise ValueError(
-                f"unknown normalisation {self.normalisation!r}; valid choices: {NORMALISATIONS}"
-            )
+            raise ValueError(f"normalisation={self.normalisation!r}: choose one of {NORMALISATIONS}")
         for name in ("eta0", "eta_floor"):
             if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)!r}")
+                raise ValueError(f"{name}={getattr(self, name)!r}: must lie in [0, 1]")
         for name in ("eta_decay", "gamma_decay"):
             if not 0.0 < getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must lie in (0, 1], got {getattr(self, name)!r}")
+                raise ValueError(f"{name}={getattr(self, name)!r}: must lie in (0, 1]")
         for name in ("gamma0", "gamma_floor", "plateau_gain"):
             if not getattr(self, name) >= 0.0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+                raise ValueError(f"{name}={getattr(self, name)!r}: must be >= 0")
         if not isinstance(self.plateau_window, int) or self.plateau_window < 1:
-            raise ValueError(f"plateau_window must be an integer >= 1, got {self.plateau_window!r}")
+            raise ValueError(f"plateau_window={self.plateau_window!r}: must be an integer >= 1")
 
 
 @pytree.dataclass
@@ -405,6 +403,11 @@ class GA:
             best_genome=jnp.where(improved, population[top], state.best_genome),
             best_fitness=jnp.where(improved, ranked[top], state.best_fitness),
         )
+
+    def milestone_switched(self, state: GAState, switched: jax.Array) -> GAState:
+        """The state after a generation that ended a milestone where `switched` (bool scalar):
+        the next table puts scores on a new scale, so the doubling rule's window restarts."""
+        return state.replace(history_count=jnp.where(switched, 0, state.history_count))
 
     def rates(self, state: GAState) -> dict[str, jax.Array]:
         """Loggable numbers: eta, gamma (rates of the next breeding) and boost."""

@@ -5,6 +5,7 @@ Every strategy offers
     init(key, population_or_mean) -> state
     ask(key, state) -> (population (P, G), state)
     tell(population (P, G), fitness (P,), state) -> state     # fitness: HIGHER IS BETTER
+    milestone_switched(state, switched) -> state              # the scores' scale changed
     rates(state) -> dict of loggable scalars
     best(state) -> (genome (G,), fitness)                     # best ever told, higher is better
 so the training loop can swap the GA for another strategy without touching the simulator.
@@ -53,6 +54,8 @@ class Strategy(Protocol):
 
     def tell(self, population: jax.Array, fitness: jax.Array, state: Any) -> Any: ...
 
+    def milestone_switched(self, state: Any, switched: jax.Array) -> Any: ...
+
     def rates(self, state: Any) -> dict[str, jax.Array]: ...
 
     def best(self, state: Any) -> tuple[jax.Array, jax.Array]: ...
@@ -87,11 +90,11 @@ class ESConfig:
 
     def __post_init__(self):
         if not isinstance(self.population, int) or self.population < 2:
-            raise ValueError(f"population must be an integer >= 2, got {self.population!r}")
+            raise ValueError(f"population={self.population!r}: must be an integer >= 2")
         if not self.sigma > 0:
-            raise ValueError(f"sigma must be > 0, got {self.sigma!r}")
+            raise ValueError(f"sigma={self.sigma!r}: must be > 0")
         if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate!r}")
+            raise ValueError(f"learning_rate={self.learning_rate!r}: must be > 0")
 
 
 @pytree.dataclass
@@ -143,6 +146,11 @@ class EvosaxStrategy:
         )
         return state.replace(inner=inner)
 
+    def milestone_switched(self, state: ESState, switched: jax.Array) -> ESState:
+        """Unchanged: evosax's algorithms keep no plateau window to restart."""
+        del switched
+        return state
+
     def rates(self, state: ESState) -> dict[str, jax.Array]:
         """Loggable numbers: the distribution's step size `std`."""
         return {"std": jnp.asarray(state.inner.std, jnp.float32)}
@@ -193,7 +201,7 @@ def make_strategy(name: str, config: Any = None, n_genes: int = 3100) -> Strateg
         params = algorithm.default_params
     else:
         # cmaes: a full G x G covariance, eigendecomposed every ask (O(G^3): at the paper's
-        # 2,800 genes it costs seconds a generation on a CPU); sep_cmaes: its diagonal, O(G).
+        # 3,100 genes it costs seconds a generation on a CPU); sep_cmaes: its diagonal, O(G).
         cls = evosax_algorithms.CMA_ES if name == "cmaes" else evosax_algorithms.Sep_CMA_ES
         algorithm = cls(population_size=config.population, solution=solution)
         params = algorithm.default_params.replace(std_init=jnp.asarray(config.sigma, jnp.float32))

@@ -59,6 +59,7 @@ class MjxBackend:
     number of devices."""
 
     name = "mjx"
+    traceable = True
 
     def __init__(self, scene: scene_lib.Scene, config: rules.RulesConfig = rules.RulesConfig(),
                  mesh: Mesh | None = None):
@@ -146,10 +147,10 @@ class MjxBackend:
         step = both(lambda rows, d: mjx.step(self._with_shape(rows), d))
         return jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: step(rows, d), data)
 
-    def _rules_step(self, policy, record, params, table, pool, data, shape, episode):
+    def _rules_step(self, policy, record, params, pool, data, shape, episode):
         """One simulation's rules after its physics, and its next command."""
         episode, reset, events, ctrl = episode_lib.control_step(
-            self.config, self.consts, policy, params, table, episode, pool,
+            self.config, self.consts, policy, params, episode, pool,
             data.qpos, data.qvel, data.sensordata)
         trace = None
         if record:  # the same record as the cpu backend's: qpos before any relaunch
@@ -160,14 +161,13 @@ class MjxBackend:
 
     # ------------------------------------------------------------------ batched
     @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
-    def _run(self, policy, steps, record, params, keys, table):
+    def _run(self, policy, steps, record, params, keys):
         n_agents = jax.tree.leaves(params)[0].shape[0]
         if n_agents % self.mesh.size == 0:
             shard = NamedSharding(self.mesh, PartitionSpec("population"))
             params = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, shard), params)
-        table = episode_lib.per_agent_table(table, n_agents)
         # Unflatten the genomes once per call, not at every control step.
-        policy, params = episode_lib.prepared(policy, params)
+        params = jax.vmap(policy.prepare)(params)
         shared = keys.ndim == 1     # every agent meets the same episodes, else (P, E) its own
         if shared:
             starts, placement = jax.vmap(self._start)(keys)
@@ -177,7 +177,7 @@ class MjxBackend:
         # The scan over control steps holds the vmaps over agents and episodes, not the other
         # way round: JAX then batches one control step once, where a scan inside vmaps is
         # batched again at every level (it made tracing most of a warm start's wait).
-        # Agent-level values (params, table) are vmapped over P only; the launch pool of
+        # Agent-level values (params) are vmapped over P only; the launch pool of
         # shared episodes over E only.
         per_sim = lambda f, agent_args, sim_args: jax.vmap(
             jax.vmap(f, in_axes=(None,) * agent_args + (0,) + (0,) * sim_args),
@@ -190,32 +190,38 @@ class MjxBackend:
             grow = lambda x: jnp.broadcast_to(x[None], (n_agents,) + x.shape)
             episode, data, reset, shape = jax.tree.map(grow, (episode, data, reset, shape))
         ctrl, episode = first(params, pool, episode, data, reset)
-        rules_step = per_sim(functools.partial(self._rules_step, policy, record), 2, 3)
+        rules_step = per_sim(functools.partial(self._rules_step, policy, record), 1, 3)
 
         def control_step(carry, _):
             data, shape, episode, ctrl = carry
             data = self._physics(shape, data.replace(ctrl=ctrl))
-            return rules_step(params, table, pool, data, shape, episode)
+            return rules_step(params, pool, data, shape, episode)
 
         (_, _, episode, _), trace = jax.lax.scan(control_step, (data, shape, episode, ctrl), None,
                                                  length=steps)
         trace = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 2), trace)   # (T, P, E) -> (P, E, T)
         return episode, trace, placement
 
-    def run(self, policy, params, keys, table, steps: int, record: bool = False):
+    @functools.partial(jax.jit, static_argnums=(0, 1, 4))
+    def episodes(self, policy, params, keys, steps: int):
+        """Event counts (P, E, n_events) of E episodes for each of the P agents in `params`
+        (see `run`). Jitted, and traceable: a generation calls it inside its own program."""
+        episode_lib.check_keys(keys, jax.tree.leaves(params)[0].shape[0])
+        episode, _, _ = self._run(policy, int(steps), False, params, keys)
+        return episode.counts
+
+    def run(self, policy, params, keys, steps: int, record: bool = False):
         """Run E episodes for each of the P agents in `params` (a pytree with a leading P axis).
         keys (E,): every agent meets the same launches; keys (P, E): each agent its own (the
-        runs of a sweep batched into one call). table: one score table (n_events,) or one per
-        agent (P, n_events).
+        runs of a sweep batched into one call).
 
-        Returns a Result with (P, E) scores, and with `record` also a trace, a dict of numpy
+        Returns a Result with (P, E, n_events) counts, and with `record` also a trace, a dict of numpy
         arrays: qpos (P, E, T, nq) after each control step's physics (before any relaunch),
         events (P, E, T, len(EVENTS)), shape and aim (P, E, T) of the flight in play, and
         placement (rules.Placement of the (E,) or (P, E) episodes)."""
         episode_lib.check_keys(keys, jax.tree.leaves(params)[0].shape[0])
-        episode, trace, placement = self._run(policy, int(steps), bool(record), params, keys,
-                                              jnp.asarray(table, jnp.float32))
-        result = episode_lib.Result(score=episode.score, counts=episode.counts)
+        episode, trace, placement = self._run(policy, int(steps), bool(record), params, keys)
+        result = episode_lib.Result(counts=episode.counts)
         if not record:
             return result
         trace = jax.tree.map(np.asarray, trace)
