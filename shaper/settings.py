@@ -220,6 +220,16 @@ PRESETS = {
     "gpu": dict(population=1024, parents=64, generations=200, episode_steps=7200,
                 episodes_per_agent=4, curriculum="schedule", schedule=(80, 80, 40), window=20,
                 **GENTLE_MUTATION),
+    # What defends, learned from scratch on a small CPU (RESULTS.md section 2c): OpenAI-ES on a
+    # tanh network that sees every flight from the left, inputs in [-1, 1], the 'defend' table.
+    "defend": dict(population=64, parents=8, generations=150, episode_steps=600,
+                   episodes_per_agent=8, curriculum="single", single_table="defend",
+                   strategy="openes", sigma=0.1, learning_rate=0.05,
+                   observation="sincos_intercept", frame="cannon", obs_scaling="metric",
+                   activation="tanh", hidden=(32,), biases=True,
+                   # Unused by OpenAI-ES and one table; as the cpu preset's, so that this preset
+                   # is the run section 2c measured, setting for setting.
+                   window=50, schedule=(250, 250, 100), **GENTLE_MUTATION),
 }
 
 

@@ -442,5 +442,5 @@ def test_settings_by_dotted_name_and_help_shows_the_defaults_used():
         ["--preset", "paper", "--set", "strategy.mutation=swap", "--set", "rules.count_per_step=true"]))
     assert config.mutation == "swap" and config.count_per_step and config.population == 16
     shown = _evolve("--help").stdout
-    assert "(default: presets paper 16, cpu 32, gpu 1024)" in " ".join(shown.split())
+    assert "(default: presets paper 16, cpu 32, gpu 1024, defend 64)" in " ".join(shown.split())
     assert "None" not in shown
