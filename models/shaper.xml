@@ -184,9 +184,8 @@
   <!-- Contact sensors, one per object: 1 while the polygon touches it. Each names only the object,
        so it matches a contact with any geom; every pair that can collide has a polygon shape in it
        (contype/conaffinity; tests/test_scene.py checks), so whichever shape is in play, it is the
-       one seen. (MJX matches contact sensors by geom, not by body.) Eight sensors, not one per
-       shape and object: C MuJoCo evaluates every sensor at every physics step. The goal box's
-       sides score nothing (its region does), so they have none. -->
+       one seen. (MJX matches contact sensors by geom, not by body.) One sensor per object, not one
+       per shape and object: C MuJoCo evaluates every sensor at every physics step. -->
   <sensor>
     <contact name="touch_left_wall" data="found" num="1" geom1="left_wall"/>
     <contact name="touch_right_wall" data="found" num="1" geom1="right_wall"/>
@@ -196,6 +195,11 @@
     <contact name="touch_link1" data="found" num="1" geom1="link1"/>
     <contact name="touch_link2" data="found" num="1" geom1="link2"/>
     <contact name="touch_link3" data="found" num="1" geom1="link3"/>
+    <!-- The goal box's sides score only under the original program's rules (rules.RulesConfig
+         goal="sides"); by default the goal region scores. -->
+    <contact name="touch_goal_top" data="found" num="1" geom1="goal_top"/>
+    <contact name="touch_goal_bottom" data="found" num="1" geom1="goal_bottom"/>
+    <contact name="touch_goal_back" data="found" num="1" geom1="goal_back"/>
   </sensor>
 
   <keyframe>

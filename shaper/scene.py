@@ -19,7 +19,8 @@ CONTROL_DT = 1.0 / CONTROL_HZ
 
 SHAPES = ("arrow", "triangle", "square", "pentagon", "quad")   # the polygon's meshes
 # What a polygon can touch, in the order of the contact sensors (touch_<object>).
-OBJECTS = ("left_wall", "right_wall", "ceiling", "floor", "cannon", "link1", "link2", "link3")
+OBJECTS = ("left_wall", "right_wall", "ceiling", "floor", "cannon", "link1", "link2", "link3",
+           "goal_top", "goal_bottom", "goal_back")
 LINKS = ("link1", "link2", "link3")
 ARM_JOINTS = ("shoulder", "elbow", "wrist")
 POLYGON_JOINTS = ("polygon_x", "polygon_z", "polygon_angle")
@@ -38,9 +39,23 @@ SHAPE_DOF_FIELDS = ("dof_length",)      # of the polygon's hinge
 MAX_JOINT_RATE = 20.0
 
 
+def _check_shapes(shapes) -> tuple:
+    shapes = tuple(shapes)
+    unknown = [s for s in shapes if s not in SHAPES]
+    if unknown or not shapes:
+        raise ValueError(f"shapes={shapes!r}: choose one or more of {SHAPES}")
+    return shapes
+
+
+# The original program's arrow, turned by its drag (Physics.drag): its moment of inertia about
+# its body's origin per unit of mass, 118 px^2 (pymunk's moment_for_poly of the vertices
+# (-30, 0), (0, 3), (10, 0), (0, -3)), in m^2. The scene's polygon has 0.0005 / 0.12 = 0.0042.
+ORIGINAL_ARROW_MOMENT = 0.0118
+
+
 @dataclasses.dataclass(frozen=True)
 class Physics:
-    """Physics settings. `substeps` physics steps make one 1/120 s control step."""
+    """Physics and scene settings. `substeps` physics steps make one 1/120 s control step."""
 
     substeps: int = 2
     gravity: float = 5.0          # m/s^2 downwards; the original's 500 px/s^2. The paper: 10.
@@ -50,6 +65,17 @@ class Physics:
     # more than 1 point from 8 and 8 (BENCHMARKS.md), at 1.6x the MJX step rate.
     solver_iterations: int = 4
     ls_iterations: int = 4
+    # The original program's drag on a flying polygon, once per control step (its frame, 1/120
+    # s): an impulse of (1 - |d|) x speed^2 x drag x mass against the flight, at the point
+    # `drag_tail` behind the centre along the polygon's heading (its local +x: the arrow's
+    # nose), d the cosine between flight and heading; then the spin is scaled by `spin_kept`.
+    # The rules compute it (rules.drag_kick) and every backend adds it to the polygon's
+    # velocity. The original's 0.0002 per px is 0.02 per m; 0: no drag (the default).
+    drag: float = 0.0                       # 1/m
+    drag_tail: float = 0.5                  # m: the original's 50 px
+    drag_moment: float = ORIGINAL_ARROW_MOMENT   # m^2 per kg: what the tail impulse turns
+    spin_kept: float = 1.0                  # share of the polygon's spin kept each control step (original 0.5)
+    shapes: tuple = SHAPES                  # the polygon shapes launches draw from
 
     def __post_init__(self):
         if int(self.substeps) < 1:
@@ -59,6 +85,14 @@ class Physics:
                              "rad/s (faster arms break the physics)")
         if not self.gravity >= 0:
             raise ValueError(f"gravity={self.gravity!r}: give the magnitude, >= 0 m/s^2")
+        if not self.drag >= 0:
+            raise ValueError(f"drag={self.drag!r}: must be >= 0 per m (0: none)")
+        if not (self.drag_tail >= 0 and self.drag_moment > 0):
+            raise ValueError(f"drag_tail={self.drag_tail!r}, drag_moment={self.drag_moment!r}: "
+                             "need >= 0 m and > 0 m^2")
+        if not 0 < self.spin_kept <= 1:
+            raise ValueError(f"spin_kept={self.spin_kept!r}: must be in (0, 1] (1: no spin damping)")
+        object.__setattr__(self, "shapes", _check_shapes(self.shapes))
 
     @property
     def timestep(self) -> float:
@@ -155,14 +189,6 @@ def load_spec(physics: Physics = Physics(), path: str | pathlib.Path = MODEL_PAT
     return spec
 
 
-def _check_shapes(shapes) -> tuple:
-    shapes = tuple(shapes)
-    unknown = [s for s in shapes if s not in SHAPES]
-    if unknown or not shapes:
-        raise ValueError(f"shapes={shapes!r}: choose one or more of {SHAPES}")
-    return shapes
-
-
 def load_model(physics: Physics = Physics(), shape: str = SHAPES[0],
                path: str | pathlib.Path = MODEL_PATH) -> mujoco.MjModel:
     """Compile the scene with `physics` applied and `shape`'s mesh on the polygon."""
@@ -172,10 +198,13 @@ def load_model(physics: Physics = Physics(), shape: str = SHAPES[0],
     return spec.compile()
 
 
-def load(physics: Physics = Physics(), shapes=SHAPES) -> Scene:
+def load(physics: Physics = Physics(), shapes=None) -> Scene:
     """Load the scene and look up what the rules and backends need. `shapes`: the polygon
-    shapes launches draw from (all five by default; fewer for speed studies)."""
-    shapes = _check_shapes(shapes)
+    shapes launches draw from (default: physics.shapes, all five unless set; fewer for speed
+    studies); the scene's physics then names them."""
+    if shapes is not None:
+        physics = dataclasses.replace(physics, shapes=shapes)
+    shapes = physics.shapes
     shape_models = tuple(load_model(physics, s) for s in shapes)
     model = shape_models[0]
 
