@@ -28,6 +28,10 @@ EVENTS = ("arm_contact", "target_wall", "safe_wall", "neutral_wall", "goal_box",
           "timeout", "nan", "launches")
 # The ways a flight can end; each completed flight ends in exactly one of them.
 OUTCOMES = ("target_wall", "safe_wall", "neutral_wall", "goal_box", "cannon", "timeout")
+# Outcomes that may instead score at every strong hit and let the flight go on (the original
+# program's safe wall and cannon): RulesConfig.continuing.
+CONTINUABLE = ("safe_wall", "cannon")
+GOAL_RULES = ("region", "sides")
 
 # Milestone score tables: points per event. -250 target wall and +250 cannon hold throughout.
 TABLES = {
@@ -83,6 +87,23 @@ ARENA_HALF = (7.5, 4.25)  # m: the window's half width and half height
 # (750, 425), y down; its inputs are then clipped to [-1, 1] and divided by PROGRAM_SHRINK.
 _WINDOW_PX, _CENTRE_PX, _PX_PER_M = (1500.0, 850.0), (750.0, 425.0), 100.0
 PROGRAM_SHRINK = 10.0
+# The original's contact threshold: a collision impulse over 300 (pymunk units, mass x px/s)
+# on its arrow of mass 12 (density 0.1 x 120 px^2).
+ORIGINAL_HIT_IMPULSE = 300.0
+ORIGINAL_ARROW_MASS = 12.0
+
+
+def impulse_dv(impulse: float = ORIGINAL_HIT_IMPULSE, mass: float = ORIGINAL_ARROW_MASS) -> float:
+    """The original's collision impulse (pymunk units: mass x px/s) on a polygon of `mass`
+    (its units) as the velocity change it makes, in m/s: impulse / mass / 100 px per m. An
+    impulse of 300 on the arrow (mass 12) changes its velocity by 25 px/s = 0.25 m/s. A change
+    of velocity is the same on our polygon (0.12 kg: 0.03 N s), whatever its mass."""
+    return impulse / mass / _PX_PER_M
+
+
+def original_pixel(x_px: float, y_px: float) -> tuple:
+    """World (x, z) in metres of a pixel of the original's window (y down, centre (750, 425))."""
+    return (x_px - _CENTRE_PX[0]) / _PX_PER_M, (_CENTRE_PX[1] - y_px) / _PX_PER_M
 
 
 def observation_names(config: "RulesConfig") -> tuple:
@@ -110,13 +131,25 @@ class RulesConfig:
     elevation_left: tuple = (-20.0, 40.0)
     speed: tuple = (7500.0 / 1200.0, 12500.0 / 1200.0)  # impulse / mass, px/s -> m/s
     aim_at_target: bool = True                 # keep only launches whose free flight hits the target wall
+    # Elevations uniform over the whole degrees of the range, ends included (the original's
+    # randint), not over the reals.
+    whole_degrees: bool = False
     launch_tries: int = 32
     # Launches drawn per episode up front; flight n takes launch n (mod the pool), so every agent
     # meets the same sequence of launches whatever its earlier flights did.
     launch_pool: int = 256
-    flight_timeout: float = 10.0               # s
-    contact_dv: float = 0.25                   # m/s change of velocity: the original's 300 impulse / 12 mass
+    flight_timeout: float = 10.0               # s; 0: none (the original's: only a wall or the goal box ends a flight)
+    # A contact counts when the polygon's velocity changed by more than this beyond gravity in
+    # one control step: impulse_dv() of the original's threshold, 300 on mass 12.
+    contact_dv: float = 0.25                   # m/s
     count_per_step: bool = False               # the original counted arm contact every step
+    # Outcomes of CONTINUABLE that score at every control step with a strong hit and do not end
+    # the flight (the original: both). The default: each ends the flight, scored once.
+    continuing: tuple = ()
+    # "region": the goal box scores when the polygon's centre is inside its region. "sides":
+    # when the polygon hits one of its three sides (a strong hit, from outside as well: the
+    # original's). Either ends the flight.
+    goal: str = "region"
     obs_scaling: str = "program"               # "program" (pixels, y down, clip, /10) or "metric"
     # "sincos" (the default of new runs): the original's inputs with angles as sine and
     # cosine, 32; "paper": the original's 28; "intercept" adds 5 predictions to "paper"
@@ -134,12 +167,29 @@ class RulesConfig:
             raise ValueError(f"launch_pool={self.launch_pool!r}: must be >= 1")
         if self.launch_tries < 1:
             raise ValueError(f"launch_tries={self.launch_tries!r}: must be >= 1")
-        if not self.flight_timeout > 0:
-            raise ValueError(f"flight_timeout={self.flight_timeout!r}: must be > 0 s")
+        if not self.flight_timeout >= 0:
+            raise ValueError(f"flight_timeout={self.flight_timeout!r}: must be >= 0 s (0: none)")
+        if not self.contact_dv > 0:
+            raise ValueError(f"contact_dv={self.contact_dv!r}: must be > 0 m/s")
+        object.__setattr__(self, "continuing", tuple(self.continuing))
+        bad = [e for e in self.continuing if e not in CONTINUABLE]
+        if bad or len(set(self.continuing)) != len(self.continuing):
+            raise ValueError(f"continuing={self.continuing!r}: each at most once, of {CONTINUABLE}")
+        if self.goal not in GOAL_RULES:
+            raise ValueError(f"goal={self.goal!r}: choose one of {GOAL_RULES}")
 
     @property
-    def timeout_steps(self) -> int:
+    def timeout_steps(self) -> int | None:
+        """Control steps of the flight time-out; None: no time-out."""
+        if not self.flight_timeout:
+            return None
         return int(round(self.flight_timeout * scene_lib.CONTROL_HZ))
+
+    @property
+    def flight_ends(self) -> tuple:
+        """The OUTCOMES that end a flight under these rules, in OUTCOMES' order."""
+        return tuple(o for o in OUTCOMES if o not in self.continuing
+                     and (o != "timeout" or self.timeout_steps is not None))
 
 
 @pytree.dataclass
@@ -160,12 +210,19 @@ class Consts:
     link_lengths: jax.Array     # (3,)
     gravity: jax.Array
     control_dt: jax.Array
+    # The physics' drag on the polygon (scene.Physics; static: 0 leaves it out of the program).
+    drag: float = dataclasses.field(default=0.0, metadata=dict(static=True))
+    drag_tail: float = dataclasses.field(default=0.5, metadata=dict(static=True))
+    drag_moment: float = dataclasses.field(default=1.0, metadata=dict(static=True))
+    spin_kept: float = dataclasses.field(default=1.0, metadata=dict(static=True))
 
 
 def make_consts(scene: scene_lib.Scene) -> Consts:
-    g, ids = scene.geometry, scene.ids
+    g, ids, physics = scene.geometry, scene.ids, scene.physics
     f32 = lambda x: jnp.asarray(x, jnp.float32)
     return Consts(
+        drag=float(physics.drag), drag_tail=float(physics.drag_tail),
+        drag_moment=float(physics.drag_moment), spin_kept=float(physics.spin_kept),
         polygon_origin=f32(g.polygon_origin), polygon_qpos=jnp.asarray(ids.polygon_qpos),
         polygon_dof=jnp.asarray(ids.polygon_dof), arm_qpos=jnp.asarray(ids.arm_qpos),
         arm_dof=jnp.asarray(ids.arm_dof), touch=jnp.asarray(ids.touch_sensors),
@@ -235,6 +292,8 @@ class Reset:
     shape: jax.Array           # int: the shape of the new launch (the polygon's mesh)
     cannon_quat: jax.Array     # (4,) mocap_quat that aims the barrel
     revive: jax.Array          # bool: also zero the arm (after a blow-up)
+    kick: jax.Array            # bool: add `polygon_dqvel` to the polygon's velocity (its drag)
+    polygon_dqvel: jax.Array   # (3,) velocity change: slide x, slide z, angle
 
 
 @pytree.dataclass
@@ -248,9 +307,14 @@ class Placement:
 
 # ----------------------------------------------------------------------------- launches
 
-def _elevation_range(config: RulesConfig, fires_right):
+def _elevation_degrees(config: RulesConfig, fires_right):
     lo = jnp.where(fires_right, config.elevation_right[0], config.elevation_left[0])
     hi = jnp.where(fires_right, config.elevation_right[1], config.elevation_left[1])
+    return lo, hi
+
+
+def _elevation_range(config: RulesConfig, fires_right):
+    lo, hi = _elevation_degrees(config, fires_right)
     return jnp.deg2rad(lo), jnp.deg2rad(hi)
 
 
@@ -297,16 +361,23 @@ def free_flight_hits_target(consts: Consts, fires_right, goal_centre, start, vel
 
 
 def draw_launch(config: RulesConfig, consts: Consts, key, fires_right, cannon_pos, goal_centre):
-    """Draw one launch: shape, angle and speed from the original's ranges; with
-    `config.aim_at_target`, the first of `launch_tries` candidates whose free flight reaches
-    the target wall (a 10-degree shot at top speed if none does)."""
+    """Draw one launch: shape, angle and speed from the original's ranges (the elevation in
+    whole degrees with `config.whole_degrees`); with `config.aim_at_target`, the first of
+    `launch_tries` candidates whose free flight reaches the target wall (a 10-degree shot at
+    top speed if none does), else the first candidate as drawn."""
     n_shapes = consts.shape_radius.shape[0]
     k_shape, k_elev, k_speed = jax.random.split(key, 3)
     shape = jax.random.randint(k_shape, (), 0, n_shapes)
     radius = consts.shape_radius[shape]
     lo, hi = _elevation_range(config, fires_right)
     n = config.launch_tries
-    elevation = jax.random.uniform(k_elev, (n,), minval=lo, maxval=hi)
+    if config.whole_degrees:
+        lo_deg, hi_deg = _elevation_degrees(config, fires_right)
+        degrees = jax.random.randint(k_elev, (n,), jnp.ceil(lo_deg).astype(jnp.int32),
+                                     jnp.floor(hi_deg).astype(jnp.int32) + 1)
+        elevation = jnp.deg2rad(degrees.astype(jnp.float32))
+    else:
+        elevation = jax.random.uniform(k_elev, (n,), minval=lo, maxval=hi)
     speed = jax.random.uniform(k_speed, (n,), minval=config.speed[0], maxval=config.speed[1])
     if config.aim_at_target:
         elevation = jnp.append(elevation, jnp.deg2rad(10.0))
@@ -336,12 +407,14 @@ def aim_quat(angle):
     return jnp.stack([jnp.cos(angle / 2), 0.0, -jnp.sin(angle / 2), 0.0])
 
 
-def launch_reset(consts: Consts, launch: Launch, relaunch, revive=False) -> Reset:
+def launch_reset(consts: Consts, launch: Launch, relaunch, revive=False, kick=False,
+                 dqvel=None) -> Reset:
     qpos = jnp.concatenate([launch.position - consts.polygon_origin, launch.angle[None]])
     qvel = jnp.concatenate([launch.velocity, jnp.zeros(1)])
+    dqvel = jnp.zeros(3, jnp.float32) if dqvel is None else dqvel
     return Reset(relaunch=jnp.asarray(relaunch), polygon_qpos=qpos, polygon_qvel=qvel,
                  shape=launch.shape, cannon_quat=aim_quat(launch.angle),
-                 revive=jnp.asarray(revive))
+                 revive=jnp.asarray(revive), kick=jnp.asarray(kick), polygon_dqvel=dqvel)
 
 
 def reset_episode(config: RulesConfig, consts: Consts, key):
@@ -391,11 +464,15 @@ def with_reset(view: View, reset: Reset, consts: Consts) -> View:
     """The view after a backend applied `reset` (the polygon's new launch, a revived arm)."""
     pick = lambda new, old: jnp.where(reset.relaunch, new, old)
     zero_arm = lambda x: jnp.where(reset.revive, jnp.zeros_like(x), x)
+    vel, angvel = view.polygon_vel, view.polygon_angvel
+    if consts.drag or consts.spin_kept != 1:   # static: no kick, nothing in the program
+        vel = jnp.where(reset.kick, vel + reset.polygon_dqvel[:2], vel)
+        angvel = jnp.where(reset.kick, angvel + reset.polygon_dqvel[2], angvel)
     return view.replace(
         polygon_pos=pick(consts.polygon_origin + reset.polygon_qpos[:2], view.polygon_pos),
         polygon_angle=pick(reset.polygon_qpos[2], view.polygon_angle),
-        polygon_vel=pick(reset.polygon_qvel[:2], view.polygon_vel),
-        polygon_angvel=pick(reset.polygon_qvel[2], view.polygon_angvel),
+        polygon_vel=pick(reset.polygon_qvel[:2], vel),
+        polygon_angvel=pick(reset.polygon_qvel[2], angvel),
         joint_angle=zero_arm(view.joint_angle), joint_vel=zero_arm(view.joint_vel),
         touching=view.touching & ~reset.relaunch)
 
@@ -453,7 +530,9 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
     if config.observation == "intercept":
         approaching, t, z = crossing(consts, view, base=starts[0])
         toward = interception_angle(consts, view, base=starts[0])
-        age = episode.flight_steps * consts.control_dt / config.flight_timeout
+        # The flight's age over its time-out (over the default's 10 s where there is none).
+        age = episode.flight_steps * consts.control_dt / (config.flight_timeout
+                                                          or RulesConfig.flight_timeout)
         parts.append(jnp.stack([approaching.astype(jnp.float32),
                                 jnp.where(approaching, jnp.minimum(t / INTERCEPT_HORIZON, 1.0), 1.0),
                                 jnp.clip(z / ARENA_HALF[1], -1.0, 1.0), turn(toward),
@@ -484,6 +563,26 @@ def input_link_angles(config: RulesConfig, obs_of):
     for link in (1, 2, 3):
         (x0, z0), (x1, z1) = point(link, "start"), point(link, "end")
         angles.append(jnp.arctan2(x1 - x0, -(z1 - z0)))
+    return jnp.stack(angles)
+
+
+def input_world_angles(config: RulesConfig, obs_of):
+    """World angles (3,) of the links, in the rules' convention (0 hanging down,
+    counter-clockwise positive), from their observed angle inputs; `obs_of(name)` reads one.
+    Under "program" scaling the "paper" inputs give each angle exactly while it is within one
+    turn (|angle| <= 2 pi, where they clip), as the original's controller read them (unwrapped);
+    "metric" and the sine and cosine inputs give it wrapped into (-pi, pi]."""
+    names = observation_names(config)
+    program = config.obs_scaling == "program"
+    angles = []
+    for link in (1, 2, 3):
+        if f"link{link}_angle" in names:
+            x = obs_of(f"link{link}_angle")
+            angle = -x * PROGRAM_SHRINK * 2 * math.pi if program else x * math.pi
+        else:
+            heading = jnp.arctan2(obs_of(f"link{link}_angle_sin"), obs_of(f"link{link}_angle_cos"))
+            angle = -heading if program else heading
+        angles.append(angle)
     return jnp.stack(angles)
 
 
@@ -521,7 +620,10 @@ def detect_events(config: RulesConfig, consts: Consts, episode: Episode, view: V
     A contact event needs the polygon touching the object (a contact sensor) while its
     velocity changed by more than `contact_dv` beyond gravity in this step (grazing and
     resting do not count). Arm contact counts once when a contact starts, or every step with
-    `count_per_step`. The goal box counts when the polygon's centre is inside its region."""
+    `count_per_step`. The goal box counts when the polygon's centre is inside its region, or
+    with goal="sides" at a hit on one of its sides. Each outcome ends the flight (the first
+    in order of precedence, if several), except those in `continuing`, which count at every
+    step with a hit and let it go on."""
     touch = view.touching
     expected = episode.prev_vel - jnp.array([0.0, consts.gravity * consts.control_dt])
     strong = jnp.linalg.norm(view.polygon_vel - expected) > config.contact_dv
@@ -540,17 +642,27 @@ def detect_events(config: RulesConfig, consts: Consts, episode: Episode, view: V
     safe = jnp.where(episode.fires_right, left, right)
     neutral = hit[_O["ceiling"]] | hit[_O["floor"]]
     cannon = hit[_O["cannon"]]
-    inside = jnp.abs(view.polygon_pos - episode.goal_centre) < consts.goal_half
-    goal = inside.all()
-    timeout = episode.flight_steps + 1 >= config.timeout_steps
+    if config.goal == "sides":
+        goal = hit[_O["goal_top"]] | hit[_O["goal_bottom"]] | hit[_O["goal_back"]]
+    else:
+        inside = jnp.abs(view.polygon_pos - episode.goal_centre) < consts.goal_half
+        goal = inside.all()
+    if config.timeout_steps is None:
+        timeout = jnp.bool_(False)
+    else:
+        timeout = episode.flight_steps + 1 >= config.timeout_steps
     nan = ~view.finite
 
-    # One outcome per flight, in this order of precedence.
-    outcome = jnp.stack([nan, goal, cannon, target, safe, neutral, timeout])
+    # One outcome per flight, in this order of precedence; the continuing ones fire on their own.
+    happened = {"nan": nan, "goal_box": goal, "cannon": cannon, "target_wall": target,
+                "safe_wall": safe, "neutral_wall": neutral, "timeout": timeout}
+    ending = [name for name in happened if name not in config.continuing]
+    outcome = jnp.stack([happened[name] for name in ending])
     first = jnp.argmax(outcome)
     ended = outcome.any()
-    fired = {name: ended & (first == i) for i, name in enumerate(
-        ("nan", "goal_box", "cannon", "target_wall", "safe_wall", "neutral_wall", "timeout"))}
+    fired = {name: ended & (first == i) for i, name in enumerate(ending)}
+    for name in config.continuing:
+        fired[name] = happened[name] & ~nan
     fired["arm_contact"] = arm_event & ~nan
     fired["launches"] = jnp.bool_(False)   # advance() counts the relaunch
     # One stack in EVENTS order (one fused op, where a chain of .at[].set was one op each).
@@ -558,9 +670,32 @@ def detect_events(config: RulesConfig, consts: Consts, episode: Episode, view: V
     return events, latched & ~ended, ended
 
 
+def drag_kick(consts: Consts, view: View):
+    """The original program's drag on the flying polygon for one control step (its frame), as
+    the change of the polygon's velocity, (3,): slide x, slide z, angle.
+
+    An impulse J = (1 - |d|) x speed^2 x drag x mass against the flight direction f, d = f .
+    heading (the polygon's local +x, at its angle), applied at the tail, `drag_tail` behind the
+    centre along the heading: the velocity changes by J / mass, the spin by (tail x J) over
+    the moment `drag_moment` x mass (the original arrow's, so it turns as fast as that arrow
+    did), which turns the nose into the flight. Then the spin is scaled by `spin_kept` (the
+    original halved it every frame). Zero at rest."""
+    vel, spin = view.polygon_vel, view.polygon_angvel
+    speed = jnp.linalg.norm(vel)
+    flight = vel / jnp.maximum(speed, 1e-9)
+    heading = jnp.stack([jnp.cos(view.polygon_angle), jnp.sin(view.polygon_angle)])
+    along = jnp.dot(flight, heading)
+    dv = -(1.0 - jnp.abs(along)) * speed * speed * consts.drag * flight    # J / mass
+    tail = -consts.drag_tail * heading
+    dspin = (tail[0] * dv[1] - tail[1] * dv[0]) / consts.drag_moment       # counter-clockwise
+    new_spin = consts.spin_kept * (spin + dspin)
+    return jnp.concatenate([dv, (new_spin - spin)[None]]).astype(jnp.float32)
+
+
 def advance(config: RulesConfig, consts: Consts, table, episode: Episode, view: View, pool: Launch):
     """Apply one control step's events to the episode and launch the next polygon of `pool`
-    if the flight ended. `table`: (len(EVENTS),) points per event.
+    if the flight ended; otherwise, where the physics has drag (consts.drag, spin_kept), kick
+    the flying polygon (drag_kick). `table`: (len(EVENTS),) points per event.
 
     Returns (episode, reset, events)."""
     view = view.replace(finite=view.finite & episode.command_ok)
@@ -574,13 +709,19 @@ def advance(config: RulesConfig, consts: Consts, table, episode: Episode, view: 
     events = events + jnp.asarray(_LAUNCHES_ONE_HOT) * relaunched.astype(jnp.int32)
     score = jnp.where(alive, episode.score + jnp.dot(events.astype(jnp.float32), table), NAN_SCORE)
     launch = jax.tree.map(lambda new, old: jnp.where(relaunch, new, old), new_launch, episode.launch)
+    vel, kick, dqvel = view.polygon_vel, False, None
+    if consts.drag or consts.spin_kept != 1:   # static: without drag, none of this is traced
+        kick = ~relaunch
+        dqvel = jnp.where(kick, drag_kick(consts, view), 0.0)
+        # The physics starts the next step from the kicked velocity: a hit is a change beyond it.
+        vel = vel + dqvel[:2]
     episode = episode.replace(
         launch=launch, flight=flight,
         flight_steps=jnp.where(relaunch, 0, episode.flight_steps + 1),
-        prev_vel=jnp.where(relaunch, new_launch.velocity, view.polygon_vel),
+        prev_vel=jnp.where(relaunch, new_launch.velocity, vel),
         arm_latched=latched & ~relaunch,
         counts=episode.counts + events,
         score=score, alive=alive)
-    reset = launch_reset(consts, new_launch, relaunch, revive=~alive)
+    reset = launch_reset(consts, new_launch, relaunch, revive=~alive, kick=kick, dqvel=dqvel)
     return episode, reset, events
 

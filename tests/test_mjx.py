@@ -3,6 +3,8 @@
 MJX compiles the scene's episode in about a minute on a 2-core CPU: two compiled programs
 serve every test here (the one-shape scene halves the compile)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -143,3 +145,35 @@ def test_each_shape_collides_as_its_own_model():
                 np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
             touching += int((a.dist < 0).any())
         assert touching >= 3, full.shapes[s]
+
+
+def test_original_rules_and_drag_agree_on_both():
+    """--preset original's rules (fixed cannon, raw whole-degree launches, hits that go on,
+    goal box sides, no time-out) and its drag, which the rules write into each backend's
+    physics as a velocity change: both backends fly the same until the first contact, and
+    their events, the continuing hits included, agree step by step while the arm is untouched."""
+    from shaper import run
+    original = run.RunConfig(**run.PRESETS["original"])
+    scn = scene.load(original.physics())
+    config = original.rules_config()
+    keys = jax.random.split(jax.random.key(4), 3)   # the second flies twice to the floor first
+    table = rules.table_weights("all")
+    rc, tc = cpu.CpuBackend(scn, config).run(still, jnp.zeros((1, 1)), keys, table, STEPS,
+                                             record=True)
+    rm, tm = sim_mjx.MjxBackend(scn, config).run(still, jnp.zeros((1, 1)), keys, table, STEPS,
+                                                 record=True)
+    fired = 0
+    for ep in range(3):
+        ec, em = tc["events"][0, ep], tm["events"][0, ep]
+        t = min(first_contact(ec), first_contact(em))
+        np.testing.assert_array_equal(ec[:t], em[:t])
+        fired += ec[:t, :rules.EVENTS.index("launches")].sum()
+        first = np.flatnonzero(ec[:, :rules.EVENTS.index("launches")].sum(-1))
+        u = first[0] if len(first) else STEPS
+        diff = np.abs(tc["qpos"][0, ep, :u] - tm["qpos"][0, ep, :u]).max()
+        assert diff < 1e-3, (ep, u, diff)
+    assert fired >= 2
+    # The drag acted, well beyond that agreement: without it the same flight goes elsewhere.
+    plain = scene.load(dataclasses.replace(original.physics(), drag=0.0, spin_kept=1.0))
+    _, tp = cpu.CpuBackend(plain, config).run(still, jnp.zeros((1, 1)), keys, table, 45, record=True)
+    assert np.abs(tp["qpos"][0, 0, 35:45] - tc["qpos"][0, 0, 35:45]).max() > 1e-2

@@ -67,6 +67,22 @@ def test_native_loop_gives_the_batch_loops_episodes_bitwise():
 
 
 @needs_native
+def test_native_loop_gives_the_batch_loops_episodes_under_the_originals_rules():
+    # --preset original: its drag (a velocity change the rules write back every step), hits
+    # that go on, goal box sides, no time-out, the world-angle controller of random networks.
+    from shaper import run
+    original = run.RunConfig(**run.PRESETS["original"])
+    pc = original.policy_config()
+    params = policy_lib.init_population(pc, jax.random.key(3), 3)
+    keys = jax.random.split(jax.random.key(5), 2)
+    runs = both(scene.load(original.physics()), original.rules_config(),
+                policy_lib.make_policy(pc), params, keys, 900, table=rules.table_weights("all"))
+    assert_same(runs["batch"], runs["native"])
+    c = outcomes(runs["native"][0])
+    assert c["launches"] >= 10 and c["arm_contact"] >= 1 and c["timeout"] == 0
+
+
+@needs_native
 def test_native_loop_with_each_agents_own_keys_and_tables():
     policy, params = agents(3, seed=2)
     keys = jax.random.split(jax.random.key(3), 6).reshape(3, 2)

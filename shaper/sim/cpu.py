@@ -42,7 +42,8 @@ LOOPS = ("auto", "native", "batch")
 
 # Layout of the packed per-step output of one simulation.
 _OUT = {"ctrl": 3, "relaunch": 1, "revive": 1, "polygon_qpos": 3, "polygon_qvel": 3,
-        "cannon_quat": 4, "shape": 1, "aim": 1, "events": len(rules.EVENTS)}
+        "cannon_quat": 4, "shape": 1, "kick": 1, "polygon_dqvel": 3, "aim": 1,
+        "events": len(rules.EVENTS)}
 _SLICES, _at = {}, 0
 for _name, _size in _OUT.items():
     _SLICES[_name] = slice(_at, _at + _size)
@@ -146,8 +147,7 @@ class CpuBackend:
         """One native stepper per simulation count, made once and reused across generations."""
         if nsim not in self._steppers:
             ids = self.scene.ids
-            layout = [_SLICES[k].start for k in ("ctrl", "relaunch", "revive", "polygon_qpos",
-                                                 "polygon_qvel", "cannon_quat", "shape")] + [OUT_WIDTH]
+            layout = [_SLICES[k].start for k in native.LAYOUT] + [OUT_WIDTH]
             ids_ = [*ids.polygon_qpos, *ids.polygon_dof, ids.cannon_mocap]
             self._steppers[nsim] = native.Stepper(self._native_models, nsim, self.threads,
                                                   self.scene.physics.substeps, layout, ids_)
@@ -165,8 +165,8 @@ class CpuBackend:
         return jnp.concatenate([
             ctrl, reset.relaunch[None].astype(jnp.float32), reset.revive[None].astype(jnp.float32),
             reset.polygon_qpos, reset.polygon_qvel, reset.cannon_quat,
-            episode.launch.shape[None].astype(jnp.float32), episode.launch.angle[None],
-            events.astype(jnp.float32)])
+            episode.launch.shape[None].astype(jnp.float32), reset.kick[None].astype(jnp.float32),
+            reset.polygon_dqvel, episode.launch.angle[None], events.astype(jnp.float32)])
 
     @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3), compiler_options=_COMPILER_OPTIONS)
     def _start(self, policy, n_agents, shared, params, keys, qpos, qvel, sensordata):
@@ -222,7 +222,8 @@ class CpuBackend:
 
     # ------------------------------------------------------------------ writing back
     def _write_back(self, b, arrays, out):
-        """Write the rules' commands, relaunches and revivals into the batch's state."""
+        """Write the rules' commands, revivals, relaunches and kicks (the polygon's drag) into
+        the batch's state, in native.cc's order."""
         ids = self.scene.ids
         arrays["ctrl"][:] = out[:, _SLICES["ctrl"]]
         revive = out[:, _SLICES["revive"]][:, 0] > 0
@@ -241,6 +242,12 @@ class CpuBackend:
             shape = rows[:, _SLICES["shape"]][:, 0].astype(int)
             for field, (row, values) in self._shape_rows.items():
                 arrays[field][sims, row] = values[shape]
+        kick = out[:, _SLICES["kick"]][:, 0] > 0
+        if kick.any():
+            sims = np.flatnonzero(kick)
+            at = np.ix_(sims, ids.polygon_dof)
+            # float64 += float32, as native.cc adds it: the same bits.
+            arrays["qvel"][at] = arrays["qvel"][at] + out[sims][:, _SLICES["polygon_dqvel"]].astype(np.float64)
 
     def run(self, policy, params, keys, table, steps: int, record: bool = False):
         """Same contract as MjxBackend.run: E episodes for each of P agents, under one score

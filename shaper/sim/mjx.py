@@ -104,7 +104,10 @@ class MjxBackend:
         pq = jnp.asarray(ids.polygon_qpos)
         pd = jnp.asarray(ids.polygon_dof)
         qpos = data.qpos.at[pq].set(jnp.where(reset.relaunch, reset.polygon_qpos, data.qpos[pq]))
-        qvel = data.qvel.at[pd].set(jnp.where(reset.relaunch, reset.polygon_qvel, data.qvel[pd]))
+        polygon_qvel = data.qvel[pd]
+        # The polygon's drag: a velocity change the rules computed (never with a relaunch).
+        polygon_qvel = jnp.where(reset.kick, polygon_qvel + reset.polygon_dqvel, polygon_qvel)
+        qvel = data.qvel.at[pd].set(jnp.where(reset.relaunch, reset.polygon_qvel, polygon_qvel))
         quat = data.mocap_quat.at[ids.cannon_mocap].set(
             jnp.where(reset.relaunch, reset.cannon_quat, data.mocap_quat[ids.cannon_mocap]))
         shape = jnp.where(reset.relaunch, reset.shape, shape)

@@ -5,8 +5,9 @@
 // A context holds one mjData per simulation and the scene's model with each shape in play (a
 // relaunch picks one; geom_pos is the only field that differs). One call of
 // `shaper_step` does, for every simulation, what shaper/sim/cpu.py's Batch loop does between
-// two calls of the rules: write the rules' packed output back (commands, revival, relaunch),
-// run the physics substeps, and return qpos, qvel, sensordata and the clock as float32.
+// two calls of the rules: write the rules' packed output back (commands, revival, relaunch, the
+// polygon's drag), run the physics substeps, and return qpos, qvel, sensordata and the clock as
+// float32.
 // Simulations are independent, so threads take them in any order: results do not depend on
 // the thread count.
 
@@ -32,7 +33,8 @@ namespace {
 
 // Where the fields of one simulation's row of the rules' packed output are (cpu.py's _OUT).
 struct Layout {
-  int ctrl, relaunch, revive, polygon_qpos, polygon_qvel, cannon_quat, shape, width;
+  int ctrl, relaunch, revive, polygon_qpos, polygon_qvel, cannon_quat, shape, kick, polygon_dqvel,
+      width;
 };
 
 struct Context {
@@ -82,6 +84,9 @@ bool WriteBack(Context& c, int sim, const float* row) {
     const float shape = row[c.out.shape];
     if (!(shape >= 0 && 1 + shape < static_cast<float>(c.models.size()))) return false;
     c.model_of[sim] = 1 + static_cast<int>(shape);
+  }
+  if (row[c.out.kick] > 0) {  // the polygon's drag: a velocity change the rules computed
+    for (int k = 0; k < 3; ++k) d->qvel[c.polygon_dof[k]] += row[c.out.polygon_dqvel + k];
   }
   return true;
 }
@@ -183,7 +188,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(ShaperStep, Step,
 extern "C" {
 
 // A context of nsim simulations; models: the scene as compiled, then one per shape in play.
-// layout: the 8 Layout fields; ids: polygon qpos (3), polygon dofs (3), the cannon's mocap id.
+// layout: the 10 Layout fields; ids: polygon qpos (3), polygon dofs (3), the cannon's mocap id.
 // Returns the context's id, or -1 with a message in err.
 int shaper_create(const mjModel** models, int nmodel, int nsim, int nthread, int substeps,
                   const int* layout, const int* ids, char* err, int nerr) {
@@ -202,13 +207,14 @@ int shaper_create(const mjModel** models, int nmodel, int nsim, int nthread, int
       return -1;
     }
   }
-  const Layout out{layout[0], layout[1], layout[2], layout[3],
-                   layout[4], layout[5], layout[6], layout[7]};
+  const Layout out{layout[0], layout[1], layout[2], layout[3], layout[4],
+                   layout[5], layout[6], layout[7], layout[8], layout[9]};
   const int need[][3] = {{out.ctrl, m0->nu, 0}, {out.relaunch, 1, 1}, {out.revive, 1, 2},
                          {out.polygon_qpos, 3, 3}, {out.polygon_qvel, 3, 4},
-                         {out.cannon_quat, 4, 5}, {out.shape, 1, 6}};
+                         {out.cannon_quat, 4, 5}, {out.shape, 1, 6}, {out.kick, 1, 7},
+                         {out.polygon_dqvel, 3, 8}};
   static const char* names[] = {"ctrl", "relaunch", "revive", "polygon_qpos", "polygon_qvel",
-                                "cannon_quat", "shape"};
+                                "cannon_quat", "shape", "kick", "polygon_dqvel"};
   for (const auto& n : need) {
     if (n[0] < 0 || n[0] + n[1] > out.width) {
       std::snprintf(err, nerr, "layout: %s at %d, %d wide, does not fit a row of %d", names[n[2]],

@@ -26,6 +26,10 @@ import numpy as np
 
 SOURCE = pathlib.Path(__file__).with_name("native.cc")
 TARGET = "shaper_step"
+# The fields of a row of the rules' packed output that native.cc reads, in its Layout's order
+# (their offsets, then the row's width, make the layout a Stepper is given).
+LAYOUT = ("ctrl", "relaunch", "revive", "polygon_qpos", "polygon_qvel", "cannon_quat", "shape",
+          "kick", "polygon_dqvel")
 
 
 class NativeUnavailable(RuntimeError):
@@ -149,8 +153,8 @@ class Stepper:
     """nsim simulations of `models[0]` in C MuJoCo on `threads` threads.
 
     models: the scene as compiled, then the scene with each shape in play (a relaunch's shape
-    s runs on models[1 + s]). layout: offsets of ctrl, relaunch, revive, polygon_qpos,
-    polygon_qvel, cannon_quat and shape in a row of the rules' packed output, and its width.
+    s runs on models[1 + s]). layout: offsets of the LAYOUT fields in a row of the rules'
+    packed output, and its width.
     """
 
     def __init__(self, models, nsim: int, threads: int, substeps: int, layout, ids):
@@ -160,7 +164,9 @@ class Stepper:
         self.nsim, self.nmocap = nsim, base.nmocap
         self.state_width = state_width(base)
         ptrs = (ctypes.c_void_p * len(models))(*[m._address for m in models])
-        layout = (ctypes.c_int * 8)(*map(int, layout))
+        if len(layout) != len(LAYOUT) + 1:
+            raise ValueError(f"layout of {len(layout)} offsets: need {len(LAYOUT)} and the width")
+        layout = (ctypes.c_int * len(layout))(*map(int, layout))
         ids = (ctypes.c_int * 7)(*map(int, ids))
         err = ctypes.create_string_buffer(256)
         self.id = lib.shaper_create(ptrs, len(models), nsim, threads, substeps, layout, ids, err, 256)
