@@ -4,7 +4,9 @@
 
 The paper's network is linear on both layers with no biases: 28*100 + 100*3 = 3,100 genes,
 initialised uniform in [-1, 1]. Its three outputs are joint rates: scaled by `output_scale`
-(the original's earlier version used 2.5 to 4) and clipped to the actuators' range.
+(the original's earlier version used 2.5 to 4) and clipped to the actuators' range. Or, with
+command="world_angle" (the original program's last version), each output is a link's target
+world angle, which a proportional controller turns into a joint rate of at most 1.2 rad/s.
 """
 
 from __future__ import annotations
@@ -18,6 +20,9 @@ import jax.numpy as jnp
 from shaper import rules
 
 BASES = ("none", "interceptor")
+# What the network's outputs command: "rate", each joint's rate (the paper's); "world_angle",
+# each link's world angle, reached by a proportional controller (the original program's).
+COMMANDS = ("rate", "world_angle")
 ACTIVATIONS = {
     "linear": lambda x: x,
     "tanh": jnp.tanh,
@@ -41,6 +46,16 @@ class PolicyConfig:
     # `base_rules` (a rules.RulesConfig with the "intercept" observation).
     base: str = "none"
     base_rules: object = None
+    # command="world_angle", the original program's controller: output x angle_scale, clipped
+    # to +-10 and then to +-pi, is link i's target world angle (pymunk's, clockwise on screen:
+    # ours is its negative), and joint i's rate is angle_gain x (target - the link's world
+    # angle), clipped to +-angle_rate. The world angles are read from the inputs under
+    # `command_rules` (rules.input_world_angles), the rules config of the observation.
+    command: str = "rate"
+    angle_scale: float = 1.1
+    angle_gain: float = 1.9 - 0.5 + 0.0005     # 1/s, as the original wrote it
+    angle_rate: float = 1.2                    # rad/s
+    command_rules: object = None
 
     def __post_init__(self):
         if self.activation not in ACTIVATIONS:
@@ -53,6 +68,18 @@ class PolicyConfig:
             raise ValueError(f"base={self.base!r}: choose one of {BASES}")
         if self.base == "interceptor":
             Interceptor(self.base_rules, max_rate=self.max_rate)   # names what it lacks
+        if self.command not in COMMANDS:
+            raise ValueError(f"command={self.command!r}: choose one of {COMMANDS}")
+        if self.command == "world_angle":
+            if self.base != "none":
+                raise ValueError(f"command='world_angle' with base={self.base!r}: the world-angle "
+                                 "controller drives the network's output alone (base='none')")
+            if not isinstance(self.command_rules, rules.RulesConfig):
+                raise ValueError("command='world_angle' reads the links' angles from the inputs: "
+                                 "give command_rules, the observation's rules.RulesConfig")
+            if not (self.angle_gain > 0 and self.angle_rate > 0 and self.angle_scale > 0):
+                raise ValueError(f"angle_gain={self.angle_gain!r}, angle_rate={self.angle_rate!r}, "
+                                 f"angle_scale={self.angle_scale!r}: must be > 0")
 
     @property
     def layer_sizes(self):
@@ -101,6 +128,8 @@ class Policy:
         x = obs
         for w, b in layers:
             x = act(x @ w + (0.0 if b is None else b))
+        if self.config.command == "world_angle":
+            return world_angle_rates(self.config, x, obs)
         out = x * self.config.output_scale
         if self.config.base == "interceptor":
             out = out + Interceptor(self.config.base_rules, max_rate=self.config.max_rate)(None, obs)
@@ -108,6 +137,17 @@ class Policy:
 
     def __call__(self, genome, obs):
         return self.apply(self.prepare(genome), obs)
+
+
+def world_angle_rates(config: PolicyConfig, out, obs):
+    """The original program's controller: joint rates (3,) from the network's outputs `out`
+    (3,), read as the links' target world angles, and the inputs `obs` (the links' world
+    angles now, rules.input_world_angles under config.command_rules). See PolicyConfig."""
+    target = -jnp.clip(jnp.clip(out * config.angle_scale, -10.0, 10.0), -jnp.pi, jnp.pi)
+    names = rules.observation_names(config.command_rules)
+    angle = rules.input_world_angles(config.command_rules, lambda n: obs[names.index(n)])
+    rate = jnp.clip(config.angle_gain * (target - angle), -config.angle_rate, config.angle_rate)
+    return jnp.clip(rate, -config.max_rate, config.max_rate).astype(obs.dtype)
 
 
 def make_policy(config: PolicyConfig) -> Policy:
