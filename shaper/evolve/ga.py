@@ -82,11 +82,13 @@ def get_crossover(name: str):
     return CROSSOVERS[name]
 
 
-def swap_mutation(key: jax.Array, x: jax.Array, eta: jax.Array, gamma: jax.Array) -> jax.Array:
+def swap_mutation(key: jax.Array, x: jax.Array, eta: jax.Array, gamma: jax.Array,
+                  nudge_low: float = -1.0) -> jax.Array:
     """Shuffle round(eta * G) randomly chosen genes among their positions and nudge each of them.
 
     x: (G,); eta: traced float in [0, 1], the fraction of genes touched; gamma: float, the
-    nudge bound, each chosen gene gets uniform noise in [-gamma, gamma]. Returns (G,).
+    nudge bound, each chosen gene gets uniform noise in [nudge_low * gamma, gamma] (static
+    nudge_low: -1, the paper's both ways; 0, the original program's upwards). Returns (G,).
     With gamma = 0 the result is a permutation of x (same multiset of values). Shapes do not
     depend on eta: the k chosen positions are the first k of a random permutation, selected by
     a mask, and their values are shuffled by sorting random keys that pin the others in place.
@@ -103,8 +105,14 @@ def swap_mutation(key: jax.Array, x: jax.Array, eta: jax.Array, gamma: jax.Array
     values = x[positions][order]
     shuffled = x.at[positions].set(values)
     chosen = jnp.zeros((n,), bool).at[positions].set(chosen_slot)
-    nudge = jax.random.uniform(k_nudge, (n,), x.dtype, -1.0, 1.0) * gamma
+    nudge = jax.random.uniform(k_nudge, (n,), x.dtype, nudge_low, 1.0) * gamma
     return shuffled + jnp.where(chosen, nudge, 0.0)
+
+
+def upward_swap_mutation(key: jax.Array, x: jax.Array, eta: jax.Array, gamma: jax.Array) -> jax.Array:
+    """The original program's mutation: swap_mutation whose chosen genes are nudged by noise in
+    [0, gamma) only, and no other gene changes. x: (G,) -> (G,)."""
+    return swap_mutation(key, x, eta, gamma, nudge_low=0.0)
 
 
 def uniform_mutation(key: jax.Array, x: jax.Array, gamma: jax.Array) -> jax.Array:
@@ -139,8 +147,9 @@ def normalise(x: jax.Array, mode: str = "scale") -> jax.Array:
     return jnp.where(span > 0, mapped, jnp.clip(x, -1.0, 1.0))
 
 
-# Mutation steps: "swap+uniform" is the paper's (swap with nudges, then uniform noise).
-MUTATIONS = ("swap+uniform", "swap", "uniform", "none")
+# Mutation steps: "swap+uniform" is the paper's (swap with nudges, then uniform noise);
+# "swap_up" the original program's (swap with upward nudges only: upward_swap_mutation).
+MUTATIONS = ("swap+uniform", "swap", "uniform", "swap_up", "none")
 
 
 def mutate(key: jax.Array, x: jax.Array, eta: jax.Array, gamma: jax.Array, mode: str) -> jax.Array:
@@ -148,6 +157,8 @@ def mutate(key: jax.Array, x: jax.Array, eta: jax.Array, gamma: jax.Array, mode:
     k_swap, k_uniform = jax.random.split(key)
     if mode in ("swap+uniform", "swap"):
         x = swap_mutation(k_swap, x, eta, gamma)
+    if mode == "swap_up":
+        x = upward_swap_mutation(k_swap, x, eta, gamma)
     if mode in ("swap+uniform", "uniform"):
         x = uniform_mutation(k_uniform, x, gamma)
     return x
@@ -205,7 +216,8 @@ class GAConfig:
     population, parents: P genomes, of which the best `parents` survive each generation.
     crossover: "uniform" | "single_point" | "average".
     mutation: "swap+uniform" (paper: swap over a fraction eta with nudges up to gamma, then
-        uniform noise up to gamma) | "swap" | "uniform" | "none".
+        uniform noise up to gamma) | "swap" | "uniform" | "swap_up" (the original program's:
+        swap with nudges in [0, gamma) on the swapped genes only) | "none".
     normalisation: "scale" | "clip" | "minmax" | "none" (see `normalise`).
     eta0, eta_decay, eta_floor: fraction of genes swapped, decayed per breeding to a floor.
     gamma0, gamma_decay, gamma_floor: mutation amplitude, likewise.
