@@ -64,6 +64,7 @@ class RunConfig:
     episodes_per_agent: int = 1
     crossover: str = "uniform"
     mutation: str = ga_lib.GAConfig.mutation
+    normalisation: str = ga_lib.GAConfig.normalisation
     eta0: float = ga_lib.GAConfig.eta0
     eta_decay: float = ga_lib.GAConfig.eta_decay
     eta_floor: float = ga_lib.GAConfig.eta_floor
@@ -81,9 +82,22 @@ class RunConfig:
     substeps: int = scene_lib.Physics.substeps
     gravity: float = scene_lib.Physics.gravity
     max_joint_rate: float = scene_lib.Physics.max_joint_rate
+    drag: float = scene_lib.Physics.drag              # the original's drag on flying polygons: 0.02
+    spin_kept: float = scene_lib.Physics.spin_kept    # and its spin halving: 0.5
+    shapes: tuple = scene_lib.Physics.shapes
     obs_scaling: str = rules.RulesConfig.obs_scaling
     observation: str = rules.RulesConfig.observation
     count_per_step: bool = False
+    # The episode rules' launches and scoring (rules.RulesConfig); defaults: this re-creation's.
+    cannon_side: str = rules.RulesConfig.cannon_side
+    cannon_height: tuple = rules.RulesConfig.cannon_height
+    aim_at_target: bool = rules.RulesConfig.aim_at_target
+    whole_degrees: bool = rules.RulesConfig.whole_degrees
+    flight_timeout: float = rules.RulesConfig.flight_timeout
+    contact_dv: float = rules.RulesConfig.contact_dv
+    continuing: tuple = rules.RulesConfig.continuing
+    goal: str = rules.RulesConfig.goal
+    command: str = policy_lib.PolicyConfig.command   # "world_angle": the original's controller
     hidden: tuple = (100,)
     activation: str = "linear"
     biases: bool = False
@@ -128,7 +142,7 @@ class RunConfig:
             name, _, rest = str(e).partition("=")
             raise UsageError(f"--{name.replace('_', '-')}={rest}") from None
         try:
-            self.curriculum_config(), self.policy_config(), self.ga_config()
+            self.rules_config(), self.curriculum_config(), self.policy_config(), self.ga_config()
         except UsageError:
             raise
         except ValueError as e:
@@ -137,11 +151,16 @@ class RunConfig:
     # ------------------------------------------------------------------ derived settings
     def physics(self) -> scene_lib.Physics:
         return scene_lib.Physics(substeps=self.substeps, gravity=self.gravity,
-                                 max_joint_rate=self.max_joint_rate)
+                                 max_joint_rate=self.max_joint_rate, drag=self.drag,
+                                 spin_kept=self.spin_kept, shapes=tuple(self.shapes))
 
     def rules_config(self) -> rules.RulesConfig:
         return rules.RulesConfig(obs_scaling=self.obs_scaling, observation=self.observation,
-                                 count_per_step=self.count_per_step)
+                                 count_per_step=self.count_per_step, cannon_side=self.cannon_side,
+                                 cannon_height=tuple(self.cannon_height),
+                                 aim_at_target=self.aim_at_target, whole_degrees=self.whole_degrees,
+                                 flight_timeout=self.flight_timeout, contact_dv=self.contact_dv,
+                                 continuing=tuple(self.continuing), goal=self.goal)
 
     def policy_config(self) -> policy_lib.PolicyConfig:
         rules_config = self.rules_config()
@@ -151,11 +170,14 @@ class RunConfig:
                                        max_rate=self.max_joint_rate,
                                        inputs=len(rules.observation_names(rules_config)),
                                        base=self.base_policy,
-                                       base_rules=rules_config if self.base_policy != "none" else None)
+                                       base_rules=rules_config if self.base_policy != "none" else None,
+                                       command=self.command,
+                                       command_rules=rules_config if self.command != "rate" else None)
 
     def ga_config(self) -> ga_lib.GAConfig:
         return ga_lib.GAConfig(population=self.population, parents=self.parents,
                                crossover=self.crossover, mutation=self.mutation,
+                               normalisation=self.normalisation,
                                eta0=self.eta0, eta_decay=self.eta_decay, eta_floor=self.eta_floor,
                                gamma0=self.gamma0, gamma_decay=self.gamma_decay,
                                gamma_floor=self.gamma_floor, plateau_window=self.window)
@@ -176,11 +198,17 @@ class RunConfig:
             raise UsageError(f"config.json has unknown settings {sorted(unknown)}")
         d = dict(d)
         # Runs from before the setting had the paper's inputs (the default is now "sincos").
+        # Settings added later are absent from older files: their defaults are what ran.
         d.setdefault("observation", "paper")
-        for name in ("schedule", "hidden"):
+        for name in TUPLE_SETTINGS:
             if name in d:
                 d[name] = tuple(d[name])
         return cls(**d)
+
+
+# RunConfig's tuple settings (JSON has lists) and the type of their items (for --vary).
+TUPLE_SETTINGS = {"schedule": int, "hidden": int, "shapes": str, "cannon_height": float,
+                  "continuing": str}
 
 
 # Mutation gentler than the original's: its swap mutation shuffles 50-90 % of a child's genes,
@@ -203,6 +231,23 @@ PRESETS = {
     "gpu": dict(population=1024, parents=64, generations=200, episode_steps=7200,
                 episodes_per_agent=4, curriculum="schedule", schedule=(80, 80, 40), window=20,
                 **GENTLE_MUTATION),
+    # The original pymunk program's rules as read in its code (../shared/reference), at the
+    # paper's size, with its GA and its scores all at once (one table, 'all'). Its arrow alone,
+    # from a cannon fixed at pixel (300, 325) firing right; whole-degree elevations with no
+    # aiming filter; a hit is a velocity change over 0.25 m/s (its impulse 300 on mass 12),
+    # counted at every control step (its physics step: 1/120 s); the safe wall and the cannon
+    # score without ending the flight, a hit on a goal box side scores +300 and ends it; no
+    # flight time-out; its drag and spin halving; the network's outputs as world-angle targets
+    # at up to 1.2 rad/s; single-point crossover, swap mutation nudging the swapped genes by
+    # [0, gamma), genes clipped to [-1, 1]. What differs from it: README, "--preset original".
+    "original": dict(population=16, parents=6, generations=700, episode_steps=7200,
+                     episodes_per_agent=1, curriculum="single", single_table="all",
+                     observation="paper", shapes=("arrow",), cannon_side="left",
+                     cannon_height=(rules.original_pixel(300, 325)[1],) * 2,
+                     aim_at_target=False, whole_degrees=True, contact_dv=rules.impulse_dv(),
+                     count_per_step=True, continuing=("safe_wall", "cannon"), goal="sides",
+                     flight_timeout=0.0, drag=0.02, spin_kept=0.5, command="world_angle",
+                     crossover="single_point", mutation="swap_up", normalisation="clip"),
 }
 
 
@@ -309,8 +354,11 @@ class Trainer:
 
 # Settings that fix the model, the rules and the policy network: agents that differ in none of
 # them can fly in one batch (a sweep's champions on held-out flights).
-MODEL_SETTINGS = ("substeps", "gravity", "max_joint_rate", "obs_scaling", "observation",
-                  "count_per_step", "hidden", "activation", "biases", "base_policy", "output_scale")
+MODEL_SETTINGS = ("substeps", "gravity", "max_joint_rate", "drag", "spin_kept", "shapes",
+                  "obs_scaling", "observation", "count_per_step", "cannon_side", "cannon_height",
+                  "aim_at_target", "whole_degrees", "flight_timeout", "contact_dv", "continuing",
+                  "goal", "hidden", "activation", "biases", "base_policy", "output_scale",
+                  "command")
 # And every run of one Lockstep must share the backend and the shape of the batched call too.
 SHARED_SETTINGS = ("backend", "threads", *MODEL_SETTINGS, "episode_steps", "episodes_per_agent")
 
@@ -928,7 +976,7 @@ def parse_vary(spec: str) -> tuple:
                     raise ValueError(text)
                 return text.lower() in ("true", "1")
             if isinstance(default, tuple):
-                return tuple(int(x) for x in text.split("/"))
+                return tuple(TUPLE_SETTINGS.get(name, int)(x) for x in text.split("/") if x)
             return type(default)(text)
         except ValueError:
             raise UsageError(f"--vary={spec!r}: {text!r} is not a valid {name} "
