@@ -12,7 +12,8 @@ about --flights flights per agent complete; every flight that ends within its ep
 Prints per policy the share of flights ending at each outcome with the target wall's 95 %
 interval, arm contacts and mean score per flight under every score table; the target-wall
 share per slice (cannon side, cannon height, launch speed, shape, flight index); and which
-policies differ significantly on the same flights (McNemar's mid-p test).
+policies differ significantly on the same flights (McNemar's mid-p test, Holm-adjusted over
+the pairs tested).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ physics they trained under and once with `--fine-substeps` physics steps per con
 box or cannon, or timing out; one row per run with its training wall-clock seconds; the
 largest change of any share at the finer step; and which policies (each champion, each
 baseline) differ significantly in their target-wall share on the same flights (McNemar's
-mid-p test, 5 % per comparison). --markdown adds every policy's shares with 95 % intervals
+mid-p test; significant where Holm's adjustment over all the pairs tested keeps p under 5 %). --markdown adds every policy's shares with 95 % intervals
 and a table per slice (cannon side, height, launch speed, shape, flight index).
 """
 

@@ -182,19 +182,24 @@ def random_genomes(policy_config: policy_lib.PolicyConfig, seed: int, count: int
     return np.asarray(policy_lib.init_population(policy_config, key, count))
 
 
-def split_flights(events, flights: int | None = None):
+def split_flights(events, flights: int | None = None, ending=ENDS):
     """The completed flights of each simulation, from a per-step event trace.
 
     events: (..., T, len(EVENTS)) int. flights: slots per simulation (None: as many as the
-    simulation with most completed flights has, at least 1). Returns a dict of
-    (..., flights) arrays:
+    simulation with most completed flights has, at least 1). ending: the ENDS that end a
+    flight under the rules flown (rules.RulesConfig.flight_ends, and "nan"); the others are
+    hits during a flight. Returns a dict of (..., flights) arrays:
       end:      int index into ENDS, -1 where no flight ended (not within T steps, or never
                 flown after a "nan" end: the blown-up simulation is dead)
       contacts: arm contacts of the flight
-      step:     the control step the flight ended at (-1: not ended)"""
+      step:     the control step the flight ended at (-1: not ended)
+    and hits: (..., flights, len(ENDS)) the flight's hits of each of ENDS not in `ending`."""
     events = np.asarray(events)
     lead, steps = events.shape[:-2], events.shape[-2]
-    ends = events[..., _END_EVENTS]                      # (..., T, len(ENDS))
+    ends_flight = np.isin(np.array(ENDS), list(ending))
+    ends = events[..., _END_EVENTS] * ends_flight        # (..., T, len(ENDS))
+    cum_hits = np.cumsum(events[..., _END_EVENTS] * ~ends_flight, axis=-2).reshape(
+        (-1, steps, len(ENDS)))
     per_step = ends.sum(-1)
     if per_step.max(initial=0) > 1:
         raise RuntimeError("a control step ended a flight in more than one way")
@@ -204,13 +209,29 @@ def split_flights(events, flights: int | None = None):
         flights = max(1, int((end_kind >= 0).sum(-1).max(initial=0)))
     out = {k: np.full((end_kind.shape[0], flights), -1, np.int64) for k in ("end", "step")}
     out["contacts"] = np.zeros((end_kind.shape[0], flights), np.int64)
+    hits = np.zeros((end_kind.shape[0], flights, len(ENDS)), np.int64)
     for i in range(end_kind.shape[0]):
         at = np.flatnonzero(end_kind[i] >= 0)[:flights]
         n = len(at)
         out["end"][i, :n] = end_kind[i, at]
         out["step"][i, :n] = at
         out["contacts"][i, :n] = np.diff(np.r_[0, cum_contacts[i, at]])
-    return {k: v.reshape(lead + (flights,)) for k, v in out.items()}
+        hits[i, :n] = np.diff(np.concatenate([np.zeros((1, len(ENDS)), np.int64),
+                                              cum_hits[i, at]]), axis=0)
+    out = {k: v.reshape(lead + (flights,)) for k, v in out.items()}
+    out["hits"] = hits.reshape(lead + (flights, len(ENDS)))
+    return out
+
+
+def flight_ends(rules_config: rules.RulesConfig) -> tuple:
+    """The ENDS that end a flight under `rules_config`: its flight_ends and "nan"."""
+    return rules_config.flight_ends + ("nan",)
+
+
+def cannon_sides(rules_config: rules.RulesConfig) -> tuple:
+    """The cannon sides an evaluation flies, each for an equal share of its episodes: both for
+    rules that draw the side, else the rules' own (the original's fixed cannon)."""
+    return SIDES if rules_config.cannon_side == "random" else (rules_config.cannon_side,)
 
 
 @functools.lru_cache(maxsize=8)
@@ -282,6 +303,9 @@ class Evaluation:
     rules_config: rules.RulesConfig
     shapes: tuple
     checkpoint: str | None = None
+    # (A, E, F, len(ENDS)) hits of the continuing outcomes during each flight (the original's
+    # safe wall and cannon score without ending it); None: zeros.
+    hits: np.ndarray | None = None
 
     @property
     def completed(self) -> np.ndarray:
@@ -324,18 +348,29 @@ class Evaluation:
             counts[rules.EVENTS.index(e)] = np.sum(end[done] == i)
         counts[_ARM] = self.contacts[rows][done].sum()
         per_flight = lambda x: float(x / flights) if flights else None
+        hits = {}
+        for e in self.rules_config.continuing:
+            flight_hits = (np.zeros(end.shape, np.int64) if self.hits is None
+                           else self.hits[rows][..., ENDS.index(e)])[done]
+            counts[rules.EVENTS.index(e)] += flight_hits.sum()
+            with_hit = int(np.sum(flight_hits > 0))
+            hits[e] = {"per_flight": per_flight(flight_hits.sum()),
+                       "flights_with": with_hit / flights if flights else None,
+                       "interval": list(stats.wilson_interval(with_hit, flights))}
         slices = {family: [dict(slice=label, **outcome_summary(end[done & (codes == i)]))
                            for i, label in enumerate(labels)]
                   for family, (labels, codes) in self.slice_codes().items()}
         return {"agents": len(rows), **summary,
                 "arm_contacts_per_flight": per_flight(counts[_ARM]),
+                "hits": hits,
                 "mean_score": {t: per_flight(counts @ rules.table_weights(t)) for t in rules.TABLES},
                 "slices": slices}
 
     def compare(self, a: str, b: str, outcome: str = COMPARED) -> dict:
         """McNemar's mid-p test of policies `a` and `b` on `outcome`, on the flights both
         completed. A policy of several agents (the random genomes) is tested agent against
-        agent and the weakest result (largest p) is kept: the claim must hold against each."""
+        agent and the weakest result (largest p) is kept: the claim must hold against each.
+        `significant` and `fewer` are for this comparison alone (see `comparisons`)."""
         k = ENDS.index(outcome)
         tests = []
         for i, j in itertools.product(self.rows(a), self.rows(b)):
@@ -349,9 +384,15 @@ class Evaluation:
                 "fewer": fewer}
 
     def comparisons(self, outcome: str = COMPARED) -> list:
-        """`compare` of every pair of policies, in the report's order."""
+        """`compare` of every pair of policies, in the report's order, each with Holm's
+        adjustment over all of them (stats.holm): `p_holm`, `significant_holm` (at ALPHA for
+        the family of comparisons) and `fewer_holm` (the policy with fewer, where so)."""
         names = list(dict.fromkeys(self.agents))
-        return [self.compare(a, b, outcome) for a, b in itertools.combinations(names, 2)]
+        tests = [self.compare(a, b, outcome) for a, b in itertools.combinations(names, 2)]
+        for t, p in zip(tests, stats.holm([t["p_value"] for t in tests])):
+            t.update(p_holm=p, significant_holm=p < stats.ALPHA,
+                     fewer_holm=t["fewer"] if p < stats.ALPHA else None)
+        return tests
 
     def launches(self) -> dict:
         """What the flights completed by any agent were: sides, shapes, angle, speed and
@@ -375,6 +416,8 @@ class Evaluation:
         return {"flights_aimed": c.flights, "seed": c.seed, "episodes": int(self.end.shape[1]),
                 "episode_steps": c.episode_steps, "checkpoint": self.checkpoint,
                 "backend": c.backend, "physics": dataclasses.asdict(self.physics),
+                "cannon_sides": list(cannon_sides(self.rules_config)),
+                "flight_ends": list(flight_ends(self.rules_config)),
                 "launches": self.launches(),
                 "slices": {f: list(labels) for f, (labels, _) in self.slice_codes().items()},
                 "policies": {p: self.policy_stats(p) for p in names},
@@ -425,7 +468,8 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
     keys = held_out_keys(config.seed, E)
     table = rules.table_weights("all")  # the trace's events do not depend on it
     chunks = []   # per backend call: (episodes, flights dict, fires_right, height, launch)
-    for side, episodes in zip(SIDES, np.split(np.arange(E), 2)):
+    sides = cannon_sides(rules_config)
+    for side, episodes in zip(sides, np.array_split(np.arange(E), len(sides))):
         side_rules = dataclasses.replace(rules_config, cannon_side=side)
         backend = cached_backend(config.backend, physics, side_rules, config.threads)
         consts = rules.make_consts(backend.scene)
@@ -436,7 +480,7 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
             # Pad to the chunk size with repeats: one batch shape, one compile.
             _, trace = backend.run(policy, params, keys[np.resize(these, chunk)], table, steps,
                                    record=True)
-            flights = split_flights(trace["events"][:, :n])          # (A, n, F)
+            flights = split_flights(trace["events"][:, :n], ending=flight_ends(rules_config))  # (A, n, F)
             fires_right, height, launch = flight_launches(side_rules, consts, keys[these],
                                                           flights["end"].shape[-1])
             _check_launches(trace, n, flights, fires_right, height, launch)
@@ -445,7 +489,8 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
                 log(f"  episodes {these[0]}..{these[-1]} of {E} (cannon {side}), {steps} steps")
 
     A, F = len(agents), max(f["end"].shape[-1] for _, f, *_ in chunks)
-    out = {"end": np.full((A, E, F), -1), "contacts": np.zeros((A, E, F), np.int64)}
+    out = {"end": np.full((A, E, F), -1), "contacts": np.zeros((A, E, F), np.int64),
+           "hits": np.zeros((A, E, F, len(ENDS)), np.int64)}
     launch_out = {k: np.zeros((E, F), dtype) for k, dtype in
                   (("shape", np.int64), ("aim", np.float64), ("speed", np.float64))}
     fires_right, height = np.zeros(E, bool), np.zeros(E)
@@ -453,6 +498,7 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
         f = flights["end"].shape[-1]
         out["end"][:, these, :f] = flights["end"]
         out["contacts"][:, these, :f] = flights["contacts"]
+        out["hits"][:, these, :f] = flights["hits"]
         fires_right[these], height[these] = right, h
         # Slots beyond this chunk's most flights stay unflown; their launches are not needed.
         for k, x in (("shape", launch.shape), ("aim", launch.angle), ("speed", launch.speed)):
@@ -503,9 +549,13 @@ def format_table(report: dict) -> str:
              f"{_span(l['elevation_deg'], '.0f')} deg; speed {_span(l['speed'], '.1f')} m/s; "
              f"cannon height {_span(l['cannon_height'], '.2f')} m",
              "outcome shares of completed flights (a random baseline pools its agents); "
-             "contacts: arm contacts per flight; score: mean points per flight under each table",
-             ""]
-    return "\n".join(notes + _columns(head, rows))
+             "contacts: arm contacts per flight; score: mean points per flight under each table"]
+    for name, p in policies.items():
+        for e, h in p.get("hits", {}).items():
+            notes.append(f"{name}: {e} hits during flights (they do not end one): "
+                         f"{h['per_flight']:.2f} a flight, on {_percent(h['flights_with'])} "
+                         f"[{_interval(h['interval'])}] of flights")
+    return "\n".join(notes + [""] + _columns(head, rows))
 
 
 def format_slices(report: dict, outcome: str = COMPARED) -> str:
@@ -522,12 +572,18 @@ def format_slices(report: dict, outcome: str = COMPARED) -> str:
 
 def format_comparisons(report: dict) -> str:
     """One line per pair of policies: their shares of the compared outcome and McNemar's p."""
+    comparisons = report["comparisons"]
     lines = [f"paired tests (McNemar mid-p, the flights both completed) on the {COMPARED} share; "
-             f"significant: p < {stats.ALPHA} for that one comparison"]
-    for c in report["comparisons"]:
-        verdict = (f"{c['fewer']} fewer" if c["significant"] else "no significant difference")
+             f"significant: Holm-adjusted p < {stats.ALPHA} over the {len(comparisons)} "
+             "comparisons of this report"]
+    for c in comparisons:
+        holm_p = c.get("p_holm", c["p_value"])     # reports from before Holm: unadjusted
+        fewer = c.get("fewer_holm", c["fewer"])
+        verdict = f"{fewer} fewer" if fewer else "no significant difference"
+        if fewer is None and c["significant"]:
+            verdict += f" (p < {stats.ALPHA} alone)"
         lines.append(f"  {c['a']} {_percent(c['share_a'])} vs {c['b']} {_percent(c['share_b'])} "
-                     f"on {c['flights']} flights: p = {c['p_value']:.2g}, {verdict}"
+                     f"on {c['flights']} flights: p = {c['p_value']:.2g}, Holm {holm_p:.2g}, {verdict}"
                      + (f" (weakest of {c['tests']} agent pairs)" if c["tests"] > 1 else ""))
     return "\n".join(lines)
 
@@ -556,13 +612,15 @@ def markdown(report: dict) -> str:
                 s = report["policies"][p]["slices"][family][i]
                 lines.append(md_row([label, p, str(s["flights"])] + [share(s, e) for e in ends]))
     lines += ["", f"Paired tests on the {COMPARED} share (McNemar mid-p on the flights both "
-              f"completed; significant at {stats.ALPHA} per comparison):", "",
-              md_row(["a", "b", "flights", "a", "b", "p", "fewer"]),
-              md_row(["---", "---"] + ["---:"] * 4 + ["---"])]
+              f"completed; significant: Holm-adjusted p < {stats.ALPHA} over the "
+              f"{len(report['comparisons'])} comparisons):", "",
+              md_row(["a", "b", "flights", "a", "b", "p", "p (Holm)", "fewer"]),
+              md_row(["---", "---"] + ["---:"] * 5 + ["---"])]
     for c in report["comparisons"]:
+        fewer = c.get("fewer_holm", c["fewer"])
         lines.append(md_row([c["a"], c["b"], str(c["flights"]), _percent(c["share_a"]),
                              _percent(c["share_b"]), f"{c['p_value']:.2g}",
-                             c["fewer"] or "not significant"]))
+                             f"{c.get('p_holm', c['p_value']):.2g}", fewer or "not significant"]))
     return "\n".join(lines)
 
 
@@ -570,8 +628,11 @@ def missing_coverage(report: dict) -> list:
     """What the held-out flights lack (a side, a shape), and the policies that completed
     fewer flights than aimed at: empty for a sizeable evaluation."""
     l = report["launches"]
+    # A cannon on the left fires right. Reports from before "cannon_sides" flew both.
+    flown = report.get("cannon_sides", SIDES)
     gaps = [f"no flights from the {side} cannon" for side, share in
-            (("right", l["fires_right"]), ("left", 1 - l["fires_right"])) if share == 0]
+            (("right", 1 - l["fires_right"]), ("left", l["fires_right"]))
+            if share == 0 and side in flown]
     gaps += [f"no {s} flights" for s, n in l["shapes"].items() if n == 0]
     gaps += [f"{name} completed {p['flights']} flights per agent, fewer than the "
              f"{report['flights_aimed']} aimed at" for name, p in report["policies"].items()

@@ -63,3 +63,21 @@ def paired_test(a, b) -> dict:
     return {"flights": n, "share_a": float(a.mean()) if n else None,
             "share_b": float(b.mean()) if n else None, "a_only": a_only, "b_only": b_only,
             "p_value": p, "significant": p < ALPHA}
+
+
+def holm(p_values) -> list:
+    """Holm's step-down adjustment of p values tested together: the adjusted p values, in the
+    order given. With m tests sorted ascending, p_(i) becomes max over j <= i of
+    min(1, (m - j + 1) p_(j)); a test is significant at ALPHA for the whole family (its
+    family-wise error rate at most ALPHA) where its adjusted p value is below ALPHA. Ties keep
+    the order given. No p values: []."""
+    p = np.asarray(p_values, float).reshape(-1)
+    if np.any((p < 0) | (p > 1)) or np.any(np.isnan(p)):
+        raise ValueError(f"p values must lie in [0, 1], got {p.tolist()}")
+    m = len(p)
+    order = np.argsort(p, kind="stable")
+    adjusted = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * p[order]))
+    out = np.empty(m)
+    out[order] = adjusted
+    return out.tolist()
+
