@@ -7,6 +7,8 @@
         --out fig8.png                                            # mean and spread over seeds (Fig 8)
     python scripts/plot.py --sweep runs/fig8 --out fig8.png       # the same, grouped by a sweep's runs
     python scripts/plot.py --slices eval.json --out slices.png    # target-wall share per slice
+    python scripts/plot.py --figures original:runs/o/a,runs/o/b paper:runs/p/a --out figs.png
+                                                                  # beside the paper's Figs 5-8
 
 --compare plots --metric per generation: by default "all", the population's mean episode score
 under the 'all' table recomputed from the logged event counts, which compares runs trained under
@@ -37,6 +39,9 @@ def parse_args(argv=None):
                    help="an evaluate.py or results.py report (its training physics): the "
                         "target-wall share per slice of the flights, one series per policy, "
                         "95 %% intervals as error bars")
+    p.add_argument("--figures", nargs="+", metavar="LABEL:RUN,RUN",
+                   help="runs beside the paper's Figures 5-8, a colour per label: a milestone "
+                        "run's windows go to Figures 5-7, a single-table run to Figure 8")
     p.add_argument("--metric", default="all",
                    help="--compare: best, mean, or a score table (contact, safe_wall, goal_box, all)")
     p.add_argument("--band", choices=("minmax", "std"), default="minmax", help="--compare spread")
@@ -45,16 +50,16 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def parse_groups(specs) -> dict:
+def parse_groups(specs, flag: str = "--compare") -> dict:
     """['label:run1,run2', ...] -> {label: [run1, run2]}."""
     groups = {}
     for spec in specs:
         label, sep, runs = spec.partition(":")
         runs = [r for r in runs.split(",") if r]
         if not sep or not label or not runs:
-            raise ValueError(f"--compare {spec!r}: write LABEL:RUN[,RUN...]")
+            raise ValueError(f"{flag} {spec!r}: write LABEL:RUN[,RUN...]")
         if label in groups:
-            raise ValueError(f"--compare: label {label!r} given twice")
+            raise ValueError(f"{flag}: label {label!r} given twice")
         groups[label] = runs
     return groups
 
@@ -76,6 +81,16 @@ def main(argv=None) -> int:
                 plots.slices_png(data, args.out, title=args.title)
             except ValueError as e:
                 raise ValueError(f"--slices {args.slices!r}: {e}") from None
+            print(f"wrote {args.out}")
+            return 0
+        if args.figures:
+            if args.runs or args.compare or args.sweep or args.heldout:
+                raise ValueError("give --figures alone, without runs, --compare, --sweep or --heldout")
+            groups = parse_groups(args.figures, "--figures")
+            for run in (r for runs in groups.values() for r in runs):
+                if not (pathlib.Path(run) / "metrics.csv").exists():
+                    raise ValueError(f"{run!r} is not a run directory: it has no metrics.csv")
+            plots.paper_figures_png(groups, args.out, title=args.title)
             print(f"wrote {args.out}")
             return 0
         if args.heldout:

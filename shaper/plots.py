@@ -260,3 +260,62 @@ def slices_png(data: dict, path, outcome: str = "target_wall", title: str | None
     axes[0, -1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)
     fig.suptitle(title or f"held out, {label}: 95 % Wilson intervals", fontsize=10)
     _save(fig, path)
+
+
+# ------------------------------------------------------------------ beside the paper's figures
+
+# The paper's Figures 5-8, as its text describes them (its plots are of the maximum score per
+# generation; the levels are what its text says the average levelled off at).
+PAPER_FIGURES = (
+    ("Figure 5: contact priority", "contact",
+     "paper: the maximum rises; the average levels off at about 250,000"),
+    ("Figure 6: safe wall priority", "safe_wall",
+     "paper: the average levels off at about 35,000"),
+    ("Figure 7: goal box priority", "goal_box", "paper: no level given"),
+    ("Figure 8: a single scoring function", None,
+     "paper: levels out at about 7,000 (300 generations)"),
+)
+
+
+def paper_figures_png(groups: dict, path, title: str | None = None):
+    """Four panels beside the paper's Figures 5-8: the best (solid) and mean (dashed) episode
+    score per generation of each group's runs ({label: [run_dir, ...]}, a colour per label),
+    under the table active then. A milestone run's generations under each of the three
+    milestones go to Figures 5-7, a single-table run's to Figure 8; each panel quotes what the
+    paper's text says of its figure."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 2, figsize=(12, 7.5), dpi=100)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    drawn = np.zeros(len(PAPER_FIGURES), bool)
+    for k, (label, runs) in enumerate(groups.items()):
+        colour = colours[k % len(colours)]
+        for run in runs:
+            c = load_curves(run)
+            single = len(set(c["milestone"])) == 1
+            for i, (_, milestone, _) in enumerate(PAPER_FIGURES):
+                if (milestone is None) != single:
+                    continue
+                rows = np.ones(len(c["generation"]), bool) if single else c["milestone"] == milestone
+                if not rows.any():
+                    continue
+                ax = axes.flat[i]
+                name = f"{label}: {pathlib.Path(run).name}"
+                ax.plot(c["generation"][rows], c["best"][rows], color=colour, lw=1.1,
+                        label=f"{name} best")
+                ax.plot(c["generation"][rows], c["mean"][rows], color=colour, lw=0.9, ls="--",
+                        label=f"{name} mean")
+                drawn[i] = True
+    for i, (ax, (name, milestone, paper)) in enumerate(zip(axes.flat, PAPER_FIGURES)):
+        table = milestone or "one table"
+        ax.set_title(f"{name}\n({paper})", fontsize=9)
+        ax.set_xlabel("generation")
+        ax.set_ylabel(f"episode score, {table.replace('_', ' ')}")
+        ax.grid(alpha=0.3)
+        if drawn[i]:
+            ax.legend(fontsize=7, loc="best")
+        else:
+            ax.text(0.5, 0.5, "no run of this kind given", ha="center", va="center",
+                    transform=ax.transAxes, fontsize=9, color="#888888")
+    if title:
+        fig.suptitle(title)
+    _save(fig, path)

@@ -174,3 +174,26 @@ def test_slices_plot_of_evaluate_and_results_reports(tmp_path, capsys):
     assert "bad.json" in capsys.readouterr().err
     assert plot_script.main(["--slices", str(one), str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
     assert not (tmp_path / "x.png").exists()
+
+
+def test_runs_beside_the_papers_figures(tmp_path, capsys):
+    milestones = fake_run(tmp_path / "m", 0)
+    single = fake_run(tmp_path / "s", 1, curriculum=False)
+    other = fake_run(tmp_path / "o", 2)
+    out = tmp_path / "figs.png"
+    assert plot_script.main(["--figures", f"original:{milestones},{single}", f"paper:{other}",
+                             "--out", str(out)]) == 0
+    assert png_size(out) == (1200, 750)
+    # Each run's generations land in the panels of their milestones.
+    import matplotlib.pyplot as plt
+    seen = {}
+    real_save = plots._save
+    plots._save = lambda fig, path: seen.update(
+        {ax.get_title().split("\n")[0]: len(ax.get_lines()) for ax in fig.axes}) or plt.close(fig)
+    try:
+        plots.paper_figures_png({"a": [milestones], "b": [single]}, tmp_path / "x.png")
+    finally:
+        plots._save = real_save
+    assert list(seen.values()) == [2, 2, 2, 2]
+    assert plot_script.main(["--figures", "nolabel", "--out", str(out)]) == 2
+    assert "--figures 'nolabel'" in capsys.readouterr().err
