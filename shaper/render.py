@@ -279,7 +279,9 @@ def overlay_text(trace: dict, table: str) -> dict:
     from shaper import rules
     events = np.asarray(trace["events"])
     shown = np.array([e != "launches" for e in rules.EVENTS])
-    outcome = np.isin(np.array(rules.EVENTS), rules.OUTCOMES + ("nan",))
+    # A flight ends at a launch of the next (or a blow-up): under the original's rules a
+    # safe-wall or cannon hit is an outcome event that does not end one.
+    outcome = np.isin(np.array(rules.EVENTS), ("launches", "nan"))
     steps = np.arange(events.shape[2])
     fired = (events[..., shown] > 0).any(-1)
     last = np.maximum.accumulate(np.where(fired, steps, -1), axis=2)
