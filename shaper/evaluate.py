@@ -306,6 +306,9 @@ class Evaluation:
     # (A, E, F, len(ENDS)) hits of the continuing outcomes during each flight (the original's
     # safe wall and cannon score without ending it); None: zeros.
     hits: np.ndarray | None = None
+    # (A, E, len(EVENTS)) every event of each whole episode, the flight still in the air at its
+    # end included (a policy that holds a polygon for good completes few flights); None: unknown.
+    episode_counts: np.ndarray | None = None
 
     @property
     def completed(self) -> np.ndarray:
@@ -360,9 +363,20 @@ class Evaluation:
         slices = {family: [dict(slice=label, **outcome_summary(end[done & (codes == i)]))
                            for i, label in enumerate(labels)]
                   for family, (labels, codes) in self.slice_codes().items()}
+        per_episode = None
+        if self.episode_counts is not None:
+            c = self.episode_counts[rows].reshape(-1, len(rules.EVENTS)).astype(float)
+            c[:, rules.EVENTS.index("launches")] += 1      # the trace holds the relaunches
+            score = lambda t: c @ rules.table_weights(t)
+            mean_ci = lambda x: [float(x.mean()), float(1.96 * x.std(ddof=1) / np.sqrt(len(x)))
+                                 if len(x) > 1 else None]
+            per_episode = {"episodes": len(c),
+                           "events": {e: float(c[:, i].mean()) for i, e in enumerate(rules.EVENTS)},
+                           # mean and the half width of its 95 % (normal) interval
+                           "score": {t: mean_ci(score(t)) for t in rules.TABLES}}
         return {"agents": len(rows), **summary,
                 "arm_contacts_per_flight": per_flight(counts[_ARM]),
-                "hits": hits,
+                "hits": hits, "per_episode": per_episode,
                 "mean_score": {t: per_flight(counts @ rules.table_weights(t)) for t in rules.TABLES},
                 "slices": slices}
 
@@ -484,13 +498,15 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
             fires_right, height, launch = flight_launches(side_rules, consts, keys[these],
                                                           flights["end"].shape[-1])
             _check_launches(trace, n, flights, fires_right, height, launch)
+            flights["episode_counts"] = np.asarray(trace["events"][:, :n]).sum(axis=2)
             chunks.append((these, flights, fires_right, height, launch))
             if log:
                 log(f"  episodes {these[0]}..{these[-1]} of {E} (cannon {side}), {steps} steps")
 
     A, F = len(agents), max(f["end"].shape[-1] for _, f, *_ in chunks)
     out = {"end": np.full((A, E, F), -1), "contacts": np.zeros((A, E, F), np.int64),
-           "hits": np.zeros((A, E, F, len(ENDS)), np.int64)}
+           "hits": np.zeros((A, E, F, len(ENDS)), np.int64),
+           "episode_counts": np.zeros((A, E, len(rules.EVENTS)), np.int64)}
     launch_out = {k: np.zeros((E, F), dtype) for k, dtype in
                   (("shape", np.int64), ("aim", np.float64), ("speed", np.float64))}
     fires_right, height = np.zeros(E, bool), np.zeros(E)
@@ -499,6 +515,7 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
         out["end"][:, these, :f] = flights["end"]
         out["contacts"][:, these, :f] = flights["contacts"]
         out["hits"][:, these, :f] = flights["hits"]
+        out["episode_counts"][:, these] = flights["episode_counts"]
         fires_right[these], height[these] = right, h
         # Slots beyond this chunk's most flights stay unflown; their launches are not needed.
         for k, x in (("shape", launch.shape), ("aim", launch.angle), ("speed", launch.speed)):
@@ -551,6 +568,11 @@ def format_table(report: dict) -> str:
              "outcome shares of completed flights (a random baseline pools its agents); "
              "contacts: arm contacts per flight; score: mean points per flight under each table"]
     for name, p in policies.items():
+        e = p.get("per_episode")
+        if e:
+            notes.append(f"{name}: per whole episode {e['events']['launches']:.1f} launches, "
+                         f"{e['events']['arm_contact']:.1f} arm contacts, score 'all' "
+                         f"{e['score']['all'][0]:.0f} +- {e['score']['all'][1] or 0:.0f}")
         for e, h in p.get("hits", {}).items():
             notes.append(f"{name}: {e} hits during flights (they do not end one): "
                          f"{h['per_flight']:.2f} a flight, on {_percent(h['flights_with'])} "

@@ -375,6 +375,10 @@ def test_evaluation_flies_the_fixed_cannon_only(tmp_path):
     for p in report["policies"].values():
         assert p["outcomes"]["safe_wall"] == 0 and p["outcomes"]["timeout"] == 0
         assert set(p["hits"]) == {"safe_wall", "cannon"}
+        # Whole episodes: every flight ended, and the one in the air at the end, launched.
+        e = p["per_episode"]
+        assert e["episodes"] == result.end.shape[1] * p["agents"]
+        assert e["events"]["launches"] * e["episodes"] >= p["flights"] + e["episodes"] - 1e-6
 
 
 # ------------------------------------------------------------------------- Holm
