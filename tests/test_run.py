@@ -430,6 +430,7 @@ def test_summary_names_the_target_share_and_the_champions_held_out_flights(tmp_p
 def test_settings_by_dotted_name_and_help_shows_the_defaults_used():
     assert sweeps.parse_vary("strategy.eta0=0.05,0.5") == ("strategy.eta0", [0.05, 0.5])
     assert settings.setting_name("curriculum.mode") == "curriculum"
+    assert settings.setting_name("rules.goal") == "goal" and settings.setting_name("policy.command") == "command"
     assert settings.setting_name("max-joint-rate") == settings.setting_name("physics.max_joint_rate")
     runs = sweeps.sweep_configs(settings.RunConfig(**TINY), [0], [sweeps.parse_vary("strategy.eta0=0.05,0.5")])
     assert {name: c.eta0 for name, c in runs.items()} == {"strategy.eta0=0.05-seed=0": 0.05,
@@ -442,5 +443,5 @@ def test_settings_by_dotted_name_and_help_shows_the_defaults_used():
         ["--preset", "paper", "--set", "strategy.mutation=swap", "--set", "rules.count_per_step=true"]))
     assert config.mutation == "swap" and config.count_per_step and config.population == 16
     shown = _evolve("--help").stdout
-    assert "(default: presets paper 16, cpu 32, gpu 1024)" in " ".join(shown.split())
+    assert "(default: presets paper 16, cpu 32, gpu 1024, original 16)" in " ".join(shown.split())
     assert "None" not in shown
