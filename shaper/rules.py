@@ -97,6 +97,12 @@ def table_weights(name: str) -> np.ndarray:
     return np.array([TABLES[name].get(e, 0.0) for e in EVENTS], np.float32)
 
 
+def points(counts, weights):
+    """Points of event counts (..., len(EVENTS)) under a table's weights (len(EVENTS),):
+    counts @ weights, (...,) float32. An episode's score, or one control step's reward."""
+    return jnp.asarray(counts).astype(jnp.float32) @ jnp.asarray(weights, jnp.float32)
+
+
 @dataclasses.dataclass(frozen=True)
 class RulesConfig:
     """Every tunable number of the episode rules. Defaults follow the original program."""
@@ -572,7 +578,7 @@ def advance(config: RulesConfig, consts: Consts, table, episode: Episode, view: 
     new_launch = flight_launch(config, pool, flight)
     relaunched = relaunch & alive
     events = events + jnp.asarray(_LAUNCHES_ONE_HOT) * relaunched.astype(jnp.int32)
-    score = jnp.where(alive, episode.score + jnp.dot(events.astype(jnp.float32), table), NAN_SCORE)
+    score = jnp.where(alive, episode.score + points(events, table), NAN_SCORE)
     launch = jax.tree.map(lambda new, old: jnp.where(relaunch, new, old), new_launch, episode.launch)
     episode = episode.replace(
         launch=launch, flight=flight,

@@ -132,7 +132,7 @@ def test_each_shape_collides_as_its_own_model():
     spots = [(0.0, -1.0), (-6.95, 0.0), (0.0, -3.72), (4.5, 3.22)]
     contacts = jax.jit(lambda m, d: mjx.collision(m, mjx.kinematics(m, d))._impl.contact)
     for s, shaped_model in enumerate(full.shape_models):
-        ref, shaped = mjx.put_model(shaped_model), backend._shaped(jnp.int32(s))
+        ref, shaped = mjx.put_model(shaped_model), backend.shaped(jnp.int32(s))
         d = mujoco.MjData(shaped_model)
         touching = 0
         for x, z in spots:

@@ -44,29 +44,48 @@ def per_agent_table(table, n_agents: int):
     return table
 
 
+def after_physics(config: rules.RulesConfig, consts: rules.Consts, table, episode: rules.Episode,
+                  pool: rules.Launch, qpos, qvel, sensordata):
+    """The rules after the physics of one control step: events, relaunch, and what the policy
+    sees next (after the reset the backend will apply).
+
+    Returns (episode, reset, events (len(rules.EVENTS),), obs)."""
+    view = rules.make_view(consts, qpos, qvel, sensordata)
+    episode, reset, events = rules.advance(config, consts, table, episode, view, pool)
+    obs = rules.observe(config, consts, episode, rules.with_reset(view, reset, consts))
+    return episode, reset, events, obs
+
+
+def first_observation(config, consts, episode, qpos, qvel, sensordata, reset):
+    """What the policy sees at an episode's start (after the start's `reset` is applied)."""
+    view = rules.with_reset(rules.make_view(consts, qpos, qvel, sensordata), reset, consts)
+    return rules.observe(config, consts, episode, view)
+
+
+def checked_command(episode: rules.Episode, ctrl):
+    """The command (3,) the physics gets: zero for a blown-up simulation. A non-finite command
+    is a blow-up too (C MuJoCo would zero it, MJX would spread it: deciding here keeps both
+    backends to one rule); the next step's view reports it. Returns (ctrl, episode)."""
+    bad = ~jnp.isfinite(ctrl).all()
+    ctrl = jnp.where(episode.alive & ~bad, ctrl, 0.0)
+    return ctrl, episode.replace(command_ok=~bad)
+
+
 def control_step(config: rules.RulesConfig, consts: rules.Consts, policy: Policy,
                  params, table, episode: rules.Episode, pool: rules.Launch, qpos, qvel, sensordata):
     """Rules after the physics of one control step, then the policy's next command.
 
     Returns (episode, reset, events (E,), ctrl (3,))."""
-    view = rules.make_view(consts, qpos, qvel, sensordata)
-    episode, reset, events = rules.advance(config, consts, table, episode, view, pool)
-    obs = rules.observe(config, consts, episode, rules.with_reset(view, reset, consts))
-    ctrl = policy(params, obs)
-    # A non-finite command is a blow-up too. (C MuJoCo would zero it, MJX would spread it:
-    # deciding here keeps both backends to one rule.) The next step's view reports it.
-    bad = ~jnp.isfinite(ctrl).all()
-    ctrl = jnp.where(episode.alive & ~bad, ctrl, 0.0)
-    episode = episode.replace(command_ok=~bad)
+    episode, reset, events, obs = after_physics(config, consts, table, episode, pool,
+                                                qpos, qvel, sensordata)
+    ctrl, episode = checked_command(episode, policy(params, obs))
     return episode, reset, events, ctrl
 
 
 def first_command(config, consts, policy, params, episode, qpos, qvel, sensordata, reset):
     """The policy's command for the first step of an episode."""
-    view = rules.with_reset(rules.make_view(consts, qpos, qvel, sensordata), reset, consts)
-    ctrl = policy(params, rules.observe(config, consts, episode, view))
-    bad = ~jnp.isfinite(ctrl).all()
-    return jnp.where(bad, 0.0, ctrl), episode.replace(command_ok=~bad)
+    obs = first_observation(config, consts, episode, qpos, qvel, sensordata, reset)
+    return checked_command(episode, policy(params, obs))
 
 
 def still_policy(params, obs):

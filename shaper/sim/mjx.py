@@ -84,7 +84,8 @@ class MjxBackend:
         return NamedSharding(self.mesh, PartitionSpec())
 
     # ------------------------------------------------------------------ one simulation
-    def _shaped(self, shape):
+    # Public: shaper.env steps one simulation with these, as `_episode` does.
+    def shaped(self, shape):
         """The model with shape index `shape` (traced) in play on the polygon geom."""
         if len(self.scene.shapes) == 1:
             return self.model          # one shape: nothing to pick per simulation
@@ -94,7 +95,9 @@ class MjxBackend:
                   for f, (row, values) in self._shape_rows.items()}
         return self.model.tree_replace({"_impl.mesh_convex": tuple(convex), **fields})
 
-    def _apply_reset(self, data, reset: rules.Reset, shape):
+    def apply_reset(self, data, reset: rules.Reset, shape):
+        """Write the rules' `reset` into `data`: the relaunched polygon, the cannon's aim, a
+        revived simulation. Returns (data, shape in play)."""
         ids = self.ids
         # A revived simulation starts over from the model's state: the fields mjx.step reads
         # as state (it derives all else from them). Selecting only these instead of all of
@@ -110,8 +113,9 @@ class MjxBackend:
         shape = jnp.where(reset.relaunch, reset.shape, shape)
         return data.replace(qpos=qpos, qvel=qvel, mocap_quat=quat), shape
 
-    def _start(self, key):
-        """Episode start, shared by every agent that meets it."""
+    def start(self, key):
+        """Episode start, shared by every agent that meets it: ((episode, pool, reset, data,
+        shape), placement)."""
         episode, pool, reset, placement = rules.reset_episode(self.config, self.consts, key)
         data = self._data0
         ids = self.ids
@@ -119,23 +123,27 @@ class MjxBackend:
             mocap_pos=data.mocap_pos.at[ids.cannon_mocap].set(placement.cannon_pos)
                                     .at[ids.goal_mocap].set(placement.goal_pos),
             mocap_quat=data.mocap_quat.at[ids.goal_mocap].set(placement.goal_quat))
-        data, shape = self._apply_reset(data, reset, reset.shape)
+        data, shape = self.apply_reset(data, reset, reset.shape)
         # Kinematics and contacts of the start state, so the first view is current.
-        data = mjx.forward(self._shaped(shape), data)
+        data = mjx.forward(self.shaped(shape), data)
         return (episode, pool, reset, data, shape), placement
+
+    def physics_step(self, data, shape, ctrl):
+        """One control step's physics: `ctrl` (3,) held for the scene's substeps, with the
+        polygon of shape index `shape`."""
+        m = self.shaped(shape)
+        data = data.replace(ctrl=ctrl)
+        return jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: mjx.step(m, d), data)
 
     def _episode(self, policy, steps, record, params, start, table):
         config, consts = self.config, self.consts
-        substeps = self.scene.physics.substeps
         episode, pool, reset, data, shape = start
         ctrl, episode = episode_lib.first_command(config, consts, policy, params, episode,
                                                   data.qpos, data.qvel, data.sensordata, reset)
 
         def body(carry, _):
             data, shape, episode, ctrl = carry
-            m = self._shaped(shape)
-            data = data.replace(ctrl=ctrl)
-            data = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), data)
+            data = self.physics_step(data, shape, ctrl)
             episode, reset, events, ctrl = episode_lib.control_step(
                 config, consts, policy, params, table, episode, pool,
                 data.qpos, data.qvel, data.sensordata)
@@ -143,7 +151,7 @@ class MjxBackend:
             if record:  # the same record as the cpu backend's: qpos before any relaunch
                 trace = {"qpos": data.qpos, "events": events,
                          "shape": episode.launch.shape, "aim": episode.launch.angle}
-            data, shape = self._apply_reset(data, reset, shape)
+            data, shape = self.apply_reset(data, reset, shape)
             return (data, shape, episode, ctrl), trace
 
         (_, _, episode, _), trace = jax.lax.scan(body, (data, shape, episode, ctrl), None,
@@ -163,10 +171,10 @@ class MjxBackend:
         one = functools.partial(self._episode, policy, steps, record)
         per_agent = jax.vmap(one, in_axes=(None, 0, None))          # episodes share the agent
         if keys.ndim == 1:      # every agent meets the same episodes
-            starts, placement = jax.vmap(self._start)(keys)
+            starts, placement = jax.vmap(self.start)(keys)
             episode, trace = jax.vmap(per_agent, in_axes=(0, None, 0))(params, starts, table)
         else:                   # (P, E): each agent its own (several runs in one call)
-            starts, placement = jax.vmap(jax.vmap(self._start))(keys)
+            starts, placement = jax.vmap(jax.vmap(self.start))(keys)
             episode, trace = jax.vmap(per_agent)(params, starts, table)
         return episode, trace, placement
 
