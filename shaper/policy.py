@@ -5,6 +5,11 @@
 The paper's network is linear on both layers with no biases: 28*100 + 100*3 = 3,100 genes,
 initialised uniform in [-1, 1]. Its three outputs are joint rates: scaled by `output_scale`
 (the original's earlier version used 2.5 to 4) and clipped to the actuators' range.
+
+A second kind of network, `network="brax_ppo"`, is the policy PPO trains through Brax
+(scripts/ppo.py): Brax's MLP policy network in its deterministic mode, flattened into a genome
+like any other so that evaluate.py, render.py and results.py replay it unchanged. See
+`PolicyConfig.network`.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from shaper import rules
 
@@ -22,7 +28,15 @@ ACTIVATIONS = {
     "linear": lambda x: x,
     "tanh": jnp.tanh,
     "relu": jax.nn.relu,
+    "swish": jax.nn.swish,      # Brax's default (flax.linen.swish is jax.nn.swish)
 }
+# "paper": the evolved network (every layer activated, output x output_scale, clipped).
+# "brax_ppo": Brax's PPO policy (brax.training.agents.ppo.networks, tanh_normal), deterministic:
+#   obs normalised by the running mean and std PPO kept, hidden layers activated, a linear
+#   last layer of 2 x 3 outputs (the action distribution's loc, then its scale), the action
+#   tanh(loc) in [-1, 1], the command action x max_rate (as shaper.env.ShaperEnv.command).
+#   Genome: mean (inputs,), std (inputs,), then each layer's W (in, out) and b (out,).
+NETWORKS = ("paper", "brax_ppo")
 # The default network reads the default observation (a run's follows its own, RunConfig).
 N_INPUTS = len(rules.OBSERVATIONS[rules.RulesConfig.observation])
 N_OUTPUTS = 3
@@ -41,8 +55,13 @@ class PolicyConfig:
     # `base_rules` (a rules.RulesConfig with the "intercept" observation).
     base: str = "none"
     base_rules: object = None
+    network: str = "paper"        # see NETWORKS
 
     def __post_init__(self):
+        if self.network not in NETWORKS:
+            raise ValueError(f"network={self.network!r}: choose one of {NETWORKS}")
+        if self.network == "brax_ppo" and not (self.biases and self.base == "none"):
+            raise ValueError("network='brax_ppo' is Brax's MLP: it has biases and no base policy")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation={self.activation!r}: choose one of {tuple(ACTIVATIONS)}")
         if any(int(h) < 1 for h in self.hidden):
@@ -56,17 +75,25 @@ class PolicyConfig:
 
     @property
     def layer_sizes(self):
-        return (int(self.inputs), *map(int, self.hidden), N_OUTPUTS)
+        outputs = 2 * N_OUTPUTS if self.network == "brax_ppo" else N_OUTPUTS
+        return (int(self.inputs), *map(int, self.hidden), outputs)
+
+    @property
+    def normalizer_genes(self) -> int:
+        """Genes ahead of the layers: the observation's mean and std (brax_ppo), else none."""
+        return 2 * int(self.inputs) if self.network == "brax_ppo" else 0
 
     @property
     def n_genes(self) -> int:
         sizes = self.layer_sizes
-        return sum(a * b + (b if self.biases else 0) for a, b in zip(sizes[:-1], sizes[1:]))
+        return self.normalizer_genes + sum(a * b + (b if self.biases else 0)
+                                           for a, b in zip(sizes[:-1], sizes[1:]))
 
 
 def unflatten(config: PolicyConfig, genome):
-    """Split a genome (G,) into [(W (in, out), b (out,) or None), ...] layer by layer."""
-    layers, at = [], 0
+    """Split a genome (G,) into [(W (in, out), b (out,) or None), ...] layer by layer (after
+    the normalizer's genes, see `normalizer`)."""
+    layers, at = [], config.normalizer_genes
     sizes = config.layer_sizes
     for a, b in zip(sizes[:-1], sizes[1:]):
         w = genome[at: at + a * b].reshape(a, b)
@@ -77,6 +104,25 @@ def unflatten(config: PolicyConfig, genome):
             at += b
         layers.append((w, bias))
     return layers
+
+
+def normalizer(config: PolicyConfig, genome):
+    """(mean (inputs,), std (inputs,)) of a brax_ppo genome's observation normalizer."""
+    n = int(config.inputs)
+    return genome[:n], genome[n:2 * n]
+
+
+def flatten(config: PolicyConfig, layers, mean=None, std=None) -> np.ndarray:
+    """The genome (G,) float32 of `layers` [(W (in, out), b (out,) or None), ...] and, for
+    brax_ppo, the normalizer's mean and std (inputs,): the inverse of unflatten."""
+    parts = [] if config.network != "brax_ppo" else [np.asarray(mean), np.asarray(std)]
+    for w, b in layers:
+        parts += [np.asarray(w).reshape(-1)] + ([] if b is None else [np.asarray(b)])
+    genome = np.concatenate(parts).astype(np.float32)
+    if genome.shape != (config.n_genes,):
+        raise ValueError(f"{genome.shape[0]} genes for a network of {config.n_genes} "
+                         f"(layers {config.layer_sizes})")
+    return genome
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,12 +138,16 @@ class Policy:
 
     def prepare(self, genome):
         layers = unflatten(self.config, genome)
+        if self.config.network == "brax_ppo":
+            return {"normalizer": normalizer(self.config, genome), "layers": layers}
         if self.config.activation == "linear" and not self.config.biases:
             return [(functools.reduce(jnp.matmul, [w for w, _ in layers]), None)]
         return layers
 
     def apply(self, layers, obs):
         act = ACTIVATIONS[self.config.activation]
+        if self.config.network == "brax_ppo":
+            return self._apply_brax(layers, obs, act)
         x = obs
         for w, b in layers:
             x = act(x @ w + (0.0 if b is None else b))
@@ -105,6 +155,16 @@ class Policy:
         if self.config.base == "interceptor":
             out = out + Interceptor(self.config.base_rules, max_rate=self.config.max_rate)(None, obs)
         return jnp.clip(out, -self.config.max_rate, self.config.max_rate)
+
+    def _apply_brax(self, prepared, obs, act):
+        """Brax's PPO policy in deterministic mode (NormalTanhDistribution.mode: tanh(loc))."""
+        mean, std = prepared["normalizer"]
+        x = (obs - mean) / std
+        *hidden, (w_out, b_out) = prepared["layers"]
+        for w, b in hidden:
+            x = act(x @ w + b)
+        loc = (x @ w_out + b_out)[:N_OUTPUTS]
+        return jnp.tanh(loc) * self.config.max_rate
 
     def __call__(self, genome, obs):
         return self.apply(self.prepare(genome), obs)
@@ -121,8 +181,13 @@ def uniform_genomes(key, size: int, n_genes: int):
 
 
 def init_population(config: PolicyConfig, key, size: int):
-    """(size, G) genomes for this network, uniform in [-1, 1]."""
-    return uniform_genomes(key, size, config.n_genes)
+    """(size, G) genomes for this network, uniform in [-1, 1] (a brax_ppo normalizer: mean 0,
+    std 1, as PPO starts it)."""
+    genomes = uniform_genomes(key, size, config.n_genes)
+    if config.network == "brax_ppo":
+        n = int(config.inputs)
+        genomes = genomes.at[:, :n].set(0.0).at[:, n:2 * n].set(1.0)
+    return genomes
 
 
 def interceptor_can_read(rules_config) -> bool:

@@ -87,6 +87,9 @@ class RunConfig:
     hidden: tuple = (100,)
     activation: str = "linear"
     biases: bool = False
+    # "paper": the evolved network; "brax_ppo": Brax's PPO policy (scripts/ppo.py writes it
+    # into its champions' settings, policy.NETWORKS)
+    network: str = "paper"
     base_policy: str = "none"              # "interceptor": the network adds to the scripted one
     output_scale: float = 0.0              # rad/s per unit of network output; 0: max_joint_rate
     sigma: float = 0.1                     # openes / cmaes / sep_cmaes
@@ -116,6 +119,7 @@ class RunConfig:
         need(self.strategy != "openes" or self.population % 2 == 0, "population",
              "openes samples antithetic pairs: use an even population")
         need(self.activation in policy_lib.ACTIVATIONS, "activation", f"choose one of {tuple(policy_lib.ACTIVATIONS)}")
+        need(self.network in policy_lib.NETWORKS, "network", f"choose one of {policy_lib.NETWORKS}")
         need(self.obs_scaling in ("program", "metric"), "obs_scaling", "choose 'program' or 'metric'")
         need(self.observation in rules.OBSERVATIONS, "observation", f"choose one of {tuple(rules.OBSERVATIONS)}")
         need(self.base_policy in policy_lib.BASES, "base_policy", f"choose one of {policy_lib.BASES}")
@@ -151,7 +155,8 @@ class RunConfig:
                                        max_rate=self.max_joint_rate,
                                        inputs=len(rules.observation_names(rules_config)),
                                        base=self.base_policy,
-                                       base_rules=rules_config if self.base_policy != "none" else None)
+                                       base_rules=rules_config if self.base_policy != "none" else None,
+                                       network=self.network)
 
     def ga_config(self) -> ga_lib.GAConfig:
         return ga_lib.GAConfig(population=self.population, parents=self.parents,
@@ -310,7 +315,8 @@ class Trainer:
 # Settings that fix the model, the rules and the policy network: agents that differ in none of
 # them can fly in one batch (a sweep's champions on held-out flights).
 MODEL_SETTINGS = ("substeps", "gravity", "max_joint_rate", "obs_scaling", "observation",
-                  "count_per_step", "hidden", "activation", "biases", "base_policy", "output_scale")
+                  "count_per_step", "hidden", "activation", "biases", "network", "base_policy",
+                  "output_scale")
 # And every run of one Lockstep must share the backend and the shape of the batched call too.
 SHARED_SETTINGS = ("backend", "threads", *MODEL_SETTINGS, "episode_steps", "episodes_per_agent")
 
