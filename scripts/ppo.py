@@ -1,0 +1,119 @@
+#!/usr/bin/env python3
+"""Train the arm with PPO through Brax on the MJX environment (shaper.env): the gradient baseline.
+
+    python scripts/ppo.py                              # gpu preset where JAX sees a GPU, else a CPU smoke run
+    python scripts/ppo.py --steps 100000000 --seed 1 --out runs/ppo-s1
+    python scripts/evaluate.py --checkpoint runs/ppo-s1 # held out, like any champion
+
+Needs the rl extra (pip install -e '.[rl]'). Writes a run directory (config.json, metrics.csv
+with a row per evaluation, checkpoints/, champion.{npz,json}); see shaper/ppo.py. --steps is
+the budget of simulated control steps, the same count as evolution's (population x episodes x
+episode steps a generation). Bad settings print one line naming the value and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+
+HELP = {
+    "steps": "control steps of PPO's training rollouts: the budget (Brax's num_timesteps)",
+    "num_envs": "environments stepped in parallel",
+    "episode_steps": "control steps per episode (120 a second)",
+    "table": "score table of the reward: defend, all, contact, safe_wall or goal_box",
+    "observation": "the policy's inputs: sincos, paper or intercept",
+    "hidden": "policy hidden layers, e.g. 32/32/32/32",
+    "value_hidden": "value network hidden layers",
+    "activation": "swish, tanh, relu or linear",
+    "reward_scaling": "reward multiplier inside PPO's loss",
+    "evals": "evaluations (Brax's num_evals; the first is before training): metrics.csv rows",
+    "eval_envs": "episodes per evaluation",
+    "num_updates_per_batch": "SGD passes over each batch",
+    "normalize_observations": "true or false",
+}
+
+
+def parse_args(argv=None):
+    from shaper.ppo import PPOConfig
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--preset", help="gpu or cpu (default: gpu if JAX sees one, else cpu)")
+    # Every setting's flag defaults to None: only what is given overrides the preset.
+    for f in dataclasses.fields(PPOConfig):
+        p.add_argument("--" + f.name.replace("_", "-"), default=None, dest=f.name,
+                       help=HELP.get(f.name, f"(default {f.default!r} in the gpu preset)"))
+    p.add_argument("--out", help="run directory (default runs/ppo-<preset>-<time>)")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def convert(name: str, text: str, default):
+    """A flag's text as the PPOConfig field's type (tuples as 32/32, booleans true/false)."""
+    from shaper.run import UsageError
+    try:
+        if isinstance(default, bool):
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(text)
+            return text.lower() in ("true", "1")
+        if isinstance(default, tuple):
+            return tuple(int(h) for h in text.split("/"))
+        if isinstance(default, int):
+            return int(float(text)) if "e" in text.lower() else int(text)
+        return type(default)(text)
+    except ValueError:
+        raise UsageError(f"--{name.replace('_', '-')}={text!r}: not a valid value "
+                         f"(like {default!r})") from None
+
+
+def build_config(args):
+    from shaper import ppo
+    from shaper.run import UsageError, gpu_available
+    preset = args.preset or ("gpu" if gpu_available() else "cpu")
+    if preset not in ppo.PRESETS:
+        raise UsageError(f"--preset={preset!r}: choose one of {tuple(ppo.PRESETS)}")
+    given = {f.name: convert(f.name, getattr(args, f.name), f.default)
+             for f in dataclasses.fields(ppo.PPOConfig) if getattr(args, f.name) is not None}
+    return preset, ppo.PPOConfig(**{**ppo.PRESETS[preset], **given})
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from shaper.cache import enable_compilation_cache
+    enable_compilation_cache()
+    from shaper import ppo
+    from shaper.run import UsageError
+    why = ppo.missing_brax()
+    if why:
+        print(f"ppo.py: error: {why}", file=sys.stderr)
+        return 2
+    try:
+        preset, config = build_config(args)
+        out = pathlib.Path(args.out or f"runs/ppo-{preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+        ppo.prepare(out, config)
+    except UsageError as e:
+        print(f"ppo.py: error: {e}", file=sys.stderr)
+        return 2
+    import jax
+    print(f"shaper ppo: {config.steps:,} steps, {config.num_envs} envs x {config.episode_steps}-step "
+          f"episodes, table {config.table}, {config.evals} evaluations of {config.eval_envs} "
+          f"episodes, on {jax.devices()[0].platform} -> {out}", flush=True)
+    t0 = time.perf_counter()
+    try:
+        row = ppo.train(config, out, progress=not args.no_progress)
+    except UsageError as e:
+        print(f"ppo.py: error: {e}", file=sys.stderr)
+        return 2
+    print(f"{out}: {row['env_steps']:,} steps, eval reward {row['eval_reward']:.1f}, target wall "
+          f"{100 * row['share_target_wall']:.1f} % of {row['flights']:.1f} flights an episode; "
+          f"champion {out / 'champion.json'}")
+    print(f"done in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
