@@ -89,6 +89,11 @@ class ShaperEnv:
         self.backend = MjxBackend(scene, self.config.rules)
         self.consts = self.backend.consts
         self._weights = jnp.asarray(rules.table_weights(self.config.table))
+        # reset and step jitted once per environment: every program that vmaps them (PPO's
+        # training epoch, its evaluation, its resets) then reuses one trace of the MJX step
+        # instead of tracing it again (tens of seconds each on a small CPU).
+        self.jit_reset = jax.jit(self.reset)
+        self.jit_step = jax.jit(self.step)
 
     @property
     def observation_size(self) -> int:
@@ -152,11 +157,6 @@ class BraxTraining:
 
     def __init__(self, env: ShaperEnv):
         self.env = env
-        # Jitted once here, vmapped below: PPO's programs (training epoch, evaluation, resets)
-        # then trace the MJX step and reset once between them, not once each (tens of
-        # seconds each on a small CPU).
-        self._reset = jax.jit(env.reset)
-        self._step = jax.jit(env.step)
 
     @property
     def observation_size(self) -> int:
@@ -173,7 +173,7 @@ class BraxTraining:
     def _fresh(self, keys):
         """New episodes from keys (n, 2): (states, the keys for the episodes after them)."""
         keys = jax.vmap(jax.random.split)(keys)
-        return jax.vmap(self._reset)(keys[:, 0]), keys[:, 1]
+        return jax.vmap(self.env.jit_reset)(keys[:, 0]), keys[:, 1]
 
     def reset(self, rng) -> State:
         """rng: (n, 2) keys (or (n,) typed ones), one per environment."""
@@ -185,7 +185,7 @@ class BraxTraining:
         return state
 
     def step(self, state: State, action) -> State:
-        state = jax.vmap(self._step)(state, action)
+        state = jax.vmap(self.env.jit_step)(state, action)
         info = dict(state.info)
         done, alive = state.done, info["episode"].alive
         kept = 1.0 - info["episode_done"]          # the sums restart after an episode's end
