@@ -552,7 +552,7 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
         shapes = jax.random.randint(k_shapes, (sims,), 0, len(scene.shapes))
 
         def control(shape, d):
-            m = backend._shaped(shape)
+            m = backend.shaped(shape)
             return jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), d)
 
         def run(m, d):

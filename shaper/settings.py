@@ -80,6 +80,9 @@ class RunConfig:
     hidden: tuple = policy_lib.PolicyConfig.hidden
     activation: str = policy_lib.PolicyConfig.activation
     biases: bool = policy_lib.PolicyConfig.biases
+    # "paper": the evolved network; "brax_ppo": Brax's PPO policy (scripts/ppo.py writes it
+    # into its champions' settings, policy.NETWORKS)
+    network: str = policy_lib.PolicyConfig.network
     base_policy: str = policy_lib.PolicyConfig.base   # "interceptor": a residual policy
     command: str = policy_lib.PolicyConfig.command   # "world_angle": the original's controller
     output_scale: float = 0.0              # rad/s per unit of network output; 0: max_joint_rate
@@ -140,7 +143,8 @@ class RunConfig:
                                        base=self.base_policy,
                                        base_rules=rules_config if self.base_policy != "none" else None,
                                        command=self.command,
-                                       command_rules=rules_config if self.command != "rate" else None)
+                                       command_rules=rules_config if self.command != "rate" else None,
+                                       network=self.network)
 
     def strategy_config(self):
         """The strategy's own settings: a GAConfig for the GA, an ESConfig for evosax's."""
@@ -195,7 +199,8 @@ SECTIONS = {
                              "cannon_side", "cannon_height", "aim_at_target", "whole_degrees",
                              "flight_timeout", "contact_dv", "continuing", "goal")},
     "policy": {"hidden": "hidden", "activation": "activation", "biases": "biases",
-               "base": "base_policy", "output_scale": "output_scale", "command": "command"},
+               "base": "base_policy", "output_scale": "output_scale", "command": "command",
+               "network": "network"},
     "strategy": {"name": "strategy", **{n: n for n in (
         "population", "parents", "crossover", "mutation", "normalisation", "eta0", "eta_decay", "eta_floor",
         "gamma0", "gamma_decay", "gamma_floor", "sigma", "learning_rate")}},
@@ -276,7 +281,7 @@ PRESETS = {
 MODEL_SETTINGS = ("substeps", "gravity", "max_joint_rate", "drag", "spin_kept", "shapes",
                   "obs_scaling", "observation", "frame", "count_per_step", "cannon_side",
                   "cannon_height", "aim_at_target", "whole_degrees", "flight_timeout", "contact_dv",
-                  "continuing", "goal", "hidden", "activation", "biases", "base_policy",
+                  "continuing", "goal", "hidden", "activation", "biases", "network", "base_policy",
                   "output_scale", "command")
 # And runs stepped together (a sweep) must share the backend and the shape of the batched call too.
 SHARED_SETTINGS = ("backend", "threads", *MODEL_SETTINGS, "episode_steps", "episodes_per_agent")
