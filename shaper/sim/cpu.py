@@ -157,7 +157,8 @@ class CpuBackend:
         return native.pack_out({
             "ctrl": ctrl, "relaunch": reset.relaunch, "revive": reset.revive,
             "polygon_qpos": reset.polygon_qpos, "polygon_qvel": reset.polygon_qvel,
-            "cannon_quat": reset.cannon_quat, "shape": episode.launch.shape,
+            "cannon_quat": reset.cannon_quat, "shape": episode.launch.shape, "kick": reset.kick,
+            "polygon_dqvel": reset.polygon_dqvel,
             "aim": episode.launch.angle, "events": events})
 
     @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3), compiler_options=_COMPILER_OPTIONS)
@@ -214,7 +215,8 @@ class CpuBackend:
 
     # ------------------------------------------------------------------ writing back
     def _write_back(self, b, arrays, out):
-        """Write the rules' commands, relaunches and revivals into the batch's state."""
+        """Write the rules' commands, revivals, relaunches and kicks (the polygon's drag) into
+        the batch's state, in native.cc's order."""
         ids = self.scene.ids
         arrays["ctrl"][:] = out[:, _SLICES["ctrl"]]
         revive = out[:, _SLICES["revive"]][:, 0] > 0
@@ -233,6 +235,12 @@ class CpuBackend:
             shape = rows[:, _SLICES["shape"]][:, 0].astype(int)
             for field, (row, values) in self._shape_rows.items():
                 arrays[field][sims, row] = values[shape]
+        kick = out[:, _SLICES["kick"]][:, 0] > 0
+        if kick.any():
+            sims = np.flatnonzero(kick)
+            at = np.ix_(sims, ids.polygon_dof)
+            # float64 += float32, as native.cc adds it: the same bits.
+            arrays["qvel"][at] = arrays["qvel"][at] + out[sims][:, _SLICES["polygon_dqvel"]].astype(np.float64)
 
     def episodes(self, policy, params, keys, steps: int):
         """Event counts (P, E, n_events), as MjxBackend.episodes; not traceable."""

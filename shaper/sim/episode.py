@@ -33,28 +33,48 @@ def check_keys(keys, n_agents: int):
                          f"agents or (P, E) keys with P = {n_agents} agents")
 
 
+def after_physics(config: rules.RulesConfig, consts: rules.Consts, episode: rules.Episode,
+                  pool: rules.Launch, qpos, qvel, sensordata):
+    """The rules after the physics of one control step: events, relaunch, and what the policy
+    sees next (after the reset the backend will apply).
+
+    Returns (episode, reset, events (len(rules.EVENTS),), obs)."""
+    view = rules.make_view(consts, qpos, qvel, sensordata)
+    episode, reset, events = rules.advance(config, consts, episode, view, pool)
+    obs = rules.observe(config, consts, episode, rules.with_reset(view, reset, consts))
+    return episode, reset, events, obs
+
+
+def first_observation(config, consts, episode, qpos, qvel, sensordata, reset):
+    """What the policy sees at an episode's start (after the start's `reset` is applied)."""
+    view = rules.with_reset(rules.make_view(consts, qpos, qvel, sensordata), reset, consts)
+    return rules.observe(config, consts, episode, view)
+
+
+def checked_command(config: rules.RulesConfig, episode: rules.Episode, action):
+    """The command (3,) the physics gets from the policy's `action` (joint rates in its frame,
+    rules.world_command): zero for a blown-up simulation. A non-finite command is a blow-up
+    too (C MuJoCo would zero it, MJX would spread it: deciding here keeps both backends to one
+    rule); the next step's view reports it. Returns (ctrl, episode)."""
+    ctrl = rules.world_command(config, episode, action)
+    bad = ~jnp.isfinite(ctrl).all()
+    ctrl = jnp.where(episode.alive & ~bad, ctrl, 0.0)
+    return ctrl, episode.replace(command_ok=~bad)
+
+
 def control_step(config: rules.RulesConfig, consts: rules.Consts, policy, prepared,
                  episode: rules.Episode, pool: rules.Launch, qpos, qvel, sensordata):
     """Rules after the physics of one control step, then the policy's next command from the
     agent's `prepared` parameters.
 
     Returns (episode, reset, events (E,), ctrl (3,))."""
-    view = rules.make_view(consts, qpos, qvel, sensordata)
-    episode, reset, events = rules.advance(config, consts, episode, view, pool)
-    obs = rules.observe(config, consts, episode, rules.with_reset(view, reset, consts))
-    ctrl = rules.world_command(config, episode, policy.apply(prepared, obs))
-    # A non-finite command is a blow-up too. (C MuJoCo would zero it, MJX would spread it:
-    # deciding here keeps both backends to one rule.) The next step's view reports it.
-    bad = ~jnp.isfinite(ctrl).all()
-    ctrl = jnp.where(episode.alive & ~bad, ctrl, 0.0)
-    episode = episode.replace(command_ok=~bad)
+    episode, reset, events, obs = after_physics(config, consts, episode, pool,
+                                                qpos, qvel, sensordata)
+    ctrl, episode = checked_command(config, episode, policy.apply(prepared, obs))
     return episode, reset, events, ctrl
 
 
 def first_command(config, consts, policy, prepared, episode, qpos, qvel, sensordata, reset):
     """The policy's command for the first step of an episode."""
-    view = rules.with_reset(rules.make_view(consts, qpos, qvel, sensordata), reset, consts)
-    ctrl = rules.world_command(config, episode,
-                               policy.apply(prepared, rules.observe(config, consts, episode, view)))
-    bad = ~jnp.isfinite(ctrl).all()
-    return jnp.where(bad, 0.0, ctrl), episode.replace(command_ok=~bad)
+    obs = first_observation(config, consts, episode, qpos, qvel, sensordata, reset)
+    return checked_command(config, episode, policy.apply(prepared, obs))

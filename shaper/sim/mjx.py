@@ -85,6 +85,8 @@ class MjxBackend:
         return NamedSharding(self.mesh, PartitionSpec())
 
     # ------------------------------------------------------------------ one simulation
+    # Public: shaper.env steps one simulation with shaped, apply_reset, start and
+    # physics_step, as `_run` steps a batch of them.
     def _shape_rows_of(self, shape):
         """What the polygon geom's shape `shape` (traced) changes in the model: the convex
         data of its mesh and its rows of the shape fields (empty for a one-shape scene)."""
@@ -103,11 +105,13 @@ class MjxBackend:
         convex[self._polygon_mesh] = rows.pop("convex")
         return self.model.tree_replace({"_impl.mesh_convex": tuple(convex), **rows})
 
-    def _shaped(self, shape):
+    def shaped(self, shape):
         """The model with shape index `shape` (traced) in play on the polygon geom."""
         return self._with_shape(self._shape_rows_of(shape))
 
-    def _apply_reset(self, data, reset: rules.Reset, shape):
+    def apply_reset(self, data, reset: rules.Reset, shape):
+        """Write the rules' `reset` into `data`: the relaunched polygon, the cannon's aim, a
+        revived simulation, the polygon's drag. Returns (data, shape in play)."""
         ids = self.ids
         # A revived simulation starts over from the model's state: the fields mjx.step reads
         # as state (it derives all else from them). Selecting only these instead of all of
@@ -117,14 +121,18 @@ class MjxBackend:
         pq = jnp.asarray(ids.polygon_qpos)
         pd = jnp.asarray(ids.polygon_dof)
         qpos = data.qpos.at[pq].set(jnp.where(reset.relaunch, reset.polygon_qpos, data.qpos[pq]))
-        qvel = data.qvel.at[pd].set(jnp.where(reset.relaunch, reset.polygon_qvel, data.qvel[pd]))
+        polygon_qvel = data.qvel[pd]
+        # The polygon's drag: a velocity change the rules computed (never with a relaunch).
+        polygon_qvel = jnp.where(reset.kick, polygon_qvel + reset.polygon_dqvel, polygon_qvel)
+        qvel = data.qvel.at[pd].set(jnp.where(reset.relaunch, reset.polygon_qvel, polygon_qvel))
         quat = data.mocap_quat.at[ids.cannon_mocap].set(
             jnp.where(reset.relaunch, reset.cannon_quat, data.mocap_quat[ids.cannon_mocap]))
         shape = jnp.where(reset.relaunch, reset.shape, shape)
         return data.replace(qpos=qpos, qvel=qvel, mocap_quat=quat), shape
 
-    def _start(self, key):
-        """Episode start, shared by every agent that meets it."""
+    def start(self, key):
+        """Episode start, shared by every agent that meets it: ((episode, pool, reset, data,
+        shape), placement)."""
         episode, pool, reset, placement = rules.reset_episode(self.config, self.consts, key)
         data = self._data0
         ids = self.ids
@@ -132,10 +140,18 @@ class MjxBackend:
             mocap_pos=data.mocap_pos.at[ids.cannon_mocap].set(placement.cannon_pos)
                                     .at[ids.goal_mocap].set(placement.goal_pos),
             mocap_quat=data.mocap_quat.at[ids.goal_mocap].set(placement.goal_quat))
-        data, shape = self._apply_reset(data, reset, reset.shape)
+        data, shape = self.apply_reset(data, reset, reset.shape)
         # Kinematics and contacts of the start state, so the first view is current.
-        data = mjx.forward(self._shaped(shape), data)
+        data = mjx.forward(self.shaped(shape), data)
         return (episode, pool, reset, data, shape), placement
+
+    def physics_step(self, data, shape, ctrl):
+        """One control step's physics of one simulation: `ctrl` (3,) held for the scene's
+        substeps, with the polygon of shape index `shape` (the environment's step; `_physics`
+        is the same for a (P, E) batch)."""
+        m = self.shaped(shape)
+        data = data.replace(ctrl=ctrl)
+        return jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: mjx.step(m, d), data)
 
     def _physics(self, shape, data):
         """One control step's physics of every simulation (leading axes (P, E)): the scene's
@@ -156,7 +172,7 @@ class MjxBackend:
         if record:  # the same record as the cpu backend's: qpos before any relaunch
             trace = {"qpos": data.qpos, "events": events,
                      "shape": episode.launch.shape, "aim": episode.launch.angle}
-        data, shape = self._apply_reset(data, reset, shape)
+        data, shape = self.apply_reset(data, reset, shape)
         return (data, shape, episode, ctrl), trace
 
     # ------------------------------------------------------------------ batched
@@ -170,9 +186,9 @@ class MjxBackend:
         params = jax.vmap(policy.prepare)(params)
         shared = keys.ndim == 1     # every agent meets the same episodes, else (P, E) its own
         if shared:
-            starts, placement = jax.vmap(self._start)(keys)
+            starts, placement = jax.vmap(self.start)(keys)
         else:
-            starts, placement = jax.vmap(jax.vmap(self._start))(keys)
+            starts, placement = jax.vmap(jax.vmap(self.start))(keys)
         episode, pool, reset, data, shape = starts
         # The scan over control steps holds the vmaps over agents and episodes, not the other
         # way round: JAX then batches one control step once, where a scan inside vmaps is

@@ -6,8 +6,9 @@
 // relaunch picks one; they differ only in the polygon's rows of shaper/scene.py's
 // SHAPE_GEOM_FIELDS and SHAPE_DOF_FIELDS). One call of
 // `shaper_step` does, for every simulation, what shaper/sim/cpu.py's Batch loop does between
-// two calls of the rules: write the rules' packed output back (commands, revival, relaunch),
-// run the physics substeps, and return qpos, qvel, sensordata and the clock as float32.
+// two calls of the rules: write the rules' packed output back (commands, revival, relaunch, the
+// polygon's drag), run the physics substeps, and return qpos, qvel, sensordata and the clock as
+// float32.
 // Simulations are independent, so threads take them in any order: results do not depend on
 // the thread count.
 
@@ -40,12 +41,14 @@ namespace packed {
 constexpr int ctrl = SHAPER_OUT_CTRL, relaunch = SHAPER_OUT_RELAUNCH, revive = SHAPER_OUT_REVIVE,
               polygon_qpos = SHAPER_OUT_POLYGON_QPOS, polygon_qvel = SHAPER_OUT_POLYGON_QVEL,
               cannon_quat = SHAPER_OUT_CANNON_QUAT, shape = SHAPER_OUT_SHAPE,
+              kick = SHAPER_OUT_KICK, polygon_dqvel = SHAPER_OUT_POLYGON_DQVEL,
               width = SHAPER_OUT_WIDTH;
 constexpr int ctrl_width = SHAPER_OUT_CTRL_WIDTH;   // checked against the model's nu
 static_assert(SHAPER_OUT_RELAUNCH_WIDTH == 1 && SHAPER_OUT_REVIVE_WIDTH == 1 &&
-                  SHAPER_OUT_SHAPE_WIDTH == 1,
-              "relaunch, revive and shape are one float each");
-static_assert(SHAPER_OUT_POLYGON_QPOS_WIDTH == 3 && SHAPER_OUT_POLYGON_QVEL_WIDTH == 3,
+                  SHAPER_OUT_SHAPE_WIDTH == 1 && SHAPER_OUT_KICK_WIDTH == 1,
+              "relaunch, revive, shape and kick are one float each");
+static_assert(SHAPER_OUT_POLYGON_QPOS_WIDTH == 3 && SHAPER_OUT_POLYGON_QVEL_WIDTH == 3 &&
+                  SHAPER_OUT_POLYGON_DQVEL_WIDTH == 3,
               "the polygon has three planar joints");
 static_assert(SHAPER_OUT_CANNON_QUAT_WIDTH == 4, "cannon_quat is a quaternion");
 }  // namespace packed
@@ -96,6 +99,9 @@ bool WriteBack(Context& c, int sim, const float* row) {
     const float shape = row[packed::shape];
     if (!(shape >= 0 && 1 + shape < static_cast<float>(c.models.size()))) return false;
     c.model_of[sim] = 1 + static_cast<int>(shape);
+  }
+  if (row[packed::kick] > 0) {  // the polygon's drag: a velocity change the rules computed
+    for (int k = 0; k < 3; ++k) d->qvel[c.polygon_dof[k]] += row[packed::polygon_dqvel + k];
   }
   return true;
 }

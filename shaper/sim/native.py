@@ -35,7 +35,8 @@ TARGET = "shaper_step"
 # offset and width as macros (SHAPER_OUT_<FIELD>, SHAPER_OUT_<FIELD>_WIDTH, SHAPER_OUT_WIDTH)
 # and checks the widths it needs.
 OUT_FIELDS = (("ctrl", 3), ("relaunch", 1), ("revive", 1), ("polygon_qpos", 3),
-              ("polygon_qvel", 3), ("cannon_quat", 4), ("shape", 1), ("aim", 1),
+              ("polygon_qvel", 3), ("cannon_quat", 4), ("shape", 1), ("kick", 1),
+              ("polygon_dqvel", 3), ("aim", 1),
               ("events", len(rules.EVENTS)))
 OUT_SLICES = {}
 OUT_WIDTH = 0
