@@ -30,7 +30,6 @@ import functools
 import io
 import json
 import math
-import os
 import pathlib
 import time
 
@@ -39,7 +38,7 @@ import numpy as np
 from shaper import policy as policy_lib
 from shaper import rules
 from shaper import scene as scene_lib
-from shaper.rundir import LOCK_NAME, RunLock
+from shaper.rundir import LOCK_NAME, RunLock, atomic_write
 from shaper.settings import RunConfig, UsageError
 
 
@@ -208,24 +207,14 @@ def genome_of(config: PPOConfig, params) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- run directory
 
-def _write(path: pathlib.Path, data: bytes):
-    """Write whole or not at all (a reader never sees half a file)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def save_policy(path: pathlib.Path, config: PPOConfig, genome, info: dict):
     """`path`.npz (the genome) and `path`.json (what replays it, the .json last)."""
     buf = io.BytesIO()
     np.savez(buf, genome=np.asarray(genome, np.float32))
-    _write(path.with_suffix(".npz"), buf.getvalue())
+    atomic_write(path.with_suffix(".npz"), buf.getvalue())
     meta = {"trainer": "ppo", "table": config.table, "run": config.policy_run_config().to_json(),
             "n_genes": int(np.size(genome)), "npz": path.with_suffix(".npz").name, **info}
-    _write(path.with_suffix(".json"), json.dumps(meta, indent=1).encode())
+    atomic_write(path.with_suffix(".json"), json.dumps(meta, indent=1).encode())
 
 
 METRICS = (["eval", "env_steps", "eval_steps", "wall_seconds", "elapsed_seconds", "eval_reward",
@@ -273,7 +262,7 @@ def train(config: PPOConfig, out, progress: bool = True, log=None) -> dict:
     lock.acquire()
     try:
         (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-        _write(out / "config.json", json.dumps(config.to_json(), indent=1).encode())
+        atomic_write(out / "config.json", json.dumps(config.to_json(), indent=1).encode())
         with open(out / "metrics.csv", "w", newline="") as f:
             csv.DictWriter(f, fieldnames=METRICS).writeheader()
         env = env_lib.ShaperEnv(config.env_config())
