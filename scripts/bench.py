@@ -131,8 +131,8 @@ def parse_args(argv=None):
                            "ceiling)")
     cache = p.add_argument_group("compilation cache")
     cache.add_argument("--cache-dir", default=None,
-                       help="JAX persistent cache (default: $JAX_COMPILATION_CACHE_DIR or "
-                            "~/.cache/shaper/jax)")
+                       help="JAX persistent cache where JAX runs on a GPU (default: "
+                            "$JAX_COMPILATION_CACHE_DIR or ~/.cache/shaper/jax)")
     cache.add_argument("--no-cache", action="store_true",
                        help="no persistent compilation cache: measure cold compiles")
     args = p.parse_args(argv)
@@ -163,18 +163,14 @@ def resolve_native(args):
 # ----------------------------------------------------------------------------- setup
 
 def configure_cache(args) -> str | None:
-    """Turn JAX's persistent compilation cache on (every compile is stored) or off."""
+    """JAX's persistent compilation cache with every compile stored (where JAX runs on a GPU:
+    shaper.cache says why not on the CPU), or off with --no-cache."""
     import jax
     if args.no_cache:
         jax.config.update("jax_enable_compilation_cache", False)
         return None
-    path = args.cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR") or "~/.cache/shaper/jax"
-    path = str(pathlib.Path(path).expanduser())
-    jax.config.update("jax_enable_compilation_cache", True)
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return path
+    from shaper.cache import enable_compilation_cache
+    return enable_compilation_cache(args.cache_dir, every_compile=True)
 
 
 def _version(dist: str) -> str | None:

@@ -1,19 +1,40 @@
-"""JAX's persistent compilation cache, on by default for the scripts.
+"""JAX's persistent compilation cache: on by default for the scripts where JAX runs on a GPU.
 
-A second run with the same shapes loads compiled programs from disk instead of compiling
-them again. JAX_COMPILATION_CACHE_DIR overrides the place; SHAPER_NO_CACHE=1 turns it off."""
+A second run with the same shapes loads compiled programs from disk instead of compiling them
+again (an MJX episode program: about 14 s on an H100). JAX_COMPILATION_CACHE_DIR overrides the
+place; SHAPER_NO_CACHE=1 turns it off.
+
+On the CPU it stays off. There XLA crashed the process (SIGSEGV, no Python error to catch)
+while serializing a fresh executable into the cache or deserializing one read back from it:
+twice in two full runs of this project's test suite from an empty cache (jax 0.10.2, 2-core
+x86-64), each time in a different program, and once in CI. The cpu backend's programs compile
+in seconds, so the cache is not worth a crash there."""
 
 from __future__ import annotations
 
 import os
 
+DEFAULT_DIR = "~/.cache/shaper/jax"
 
-def enable_compilation_cache(path: str | None = None) -> str | None:
+
+def cache_dir(path: str | None = None) -> str:
+    """Where the cache lives: `path`, else $JAX_COMPILATION_CACHE_DIR, else DEFAULT_DIR."""
+    return os.path.expanduser(path or os.environ.get("JAX_COMPILATION_CACHE_DIR") or DEFAULT_DIR)
+
+
+def enable_compilation_cache(path: str | None = None, every_compile: bool = False) -> str | None:
+    """Turns the cache on where JAX's default backend is not the CPU; returns its directory, or
+    None where it stays off (the CPU, or SHAPER_NO_CACHE set). every_compile: store every
+    program, not only those that took a second or more to compile (benchmarks of cached
+    compiles)."""
     import jax
-    if os.environ.get("SHAPER_NO_CACHE"):
+    if os.environ.get("SHAPER_NO_CACHE") or jax.default_backend() == "cpu":
+        jax.config.update("jax_enable_compilation_cache", False)
         return None
-    path = os.path.expanduser(path or os.environ.get("JAX_COMPILATION_CACHE_DIR")
-                              or "~/.cache/shaper/jax")
+    path = cache_dir(path)
+    jax.config.update("jax_enable_compilation_cache", True)
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0 if every_compile else 1.0)
+    if every_compile:
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
