@@ -4,11 +4,9 @@ A second run with the same shapes loads compiled programs from disk instead of c
 again (an MJX episode program: about 14 s on an H100). JAX_COMPILATION_CACHE_DIR overrides the
 place; SHAPER_NO_CACHE=1 turns it off.
 
-On the CPU it stays off. There XLA crashed the process (SIGSEGV, no Python error to catch)
-while serializing a fresh executable into the cache or deserializing one read back from it:
-twice in two full runs of this project's test suite from an empty cache (jax 0.10.2, 2-core
-x86-64), each time in a different program, and once in CI. The cpu backend's programs compile
-in seconds, so the cache is not worth a crash there."""
+On the CPU it stays off: the cpu backend's programs compile in seconds, and every cached program
+costs a write and a read that XLA, in a crash seen in this project's tests, was the first to
+fail in (that crash was the process running out of memory mappings: tests/conftest.py)."""
 
 from __future__ import annotations
 
