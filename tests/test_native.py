@@ -149,10 +149,10 @@ def test_auto_falls_back_to_the_batch_loop_and_native_says_why(monkeypatch):
 def test_native_library_builds_once_and_says_why_a_build_fails(tmp_path, monkeypatch):
     # A fresh cache: the library is compiled, then found again without compiling.
     monkeypatch.setenv("SHAPER_NATIVE_CACHE", str(tmp_path))
-    lib = native._build()
+    lib = native.build()
     assert lib.exists() and lib.parent == tmp_path
     monkeypatch.setattr(subprocess, "run", lambda *a, **k: pytest.fail("compiled again"))
-    assert native._build() == lib
+    assert native.build() == lib
     assert [p.name for p in tmp_path.iterdir()] == [lib.name]   # no temporary left behind
     monkeypatch.undo()
     # A compiler that fails: its message, no library and no temporary left.
@@ -160,11 +160,11 @@ def test_native_library_builds_once_and_says_why_a_build_fails(tmp_path, monkeyp
     monkeypatch.setenv("SHAPER_NATIVE_CACHE", str(broken))
     monkeypatch.setenv("CXX", "false")
     with pytest.raises(native.NativeUnavailable, match="compiling native.cc failed"):
-        native._build()
+        native.build()
     assert list(broken.iterdir()) == []
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
     with pytest.raises(native.NativeUnavailable, match="no-such-compiler"):
-        native._build()
+        native.build()
 
 
 @needs_native
@@ -212,4 +212,4 @@ def test_native_cc_checks_the_layout_it_is_built_with(tmp_path, monkeypatch):
     monkeypatch.setattr(native, "OUT_SLICES", slices)
     monkeypatch.setattr(native, "OUT_WIDTH", at)
     with pytest.raises(native.NativeUnavailable, match="cannon_quat is a quaternion"):
-        native._build()
+        native.build()

@@ -93,7 +93,7 @@ def _command(cxx: str, out: str) -> list:
             "-o", out, str(mujoco_lib), f"-Wl,-rpath,{mujoco_lib.parent}"]
 
 
-def _build() -> pathlib.Path:
+def build() -> pathlib.Path:
     """The compiled library, built once per source, command, versions and machine."""
     cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
     if not cxx:
@@ -127,12 +127,12 @@ def _build() -> pathlib.Path:
 
 def _open():
     """The library, loaded; a cached one that does not load (cut short, say) is built again."""
-    lib = _build()
+    lib = build()
     try:
         return ctypes.CDLL(str(lib))
     except OSError:
         lib.unlink(missing_ok=True)
-        return ctypes.CDLL(str(_build()))
+        return ctypes.CDLL(str(build()))
 
 
 _loaded = {}
