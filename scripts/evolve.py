@@ -40,6 +40,7 @@ def default_used(field: str) -> str | None:
 
 
 def parse_args(argv=None):
+    from shaper import settings
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 
     # Every flag defaults to None: only what is given overrides the preset (and, on --resume,
@@ -49,7 +50,8 @@ def parse_args(argv=None):
         if shown is not None:
             kw["help"] = f"{kw.get('help', '')} (default: {shown})".lstrip()
         return p.add_argument(name, default=None, **kw)
-    add("--preset", choices=None, help="paper, cpu or gpu; default: gpu if JAX sees one, else cpu")
+    add("--preset", choices=None, help="one of " + ", ".join(settings.PRESETS) + "; default: gpu "
+        "where the backend is mjx on a GPU, else defend")
     add("--population", type=int, help="agents per generation")
     add("--parents", type=int, help="agents kept each generation (truncation selection)")
     add("--generations", type=int)
@@ -108,7 +110,7 @@ def parse_args(argv=None):
 
 
 def build_config(args):
-    from shaper import settings, sim
+    from shaper import settings
     given = {}
     for name in ("population", "parents", "generations", "episode_steps", "episodes_per_agent",
                  "crossover", "strategy", "window", "seed", "backend", "threads", "substeps",
@@ -152,11 +154,19 @@ def build_config(args):
     if args.resume is not None:
         return None, given
     backend = given.get("backend", "auto")  # an unknown one is named by RunConfig below
-    preset = args.preset or ("gpu" if backend in sim.BACKENDS and sim.resolve(backend) == "mjx"
-                             else "cpu")
+    preset = args.preset or default_preset(backend)
     if preset not in settings.PRESETS:
         raise settings.UsageError(f"--preset={preset!r}: choose one of {tuple(settings.PRESETS)}")
     return preset, settings.RunConfig(**{**settings.PRESETS[preset], **given})
+
+
+def default_preset(backend: str) -> str:
+    """The bare run's preset: `gpu` where the backend is mjx on a GPU, else `defend` (what
+    defends, learned on a small CPU in about 15 minutes). An unknown backend is named later,
+    by RunConfig."""
+    from shaper import sim
+    on_gpu = backend in sim.BACKENDS and sim.resolve(backend) == "mjx" and sim.gpu_available()
+    return "gpu" if on_gpu else "defend"
 
 
 def refresh_plot(out: pathlib.Path):

@@ -258,6 +258,7 @@ PRESETS = {
                 **GENTLE_MUTATION),
     # What defends, learned from scratch on a small CPU (RESULTS.md section 2c): OpenAI-ES on a
     # tanh network that sees every flight from the left, inputs in [-1, 1], the 'defend' table.
+    # The bare run's on a CPU: about 7 minutes on 2 cores alone (RESULTS.md section 2d).
     "defend": dict(population=64, parents=8, generations=150, episode_steps=600,
                    episodes_per_agent=8, curriculum="single", single_table="defend",
                    strategy="openes", sigma=0.1, learning_rate=0.05,

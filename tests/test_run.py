@@ -111,8 +111,8 @@ def _evolve(*args, final_flights=0, **kw):
 
 
 def test_kill_9_then_resume(tmp_path):
-    flags = ["--population", "6", "--parents", "2", "--generations", "6", "--episode-steps", "120",
-             "--schedule", "2,2,2", "--window", "2", "--no-progress", "--backend", "cpu"]
+    flags = ["--preset", "cpu", "--population", "6", "--parents", "2", "--generations", "6",
+             "--episode-steps", "120", "--schedule", "2,2,2", "--window", "2", "--no-progress", "--backend", "cpu"]
     whole = tmp_path / "whole"
     assert _evolve(*flags, "--out", str(whole)).returncode == 0
     cut = tmp_path / "cut"
@@ -136,9 +136,10 @@ def test_kill_9_then_resume(tmp_path):
 
 @pytest.mark.parametrize("flags, named", [
     (["--population", "1"], "population=1"),
-    (["--population", "8", "--parents", "8"], "parents=8"),
+    # The GA's own settings (the bare run's preset on a CPU is OpenAI-ES, which has no parents).
+    (["--strategy", "ga", "--population", "8", "--parents", "8"], "parents=8"),
     (["--generations", "0"], "generations=0"),
-    (["--crossover", "twopoint"], "crossover='twopoint'"),
+    (["--strategy", "ga", "--crossover", "twopoint"], "crossover='twopoint'"),
     (["--strategy", "pso"], "strategy='pso'"),
     (["--schedule", "300,x"], "300,x"),
     (["--backend", "tpu"], "backend='tpu'"),
@@ -225,7 +226,7 @@ def test_runs_that_cannot_share_a_call_are_refused(tmp_path):
 
 def test_sweep_cli_names_runs_and_resumes(tmp_path):
     out = tmp_path / "sweep"
-    flags = ["--population", "4", "--parents", "2", "--episode-steps", "60",
+    flags = ["--preset", "cpu", "--population", "4", "--parents", "2", "--episode-steps", "60",
              "--schedule", "1,1,1", "--backend", "cpu", "--no-progress"]
     result = _evolve(*flags, "--seeds", "2", "--vary", "crossover=uniform,average", "--out", str(out))
     assert result.returncode == 0, result.stderr
@@ -285,7 +286,7 @@ def test_generation_of_nan_scores_stops_the_run(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(CpuBackend, "run", nan_run)
     out = tmp_path / "run"
-    status = _evolve_module().main(["--population", "4", "--parents", "2", "--generations", "3",
+    status = _evolve_module().main(["--preset", "cpu", "--population", "4", "--parents", "2", "--generations", "3",
                                     "--episode-steps", "20", "--single", "--backend", "cpu",
                                     "--no-progress", "--final-flights", "0", "--out", str(out)])
     err = capsys.readouterr().err
@@ -413,7 +414,7 @@ def test_checkpoints_keep_the_generations_best_agents(tmp_path):
 
 
 def test_summary_names_the_target_share_and_the_champions_held_out_flights(tmp_path):
-    result = _evolve("--population", "4", "--parents", "2", "--episode-steps", "240",
+    result = _evolve("--preset", "cpu", "--population", "4", "--parents", "2", "--episode-steps", "240",
                      "--generations", "1", "--single", "--backend", "cpu", "--no-progress",
                      "--out", str(tmp_path / "r"), final_flights=20)
     assert result.returncode == 0, result.stderr
@@ -445,3 +446,18 @@ def test_settings_by_dotted_name_and_help_shows_the_defaults_used():
     shown = _evolve("--help").stdout
     assert "(default: presets paper 16, cpu 32, gpu 1024, defend 64, original 16)" in " ".join(shown.split())
     assert "None" not in shown
+
+
+def test_bare_run_picks_the_preset_of_its_backend(monkeypatch):
+    # On a CPU the bare run is `defend` (what learns to defend in minutes there); where the
+    # backend is mjx on a GPU, `gpu`. Asking for mjx without a GPU is not a GPU run.
+    from shaper import sim
+    evolve = _evolve_module()
+    monkeypatch.setattr(sim, "gpu_available", lambda: False)
+    preset, config = evolve.build_config(evolve.parse_args([]))
+    assert preset == "defend" and config == settings.RunConfig(**settings.PRESETS["defend"])
+    assert evolve.build_config(evolve.parse_args(["--backend", "mjx"]))[0] == "defend"
+    monkeypatch.setattr(sim, "gpu_available", lambda: True)
+    preset, config = evolve.build_config(evolve.parse_args([]))
+    assert preset == "gpu" and config.population == 1024
+    assert evolve.build_config(evolve.parse_args(["--backend", "cpu"]))[0] == "defend"
