@@ -39,7 +39,7 @@ from shaper import policy as policy_lib
 from shaper import rules
 from shaper import scene as scene_lib
 from shaper.rundir import LOCK_NAME, RunLock, atomic_write
-from shaper.settings import RunConfig, UsageError
+from shaper.settings import RunConfig, UsageError, check_setting
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,9 +74,7 @@ class PPOConfig:
     seed: int = 0
 
     def __post_init__(self):
-        def need(ok, name, valid):
-            if not ok:
-                raise UsageError(f"{name.replace('_', '-')}={getattr(self, name)!r}: {valid}")
+        need = functools.partial(check_setting, self, flag="")
         for name in ("steps", "num_envs", "episode_steps", "unroll_length", "batch_size",
                      "num_minibatches", "num_updates_per_batch", "eval_envs"):
             need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name,

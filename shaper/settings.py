@@ -6,6 +6,7 @@ the trainer."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 
 from shaper import policy as policy_lib
@@ -22,6 +23,12 @@ CURRICULA = curriculum_lib.MODES
 
 class UsageError(ValueError):
     """Bad settings or a bad run directory: the message names the value and what is valid."""
+
+
+def check_setting(config, ok: bool, name: str, valid: str, flag: str = "--") -> None:
+    """UsageError "<flag>name=value: valid" unless `ok`; the value is config's setting `name`."""
+    if not ok:
+        raise UsageError(f"{flag}{name.replace('_', '-')}={getattr(config, name)!r}: {valid}")
 
 
 # The run's names of the stage settings whose stage names them otherwise.
@@ -93,9 +100,7 @@ class RunConfig:
     def __post_init__(self):
         # The run's own settings, and the links between the stages' settings, are checked
         # here; every other setting is checked once, by its stage's config (built below).
-        def need(ok, name, valid):
-            if not ok:
-                raise UsageError(f"--{name.replace('_', '-')}={getattr(self, name)!r}: {valid}")
+        need = functools.partial(check_setting, self)
         for name in ("generations", "episode_steps", "episodes_per_agent", "checkpoint_every"):
             need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name,
                  "must be an integer >= 1")
