@@ -162,10 +162,10 @@ def build_config(args):
 
 def default_preset(backend: str) -> str:
     """The bare run's preset: `gpu` where the backend is mjx on a GPU, else `defend` (what
-    defends, learned on a small CPU in about 15 minutes). An unknown backend is named later,
-    by RunConfig."""
+    defends, learned in about 7 minutes on 2 cores: RESULTS.md section 2d). An unknown
+    backend is named later, by RunConfig."""
     from shaper import sim
-    on_gpu = backend in sim.BACKENDS and sim.resolve(backend) == "mjx" and sim.gpu_available()
+    on_gpu = sim.gpu_available() and backend in sim.BACKENDS and sim.resolve(backend) == "mjx"
     return "gpu" if on_gpu else "defend"
 
 

@@ -4,9 +4,8 @@ A second run with the same shapes loads compiled programs from disk instead of c
 again (an MJX episode program: about 14 s on an H100). JAX_COMPILATION_CACHE_DIR overrides the
 place; SHAPER_NO_CACHE=1 turns it off.
 
-On the CPU it stays off: the cpu backend's programs compile in seconds, and every cached program
-costs a write and a read that XLA, in a crash seen in this project's tests, was the first to
-fail in (that crash was the process running out of memory mappings: tests/conftest.py)."""
+On the CPU it stays off: the cpu backend's programs compile in seconds, so the cache saves
+little there and adds a write and a read of every program."""
 
 from __future__ import annotations
 
@@ -15,21 +14,16 @@ import os
 DEFAULT_DIR = "~/.cache/shaper/jax"
 
 
-def cache_dir(path: str | None = None) -> str:
-    """Where the cache lives: `path`, else $JAX_COMPILATION_CACHE_DIR, else DEFAULT_DIR."""
-    return os.path.expanduser(path or os.environ.get("JAX_COMPILATION_CACHE_DIR") or DEFAULT_DIR)
-
-
 def enable_compilation_cache(path: str | None = None, every_compile: bool = False) -> str | None:
-    """Turns the cache on where JAX's default backend is not the CPU; returns its directory, or
-    None where it stays off (the CPU, or SHAPER_NO_CACHE set). every_compile: store every
-    program, not only those that took a second or more to compile (benchmarks of cached
-    compiles)."""
+    """Turns the cache on where JAX's default backend is not the CPU; returns its directory
+    (`path`, else $JAX_COMPILATION_CACHE_DIR, else DEFAULT_DIR), or None where it stays off
+    (the CPU, or SHAPER_NO_CACHE set). every_compile: store every program, not only those
+    that took a second or more to compile (benchmarks of cached compiles)."""
     import jax
     if os.environ.get("SHAPER_NO_CACHE") or jax.default_backend() == "cpu":
         jax.config.update("jax_enable_compilation_cache", False)
         return None
-    path = cache_dir(path)
+    path = os.path.expanduser(path or os.environ.get("JAX_COMPILATION_CACHE_DIR") or DEFAULT_DIR)
     jax.config.update("jax_enable_compilation_cache", True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0 if every_compile else 1.0)

@@ -112,7 +112,8 @@ def _evolve(*args, final_flights=0, **kw):
 
 def test_kill_9_then_resume(tmp_path):
     flags = ["--preset", "cpu", "--population", "6", "--parents", "2", "--generations", "6",
-             "--episode-steps", "120", "--schedule", "2,2,2", "--window", "2", "--no-progress", "--backend", "cpu"]
+             "--episode-steps", "120", "--schedule", "2,2,2", "--window", "2", "--no-progress",
+             "--backend", "cpu"]
     whole = tmp_path / "whole"
     assert _evolve(*flags, "--out", str(whole)).returncode == 0
     cut = tmp_path / "cut"
@@ -286,9 +287,10 @@ def test_generation_of_nan_scores_stops_the_run(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(CpuBackend, "run", nan_run)
     out = tmp_path / "run"
-    status = _evolve_module().main(["--preset", "cpu", "--population", "4", "--parents", "2", "--generations", "3",
-                                    "--episode-steps", "20", "--single", "--backend", "cpu",
-                                    "--no-progress", "--final-flights", "0", "--out", str(out)])
+    status = _evolve_module().main(["--preset", "cpu", "--population", "4", "--parents", "2",
+                                    "--generations", "3", "--episode-steps", "20", "--single",
+                                    "--backend", "cpu", "--no-progress", "--final-flights", "0",
+                                    "--out", str(out)])
     err = capsys.readouterr().err
     assert status == 1, err
     assert "generation 1" in err and "--max-joint-rate" in err, err
@@ -414,9 +416,9 @@ def test_checkpoints_keep_the_generations_best_agents(tmp_path):
 
 
 def test_summary_names_the_target_share_and_the_champions_held_out_flights(tmp_path):
-    result = _evolve("--preset", "cpu", "--population", "4", "--parents", "2", "--episode-steps", "240",
-                     "--generations", "1", "--single", "--backend", "cpu", "--no-progress",
-                     "--out", str(tmp_path / "r"), final_flights=20)
+    result = _evolve("--preset", "cpu", "--population", "4", "--parents", "2",
+                     "--episode-steps", "240", "--generations", "1", "--single", "--backend", "cpu",
+                     "--no-progress", "--out", str(tmp_path / "r"), final_flights=20)
     assert result.returncode == 0, result.stderr
     share = re.search(r"generation 1, .*, (\d+\.\d)% of its flights to the target wall", result.stdout)
     row = rundir.read_metrics(tmp_path / "r" / "metrics.csv")[-1]
