@@ -279,11 +279,16 @@ PAPER_FIGURES = (
 
 
 def paper_figures_png(groups: dict, path, title: str | None = None):
-    """Four panels beside the paper's Figures 5-8: the best (solid) and mean (dashed) episode
-    score per generation of each group's runs ({label: [run_dir, ...]}, a colour per label),
-    under the table active then. A milestone run's generations under each of the three
-    milestones go to Figures 5-7, a single-table run's to Figure 8; each panel quotes what the
-    paper's text says of its figure."""
+    """paper_figures(groups, title), written to `path`."""
+    _save(paper_figures(groups, title), path)
+
+
+def paper_figures(groups: dict, title: str | None = None):
+    """The figure of four panels beside the paper's Figures 5-8: the best (solid) and mean
+    (dashed) episode score per generation of each group's runs ({label: [run_dir, ...]}, a
+    colour per label), under the table active then. A milestone run's generations under each
+    of the three milestones go to Figures 5-7, a single-table run's to Figure 8; each panel
+    quotes what the paper's text says of its figure."""
     plt = _pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(12, 7.5), dpi=100)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -319,4 +324,4 @@ def paper_figures_png(groups: dict, path, title: str | None = None):
                     transform=ax.transAxes, fontsize=9, color="#888888")
     if title:
         fig.suptitle(title)
-    _save(fig, path)
+    return fig

@@ -186,14 +186,8 @@ def test_runs_beside_the_papers_figures(tmp_path, capsys):
     assert png_size(out) == (1200, 750)
     # Each run's generations land in the panels of their milestones.
     import matplotlib.pyplot as plt
-    seen = {}
-    real_save = plots._save
-    plots._save = lambda fig, path: seen.update(
-        {ax.get_title().split("\n")[0]: len(ax.get_lines()) for ax in fig.axes}) or plt.close(fig)
-    try:
-        plots.paper_figures_png({"a": [milestones], "b": [single]}, tmp_path / "x.png")
-    finally:
-        plots._save = real_save
-    assert list(seen.values()) == [2, 2, 2, 2]
+    fig = plots.paper_figures({"a": [milestones], "b": [single]})
+    assert [len(ax.get_lines()) for ax in fig.axes] == [2, 2, 2, 2]
+    plt.close(fig)
     assert plot_script.main(["--figures", "nolabel", "--out", str(out)]) == 2
     assert "--figures 'nolabel'" in capsys.readouterr().err
