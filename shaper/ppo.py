@@ -51,6 +51,8 @@ class PPOConfig:
     episode_steps: int = 1200         # 10 s, as evolution's cpu preset and the held-out evaluation
     table: str = "defend"             # the reward's score table
     observation: str = rules.RulesConfig.observation
+    frame: str = rules.RulesConfig.frame               # "cannon": every flight seen from the left
+    obs_scaling: str = rules.RulesConfig.obs_scaling   # "metric": inputs in [-1, 1]
     substeps: int = scene_lib.Physics.substeps
     gravity: float = scene_lib.Physics.gravity
     max_joint_rate: float = scene_lib.Physics.max_joint_rate
@@ -94,6 +96,7 @@ class PPOConfig:
              "give layer sizes >= 1")
         try:
             self.physics()
+            self.rules_config()
             self.policy_run_config()
         except UsageError as e:
             raise UsageError(str(e)) from None
@@ -105,7 +108,8 @@ class PPOConfig:
                                  max_joint_rate=self.max_joint_rate)
 
     def rules_config(self) -> rules.RulesConfig:
-        return rules.RulesConfig(observation=self.observation)
+        return rules.RulesConfig(observation=self.observation, frame=self.frame,
+                                 obs_scaling=self.obs_scaling)
 
     def env_config(self):
         from shaper.env import EnvConfig
@@ -118,7 +122,8 @@ class PPOConfig:
         defaults and mean nothing here."""
         return RunConfig(episode_steps=self.episode_steps, substeps=self.substeps,
                          gravity=self.gravity, max_joint_rate=self.max_joint_rate,
-                         observation=self.observation, hidden=tuple(self.hidden),
+                         observation=self.observation, frame=self.frame,
+                         obs_scaling=self.obs_scaling, hidden=tuple(self.hidden),
                          activation=self.activation, biases=True, network="brax_ppo",
                          curriculum="single", single_table=self.table, seed=self.seed)
 

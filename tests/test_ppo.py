@@ -59,7 +59,19 @@ def test_bad_settings_exit_2(tmp_path, capsys):
     (tmp_path / "b" / "x").write_text("")
     assert ppo_script.main(SMOKE + ["--out", str(tmp_path / "b")]) == 2
     assert "not empty" in capsys.readouterr().err
-    assert not (tmp_path / "a").exists()
+    assert ppo_script.main(SMOKE + ["--frame", "sideways", "--out", str(tmp_path / "c")]) == 2
+    assert "frame" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "c").exists()
+
+
+def test_evolutions_inputs_reach_the_environment_and_the_replay():
+    """PPO can see what the evolved champions see (the cannon's frame, inputs in [-1, 1]), and
+    its champion replays with the same."""
+    config = ppo.PPOConfig(**ppo.PRESETS["cpu"], observation="sincos_intercept", frame="cannon",
+                           obs_scaling="metric")
+    for rules_config in (config.env_config().rules, config.policy_run_config().rules_config()):
+        assert (rules_config.observation, rules_config.frame, rules_config.obs_scaling) == \
+            ("sincos_intercept", "cannon", "metric")
 
 
 @pytest.mark.slow
