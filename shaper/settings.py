@@ -257,10 +257,15 @@ PRESETS = {
     "cpu": dict(population=32, parents=8, generations=600, episode_steps=1200,
                 episodes_per_agent=2, curriculum="schedule", schedule=(250, 250, 100), window=50,
                 **GENTLE_MUTATION),
-    # One GPU: many agents and episodes per generation.
-    "gpu": dict(population=1024, parents=64, generations=200, episode_steps=7200,
-                episodes_per_agent=4, curriculum="schedule", schedule=(80, 80, 40), window=20,
-                **GENTLE_MUTATION),
+    # One GPU: the defend recipe below with 8x the agents (4,096 simulations a generation,
+    # where one card's episodes run near their full rate), so that each generation's gradient
+    # estimate is less noisy. Measured on an H100: RESULTS.md section 2e.
+    "gpu": dict(population=512, parents=32, generations=150, episode_steps=600,
+                episodes_per_agent=8, curriculum="single", single_table="defend",
+                strategy="openes", sigma=0.1, learning_rate=0.05,
+                observation="sincos_intercept", frame="cannon", obs_scaling="metric",
+                activation="tanh", hidden=(32,), biases=True, checkpoint_every=10,
+                window=50, schedule=(250, 250, 100), **GENTLE_MUTATION),
     # What defends, learned from scratch on a small CPU (RESULTS.md section 2c): OpenAI-ES on a
     # tanh network that sees every flight from the left, inputs in [-1, 1], the 'defend' table.
     # The bare run's on a CPU: about 7 minutes on 2 cores alone (RESULTS.md section 2d).

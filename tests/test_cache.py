@@ -20,9 +20,14 @@ def jax_options():
 
 def test_off_on_the_cpu_on_elsewhere(jax_options, monkeypatch, tmp_path):
     monkeypatch.delenv("SHAPER_NO_CACHE", raising=False)
+    monkeypatch.delenv("SHAPER_CACHE", raising=False)   # the suite's own (conftest.py)
     assert jax.default_backend() == "cpu"
     assert cache.enable_compilation_cache(str(tmp_path)) is None
     assert jax.config.jax_enable_compilation_cache is False
+    monkeypatch.setenv("SHAPER_CACHE", "1")
+    assert cache.enable_compilation_cache(str(tmp_path)) == str(tmp_path)
+    assert jax.config.jax_enable_compilation_cache is True
+    monkeypatch.delenv("SHAPER_CACHE")
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert cache.enable_compilation_cache(str(tmp_path)) == str(tmp_path)
     assert jax.config.jax_enable_compilation_cache is True

@@ -1,0 +1,185 @@
+"""A run directory that survives: resume after a kill or damage, one writer, extending a
+finished run, and the checkpoints a resume reads."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from shaper import rundir, settings, training
+
+from run_helpers import (ROOT, SMALL, TINY, assert_same_final, evolve_script, final, garble,
+                         rows, truncate)
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    config = settings.RunConfig(**TINY)
+    training.train(config, tmp_path / "whole", progress=False)
+    training.train(config, tmp_path / "cut", progress=False, stop_after=3)
+    # A kill between the metrics row and the checkpoint: the row of generation 3 is there
+    # but the checkpoint is of generation 2. The resume drops the row and redoes it.
+    ckpt = tmp_path / "cut" / "checkpoints"
+    for ext in ("npz", "json"):
+        (ckpt / f"gen_00002.{ext}").replace(ckpt / f"latest.{ext}")
+    assert len(rows(tmp_path / "cut")) == 3
+    training.train(config, tmp_path / "cut", resume=True, progress=False)
+    assert rows(tmp_path / "cut") == rows(tmp_path / "whole")
+    np.testing.assert_array_equal(final(tmp_path / "cut")["population"],
+                                  final(tmp_path / "whole")["population"])
+
+
+def test_kill_9_then_resume(tmp_path):
+    flags = ["--preset", "cpu", "--population", "6", "--parents", "2", "--generations", "6",
+             "--episode-steps", "120", "--schedule", "2,2,2", "--window", "2", "--no-progress",
+             "--backend", "cpu"]
+    whole = tmp_path / "whole"
+    assert evolve_script(*flags, "--out", str(whole)).returncode == 0
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "evolve.py"), *flags, "--out", str(cut)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        meta = cut / "checkpoints" / "latest.json"
+        if meta.exists() and json.loads(meta.read_text())["generation"] >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = json.loads((cut / "checkpoints" / "latest.json").read_text())["generation"]
+    assert 2 <= done <= 6
+    result = evolve_script("--resume", str(cut), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    assert rows(cut) == rows(whole)
+    np.testing.assert_array_equal(final(cut)["population"], final(whole)["population"])
+
+
+def test_bad_resume_and_out_leave_files_alone(tmp_path):
+    config = settings.RunConfig(**TINY)
+    training.train(config, tmp_path / "a", progress=False)
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "a").rglob("*")}
+    result = evolve_script("--resume", str(tmp_path / "a"), "--population", "8")
+    assert result.returncode == 2 and "population=6" in result.stderr
+    result = evolve_script("--out", str(tmp_path / "a"))
+    assert result.returncode == 2 and "--resume" in result.stderr
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "a").rglob("*")} == before
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "todo.txt").write_text("mine")
+    result = evolve_script("--out", str(tmp_path / "notes"))
+    assert result.returncode == 2 and "not a run" in result.stderr
+    assert (tmp_path / "notes" / "todo.txt").read_text() == "mine"
+    result = evolve_script("--resume", str(tmp_path / "notes"))
+    assert result.returncode == 2 and "not a run" in result.stderr
+
+
+def test_damaged_checkpoint_resumes_from_the_newest_intact(tmp_path, capsys):
+    # A run cut after generation 3 (latest: 3, gen_00002 on disk) whose latest checkpoint is
+    # then damaged: the resume starts from gen_00002, says so, redoes generation 3 and ends
+    # as the untouched run does.
+    config = settings.RunConfig(**SMALL)
+    training.train(config, tmp_path / "whole", progress=False)
+    for name, damage, file in (("truncated", truncate, "latest.npz"),
+                               ("garbled", garble, "latest.npz"),
+                               ("garbled-json", garble, "latest.json")):
+        cut = tmp_path / name
+        training.train(config, cut, progress=False, stop_after=3)
+        damage(cut / "checkpoints" / file)
+        capsys.readouterr()
+        training.train(config, cut, resume=True, progress=False)
+        err = capsys.readouterr().err
+        assert "latest" in err and "resuming from gen_00002 (generation 2)" in err, err
+        assert rows(cut) == rows(tmp_path / "whole"), name
+        assert_same_final(cut, tmp_path / "whole")
+    # Nothing intact: a UsageError naming the directory, and no file written.
+    for path in (cut / "checkpoints").glob("*.npz"):
+        garble(path)
+    before = (cut / "metrics.csv").read_bytes()
+    with pytest.raises(settings.UsageError, match=f"no intact checkpoint in '{cut / 'checkpoints'}'"):
+        training.train(config, cut, resume=True, progress=False)
+    assert (cut / "metrics.csv").read_bytes() == before
+
+
+def test_one_writer_per_run_dir(tmp_path):
+    config = settings.RunConfig(**SMALL)
+    out = tmp_path / "run"
+    training.train(config, out, progress=False, stop_after=2)
+    holder = rundir.RunLock(out)
+    holder.acquire()
+    with pytest.raises(settings.UsageError, match=f"pid {os.getpid()} on"):
+        training.train(config, out, resume=True, progress=False)
+    holder.release()
+    # Another process holds it: evolve.py names it and exits 2. Killed with SIGKILL, it
+    # leaves run.lock behind, which blocks nothing.
+    take = ("import sys, time; from shaper import rundir; rundir.RunLock(sys.argv[1]).acquire(); "
+            "print('locked', flush=True); time.sleep(300)")
+    proc = subprocess.Popen([sys.executable, "-c", take, str(out)], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        result = evolve_script("--resume", str(out), "--no-progress")
+        assert result.returncode == 2 and f"pid {proc.pid} on" in result.stderr, result.stderr
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert (out / "run.lock").exists()
+    training.train(config, out, resume=True, progress=False)
+    assert rows(out)[-1]["generation"] == "5"
+    # A sweep locks each of its runs: one held refuses them all and leaves none locked.
+    holder = rundir.RunLock(tmp_path / "b")
+    holder.acquire()
+    with pytest.raises(settings.UsageError, match=f"'{tmp_path / 'b'}' is in use"):
+        training.open_runs([config, config], [tmp_path / "a", tmp_path / "b"])
+    holder.release()
+    rundir.RunLock(tmp_path / "a").acquire()
+
+
+def test_resume_extends_a_finished_run(tmp_path):
+    # A finished 4-generation run resumed to 6 is the 6-generation run of the same seed.
+    short = settings.RunConfig(**{**SMALL, "generations": 4})
+    longer = settings.RunConfig(**{**SMALL, "generations": 6})
+    training.train(short, tmp_path / "ext", progress=False)
+    training.train(longer, tmp_path / "ext", resume=True, progress=False)
+    training.train(longer, tmp_path / "fresh", progress=False)
+    assert rows(tmp_path / "ext") == rows(tmp_path / "fresh")
+    assert_same_final(tmp_path / "ext", tmp_path / "fresh")
+    assert json.loads((tmp_path / "ext" / "config.json").read_text())["generations"] == 6
+    assert json.loads((tmp_path / "ext" / "champion.json").read_text())["generation"] == 6
+    np.testing.assert_array_equal(rundir.load_champion(tmp_path / "ext").genome,
+                                  rundir.load_champion(tmp_path / "fresh").genome)
+    # Shortening, or any other setting, is refused by name.
+    for bad, named in (({"generations": 5}, "generations=5"), ({"generations": 8, "seed": 1}, "seed=0")):
+        with pytest.raises(settings.UsageError, match=named):
+            training.train(settings.RunConfig(**{**SMALL, **bad}), tmp_path / "ext", resume=True, progress=False)
+    # In schedule mode the last milestone grows: 2,1,1 extended by 2 is the run of 2,1,3.
+    sched = dict(SMALL, curriculum="schedule", schedule=(2, 1, 1), generations=4)
+    training.train(settings.RunConfig(**sched), tmp_path / "sched", progress=False)
+    result = evolve_script("--resume", str(tmp_path / "sched"), "--generations", "6", "--no-progress")
+    assert result.returncode == 0, result.stderr
+    stored = json.loads((tmp_path / "sched" / "config.json").read_text())
+    assert (stored["generations"], stored["schedule"]) == (6, [2, 1, 3])
+    training.train(settings.RunConfig(**{**sched, "schedule": (2, 1, 3), "generations": 6}),
+              tmp_path / "sched-fresh", progress=False)
+    assert rows(tmp_path / "sched") == rows(tmp_path / "sched-fresh")
+    assert_same_final(tmp_path / "sched", tmp_path / "sched-fresh")
+
+
+def test_checkpoints_keep_the_generations_best_agents(tmp_path):
+    # Not the whole population: its best CHECKPOINT_AGENTS, best first; the champion is the first.
+    config = settings.RunConfig(**{**TINY, "population": rundir.CHECKPOINT_AGENTS + 4, "parents": 4,
+                              "generations": 2, "curriculum": "single", "strategy": "openes"})
+    training.train(config, tmp_path, progress=False)
+    kept = final(tmp_path)
+    assert kept["population"].shape == (rundir.CHECKPOINT_AGENTS, config.policy_config().n_genes)
+    assert np.all(np.diff(kept["scores"]) <= 0)
+    np.testing.assert_array_equal(rundir.load_champion(tmp_path).genome, kept["population"][0])
+    # An evolution strategy's mean replays too; a GA has none, and says so.
+    mean = rundir.load_champion(tmp_path, genome="mean")
+    np.testing.assert_array_equal(mean.genome, kept[rundir.ES_MEAN])
+    ga = settings.RunConfig(**{**TINY, "generations": 1, "curriculum": "single"})
+    training.train(ga, tmp_path / "ga", progress=False)
+    with pytest.raises(settings.UsageError, match="keeps no distribution mean"):
+        rundir.load_champion(tmp_path / "ga", genome="mean")
