@@ -247,6 +247,18 @@ def parse_value(field: str, text: str):
 GENTLE_MUTATION = dict(eta0=0.05, eta_decay=0.95, eta_floor=0.01, gamma0=0.1, gamma_decay=0.99,
                        gamma_floor=0.02)
 
+# What defends, learned from scratch on a small CPU (RESULTS.md section 2c): OpenAI-ES on a
+# tanh network that sees every flight from the left, inputs in [-1, 1], the 'defend' table.
+# The bare run's on a CPU: about 7 minutes on 2 cores alone (RESULTS.md section 2d).
+DEFEND = dict(population=64, parents=8, generations=150, episode_steps=600,
+              episodes_per_agent=8, curriculum="single", single_table="defend",
+              strategy="openes", sigma=0.1, learning_rate=0.05,
+              observation="sincos_intercept", frame="cannon", obs_scaling="metric",
+              activation="tanh", hidden=(32,), biases=True,
+              # Unused by OpenAI-ES and one table; as the cpu preset's, so that this preset
+              # is the run section 2c measured, setting for setting.
+              window=50, schedule=(250, 250, 100), **GENTLE_MUTATION)
+
 PRESETS = {
     # The paper: 16 agents, 6 parents, 700 generations of 7,200-step episodes, milestones in
     # the windows of its Figures 5-7.
@@ -257,26 +269,12 @@ PRESETS = {
     "cpu": dict(population=32, parents=8, generations=600, episode_steps=1200,
                 episodes_per_agent=2, curriculum="schedule", schedule=(250, 250, 100), window=50,
                 **GENTLE_MUTATION),
-    # One GPU: the defend recipe below with 8x the agents (4,096 simulations a generation,
-    # where one card's episodes run near their full rate), so that each generation's gradient
-    # estimate is less noisy. Measured on an H100: RESULTS.md section 2e.
-    "gpu": dict(population=512, parents=32, generations=150, episode_steps=600,
-                episodes_per_agent=8, curriculum="single", single_table="defend",
-                strategy="openes", sigma=0.1, learning_rate=0.05,
-                observation="sincos_intercept", frame="cannon", obs_scaling="metric",
-                activation="tanh", hidden=(32,), biases=True, checkpoint_every=10,
-                window=50, schedule=(250, 250, 100), **GENTLE_MUTATION),
-    # What defends, learned from scratch on a small CPU (RESULTS.md section 2c): OpenAI-ES on a
-    # tanh network that sees every flight from the left, inputs in [-1, 1], the 'defend' table.
-    # The bare run's on a CPU: about 7 minutes on 2 cores alone (RESULTS.md section 2d).
-    "defend": dict(population=64, parents=8, generations=150, episode_steps=600,
-                   episodes_per_agent=8, curriculum="single", single_table="defend",
-                   strategy="openes", sigma=0.1, learning_rate=0.05,
-                   observation="sincos_intercept", frame="cannon", obs_scaling="metric",
-                   activation="tanh", hidden=(32,), biases=True,
-                   # Unused by OpenAI-ES and one table; as the cpu preset's, so that this preset
-                   # is the run section 2c measured, setting for setting.
-                   window=50, schedule=(250, 250, 100), **GENTLE_MUTATION),
+    # One GPU: DEFEND with 8x the agents (4,096 simulations a generation, where one card's
+    # episodes run near their full rate: BENCHMARKS.md), for a less noisy gradient estimate
+    # each generation, and a checkpoint every 10 generations for the curve. Not yet timed on
+    # a GPU.
+    "gpu": dict(DEFEND, population=512, parents=32, checkpoint_every=10),
+    "defend": DEFEND,
     # The original pymunk program's rules as read in its code (../shared/reference), at the
     # paper's size, with its GA and its scores all at once (one table, 'all'). Its arrow alone,
     # from a cannon fixed at pixel (300, 325) firing right; whole-degree elevations with no
