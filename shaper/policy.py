@@ -14,6 +14,7 @@ obs)` at every control step (the backends call both; `policy(params, obs)` does 
   the Interceptor's.
 - `Still`: the arm held still (a baseline).
 - `Interceptor`: a scripted baseline that reads the "intercept" inputs.
+- `Program`: a scripted open-loop motion timed from each launch (what the arm can reach).
 - `Mixed`: a network, a still arm or a scripted policy per agent, so that a champion and the
   baselines fly in one batch (held-out evaluation).
 
@@ -310,6 +311,44 @@ class Interceptor(Policy):
         error = jnp.stack([target - shoulder, -wrap(world[1] - world[0]),
                            -wrap(world[2] - world[1])])
         return jnp.clip(self.gain * error, -self.max_rate, self.max_rate).astype(obs.dtype)
+
+
+@dataclasses.dataclass(frozen=True)
+class Program(Policy):
+    """A scripted open-loop motion, not evolved: the same joint rates for every flight, timed
+    from its launch. params {"rates": (segments, 3)} in [-1, 1]: segment i's joint rates over
+    max_rate, flown from i x segment_seconds to (i + 1) x segment_seconds of the flight's age;
+    after the last segment the arm holds still. In the cannon's frame (rules frame="cannon")
+    one program serves both sides. It reads only the "flight_age" input, so that many programs
+    can be flown on the same flights (scripts/reach.py: which outcomes the arm can reach at
+    all)."""
+
+    rules_config: rules.RulesConfig
+    segment_seconds: float = 0.25
+    max_rate: float = 4.0
+
+    def __post_init__(self):
+        names = rules.observation_names(self.rules_config) if isinstance(
+            self.rules_config, rules.RulesConfig) else ()
+        if "flight_age" not in names:
+            observation = getattr(self.rules_config, "observation", None)
+            raise ValueError(f"observation={observation!r}: a program needs the 'flight_age' "
+                             "input of the 'intercept' observations")
+        if not self.segment_seconds > 0:
+            raise ValueError(f"segment_seconds={self.segment_seconds!r}: must be > 0")
+
+    def apply(self, prepared, obs):
+        rates = prepared["rates"]
+        names = rules.observation_names(self.rules_config)
+        # flight_age is the age over the flight's time-out, capped at 1 (rules.observe).
+        timeout = self.rules_config.flight_timeout or rules.RulesConfig.flight_timeout
+        age = obs[names.index("flight_age")] * timeout
+        if self.rules_config.obs_scaling == "program":
+            age = age * rules.PROGRAM_SHRINK
+        segment = jnp.floor(age / self.segment_seconds).astype(jnp.int32)
+        inside = segment < rates.shape[0]
+        ctrl = rates[jnp.clip(segment, 0, rates.shape[0] - 1)] * self.max_rate
+        return jnp.where(inside, jnp.clip(ctrl, -self.max_rate, self.max_rate), 0.0).astype(obs.dtype)
 
 
 @dataclasses.dataclass(frozen=True)

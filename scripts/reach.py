@@ -1,0 +1,77 @@
+#!/usr/bin/env python3
+"""Which ends of a flight the arm can reach at all: many scripted open-loop motions on the
+same held-out first flights (shaper/reach.py).
+
+    python scripts/reach.py                                  # 1,000 flights x 256 motions
+    python scripts/reach.py --substeps 8 --json reach-8.json # 4x finer physics
+
+Every motion (joint rates in --segments pieces of --segment-seconds, timed from the launch,
+in the cannon's frame; the first is the still arm) flies every flight from the arm's rest
+pose. Prints per outcome (goal box, cannon, either, target wall) the share of flights where
+some motion gets it, the best single motion's share and the still arm's, each with its 95 %
+interval, and how the reachable share grows with the number of motions. The scene and rules
+are the preset's (default: defend, the evolved champion's). Bad settings print one line
+naming the value and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+
+
+def parse_args(argv=None):
+    from shaper import reach, settings
+    d = reach.ReachConfig()
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--preset", choices=tuple(settings.PRESETS), default="defend",
+                   help="whose scene and rules (physics step, shapes, flight ends)")
+    p.add_argument("--substeps", type=int, help="physics steps per control step (default: the preset's)")
+    for field in dataclasses.fields(d):
+        flag = "--" + field.name.replace("_", "-")
+        kind = float if isinstance(field.default, float) else int
+        p.add_argument(flag, type=kind, default=field.default,
+                       help={"threads": "cpu backend threads (default: all cores)"}.get(field.name))
+    p.add_argument("--json", help="write the report here")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    from shaper import reach, settings
+    try:
+        config = reach.ReachConfig(**{f.name: getattr(args, f.name)
+                                      for f in dataclasses.fields(reach.ReachConfig)})
+        given = {} if args.substeps is None else {"substeps": args.substeps}
+        run = settings.RunConfig(**{**settings.PRESETS[args.preset], **given})
+        if args.json and pathlib.Path(args.json).is_dir():
+            raise ValueError(f"--json {args.json}: is a directory; give a file name")
+    except (ValueError, settings.UsageError) as e:
+        print(f"reach.py: {e}", file=sys.stderr)
+        return 2
+    physics, rules_config = run.physics(), run.rules_config()
+    print(f"shaper reach: {config.flights} first flights x {config.programs} motions, "
+          f"{args.preset} preset, {physics.substeps} substeps")
+    start = time.perf_counter()
+    motions = reach.programs(config)
+    flown = reach.first_flight_ends(config, physics, rules_config, motions, log=print)
+    report = reach.summary(flown["end"], flown["fires_right"])
+    report.update(preset=args.preset, substeps=physics.substeps, config=dataclasses.asdict(config),
+                  seconds=time.perf_counter() - start)
+    print(reach.format_summary(report))
+    print(f"{report['seconds']:.0f} s")
+    if args.json:
+        pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        pathlib.Path(args.json).write_text(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,154 @@
+"""What the arm can reach at all: which ends of a flight some scripted motion of the arm gets.
+
+A measured limit for learning. Many open-loop arm motions (`policy.Program`: joint rates
+timed from the launch) fly the same held-out first flights, each from the arm's rest pose,
+hanging down, as every episode starts. A flight's end is *reachable* when at least one motion
+gets it. The share of flights where the goal box or the cannon is reachable bounds from
+below what a policy that meets each flight with the right motion could get on first flights;
+the best single motion is what one fixed motion gets on all of them. The reachable share
+grows with the number of motions tried: `union_curve` shows whether it has levelled off.
+
+Only the first flight of an episode is measured: later flights find the arm wherever the last
+one left it, so they differ between motions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+from shaper import evaluate, policy as policy_lib, rules, scene as scene_lib, stats
+
+# The ends whose reach is measured: the goal box and the cannon, each and together.
+WANTED = ("goal_box", "cannon")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReachConfig:
+    """Settings of a reach measurement."""
+
+    flights: int = 1000              # held-out first flights (episodes), half per cannon side
+    programs: int = 256              # open-loop motions tried on every flight, the still arm first
+    segments: int = 4                # joint-rate segments of a motion
+    segment_seconds: float = 0.25    # each segment's length: 4 x 0.25 s covers the crossings
+    seconds: float = 3.0             # flown per flight; a flight not ended by then counts as none
+    seed: int = 0                    # held-out episodes (evaluate.held_out_keys) and the motions
+    episodes_per_run: int = 10       # episodes per backend call (its trace: programs x episodes x steps)
+    threads: int | None = None
+
+    def __post_init__(self):
+        for name in ("flights", "programs", "segments", "episodes_per_run"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"{name}={value!r}: must be an integer >= 1")
+        if self.flights % 2:
+            raise ValueError(f"flights={self.flights}: must be even (half per cannon side)")
+        for name in ("segment_seconds", "seconds"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}={getattr(self, name)!r}: must be > 0 s")
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.seconds * scene_lib.CONTROL_HZ))
+
+
+def programs(config: ReachConfig) -> np.ndarray:
+    """(programs, segments, 3) motions in [-1, 1] (rates over the joint limit): the still arm,
+    then half drawn uniformly, half bang-bang (each rate -1, 0 or +1), interleaved."""
+    key_u, key_b = jax.random.split(jax.random.fold_in(jax.random.key(config.seed), 0x524541))
+    shape = (config.programs, config.segments, 3)
+    uniform = np.asarray(jax.random.uniform(key_u, shape, minval=-1.0, maxval=1.0))
+    bang = np.asarray(jax.random.randint(key_b, shape, -1, 2)).astype(np.float32)
+    out = np.where((np.arange(config.programs) % 2 == 0)[:, None, None], uniform, bang)
+    out[0] = 0.0
+    return out.astype(np.float32)
+
+
+def first_flight_ends(config: ReachConfig, physics: scene_lib.Physics,
+                      rules_config: rules.RulesConfig, motions, log=None) -> dict:
+    """Fly every motion (K, S, 3) on the held-out first flights: {"end": (K, E) indices into
+    evaluate.ENDS (-1: not ended within config.seconds), "fires_right": (E,) bool}."""
+    policy = policy_lib.Program(rules_config, segment_seconds=config.segment_seconds,
+                                max_rate=physics.max_joint_rate)
+    params = {"rates": jax.numpy.asarray(motions)}
+    keys = evaluate.held_out_keys(config.seed, config.flights)
+    ends = np.full((len(motions), config.flights), -1)
+    fires_right = np.zeros(config.flights, bool)
+    sides = evaluate.cannon_sides(rules_config)
+    for side, episodes in zip(sides, np.array_split(np.arange(config.flights), len(sides))):
+        side_rules = dataclasses.replace(rules_config, cannon_side=side)
+        backend = evaluate.cached_backend("cpu", physics, side_rules, config.threads)
+        for at in range(0, len(episodes), config.episodes_per_run):
+            these = episodes[at: at + config.episodes_per_run]
+            chunk = np.resize(these, config.episodes_per_run)   # one batch shape, one compile
+            _, trace = backend.run(policy, params, keys[chunk], config.steps, record=True)
+            flights = evaluate.split_flights(trace["events"][:, :len(these)], flights=1,
+                                             ending=evaluate.flight_ends(side_rules))
+            ends[:, these] = flights["end"][..., 0]
+            fires_right[these] = side == "left"
+            if log:
+                log(f"  episodes {these[0]}..{these[-1]} of {config.flights} (cannon {side})")
+    return {"end": ends, "fires_right": fires_right}
+
+
+def _share(hit) -> dict:
+    hit = np.asarray(hit, bool)
+    low, high = stats.wilson_interval(int(hit.sum()), hit.size)
+    return {"share": float(hit.mean()), "interval": [low, high], "flights": int(hit.size)}
+
+
+def outcome_masks(ends) -> dict:
+    """{name: bool array like ends}: each of WANTED, "goal_or_cannon" and "target_wall"."""
+    index = {name: evaluate.ENDS.index(name) for name in WANTED + ("target_wall",)}
+    masks = {name: ends == index[name] for name in WANTED + ("target_wall",)}
+    masks["goal_or_cannon"] = masks["goal_box"] | masks["cannon"]
+    return masks
+
+
+def union_curve(hit, counts) -> list:
+    """The reachable share with the first k motions, for k in counts: hit (K, E) bool."""
+    hit = np.asarray(hit, bool)
+    return [{"programs": int(k), **_share(hit[:k].any(axis=0))} for k in counts
+            if k <= hit.shape[0]]
+
+
+def summary(ends, fires_right) -> dict:
+    """What the motions reach on the flights: per outcome, the reachable share (some motion),
+    the best single motion's share, the still arm's (motion 0), and the union curve; the
+    share where every motion sends the flight to the target wall; and each cannon side's
+    reachable goal-or-cannon share."""
+    K = ends.shape[0]
+    counts = sorted({min(K, 2 ** i) for i in range(K.bit_length() + 1)})
+    out = {"programs": int(K), "flights": int(ends.shape[1]), "outcomes": {}}
+    for name, hit in outcome_masks(ends).items():
+        best = int(hit.mean(axis=1).argmax())
+        out["outcomes"][name] = {
+            "reachable": _share(hit.any(axis=0)), "best_program": {"index": best, **_share(hit[best])},
+            "still": _share(hit[0]), "curve": union_curve(hit, counts)}
+    out["every_program_target_wall"] = _share(outcome_masks(ends)["target_wall"].all(axis=0))
+    gc = outcome_masks(ends)["goal_or_cannon"].any(axis=0)
+    out["goal_or_cannon_by_side"] = {
+        side: _share(gc[fires_right == (side == "left")]) for side in evaluate.SIDES
+        if (fires_right == (side == "left")).any()}
+    out["unended"] = _share((ends < 0).all(axis=0))
+    return out
+
+
+def format_summary(report: dict) -> str:
+    pct = lambda s: f"{s['share']:.1%} [{s['interval'][0]:.1%}-{s['interval'][1]:.1%}]"
+    lines = [f"{report['flights']} first flights, {report['programs']} motions each "
+             "(motion 0: the still arm)",
+             "| outcome | reachable (some motion) | best single motion | still arm |",
+             "| --- | ---: | ---: | ---: |"]
+    for name, o in report["outcomes"].items():
+        lines.append(f"| {name} | {pct(o['reachable'])} | {pct(o['best_program'])} | {pct(o['still'])} |")
+    curve = report["outcomes"]["goal_or_cannon"]["curve"]
+    lines.append("goal_or_cannon reachable with the first k motions: " + ", ".join(
+        f"{c['programs']}: {c['share']:.1%}" for c in curve))
+    lines.append(f"every motion to the target wall: {pct(report['every_program_target_wall'])}; "
+                 f"no motion ends the flight within the time flown: {pct(report['unended'])}")
+    lines.append("goal_or_cannon reachable by cannon side: " + ", ".join(
+        f"{side} {pct(s)}" for side, s in report["goal_or_cannon_by_side"].items()))
+    return "\n".join(lines)
