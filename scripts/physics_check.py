@@ -6,7 +6,9 @@ contacts (shaper/checks.py), on either backend.
     python scripts/physics_check.py --backend mjx --agents 2048 --substeps 8
 
 Prints the arm contacts checked, the largest ratio of outgoing speed to (incoming + 2 x link
-speed), how many exceed 1 and 1 + 1 m/s of slack, and the states past a wall's outer face.
+speed), how many exceed 1 and 1 + 1 m/s of slack, the same for contacts with one link within
+the polygon's reach and with two or more (where it may be pinched between them), and the
+states past a wall's outer face.
 """
 
 from __future__ import annotations
@@ -43,17 +45,23 @@ def main(argv=None) -> int:
     genomes = jax.numpy.asarray(evaluate.random_genomes(config, args.seed, args.agents))
     keys = evaluate.held_out_keys(args.seed, args.episodes)
     _, trace = backend.run(policy_lib.make_policy(config), genomes, keys, args.steps, record=True)
-    speeds = checks.contact_speeds(backend.scene, trace["qpos"], trace["events"])
+    speeds = checks.contact_speeds(backend.scene, trace["qpos"], trace["events"], trace["shape"])
     ratio, slack = speeds.ratio(), speeds.ratio(slack=1.0)
+    by_links = {}
+    for name, rows in (("one_link", speeds.links <= 1), ("two_or_more_links", speeds.links >= 2)):
+        by_links[name] = {"contacts": int(rows.sum()),
+                          "over_1_with_1ms_slack": int((slack[rows] > 1).sum()),
+                          "largest_ratio_with_1ms_slack": float(slack[rows].max(initial=0.0))}
     worst = int(np.argmax(ratio)) if ratio.size else None
     report = {"backend": args.backend, "substeps": physics.substeps, "agents": args.agents,
               "episodes": args.episodes, "steps": args.steps, "contacts": int(ratio.size),
               "largest_ratio": float(ratio.max(initial=0.0)),
               "over_1": int((ratio > 1).sum()), "over_1_with_1ms_slack": int((slack > 1).sum()),
+              "largest_ratio_with_1ms_slack": float(slack.max(initial=0.0)), **by_links,
               "largest_outgoing_speed": float(speeds.outgoing.max(initial=0.0)),
               "worst": None if worst is None else {
                   "incoming": float(speeds.incoming[worst]), "outgoing": float(speeds.outgoing[worst]),
-                  "link": float(speeds.link[worst])},
+                  "link": float(speeds.link[worst]), "links": int(speeds.links[worst])},
               "escapes": checks.escapes(backend.scene, trace["qpos"])}
     print(json.dumps(report, indent=1))
     if args.json:

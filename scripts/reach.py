@@ -9,7 +9,8 @@ Every motion (joint rates in --segments pieces of --segment-seconds, timed from 
 in the cannon's frame; the first is the still arm) flies every flight from the arm's rest
 pose. Prints per outcome (goal box, cannon, either, target wall) the share of flights where
 some motion gets it, the best single motion's share and the still arm's, each with its 95 %
-interval, and how the reachable share grows with the number of motions. The scene and rules
+interval, how the reachable share grows with the number of motions, and what a selector that
+picks a motion from the launch alone gets (cross-validated over the flights). The scene and rules
 are the preset's (default: defend, the evolved champion's). Bad settings print one line
 naming the value and exit 2.
 """
@@ -40,6 +41,8 @@ def parse_args(argv=None):
         p.add_argument(flag, type=kind, default=field.default,
                        help={"threads": "cpu backend threads (default: all cores)"}.get(field.name))
     p.add_argument("--json", help="write the report here")
+    p.add_argument("--npz", help="also write every motion's end of every flight, the motions "
+                   "and the launches' features here")
     return p.parse_args(argv)
 
 
@@ -51,8 +54,9 @@ def main(argv=None):
                                       for f in dataclasses.fields(reach.ReachConfig)})
         given = {} if args.substeps is None else {"substeps": args.substeps}
         run = settings.RunConfig(**{**settings.PRESETS[args.preset], **given})
-        if args.json and pathlib.Path(args.json).is_dir():
-            raise ValueError(f"--json {args.json}: is a directory; give a file name")
+        for flag in ("json", "npz"):
+            if getattr(args, flag) and pathlib.Path(getattr(args, flag)).is_dir():
+                raise ValueError(f"--{flag} {getattr(args, flag)}: is a directory; give a file name")
     except (ValueError, settings.UsageError) as e:
         print(f"reach.py: {e}", file=sys.stderr)
         return 2
@@ -62,7 +66,7 @@ def main(argv=None):
     start = time.perf_counter()
     motions = reach.programs(config)
     flown = reach.first_flight_ends(config, physics, rules_config, motions, log=print)
-    report = reach.summary(flown["end"], flown["fires_right"])
+    report = reach.summary(flown["end"], flown["fires_right"], flown["features"])
     report.update(preset=args.preset, substeps=physics.substeps, config=dataclasses.asdict(config),
                   seconds=time.perf_counter() - start)
     print(reach.format_summary(report))
@@ -70,6 +74,11 @@ def main(argv=None):
     if args.json:
         pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         pathlib.Path(args.json).write_text(json.dumps(report, indent=1))
+    if args.npz:
+        import numpy as np
+        pathlib.Path(args.npz).parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(args.npz, motions=motions, features_names=np.array(reach.FEATURES),
+                            **flown)
     return 0
 
 

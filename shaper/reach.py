@@ -8,6 +8,11 @@ below what a policy that meets each flight with the right motion could get on fi
 the best single motion is what one fixed motion gets on all of them. The reachable share
 grows with the number of motions tried: `union_curve` shows whether it has levelled off.
 
+Between the two, `selector_share` measures a scripted policy that a network could in
+principle be: it reads the launch (cannon height, aim, speed, shape: what the rules draw) and
+flies the motion that succeeded most often on the k most similar launches of other flights
+(k-nearest neighbours, cross-validated: a flight's own outcome never picks its motion).
+
 Only the first flight of an episode is measured: later flights find the arm wherever the last
 one left it, so they differ between motions.
 """
@@ -76,6 +81,7 @@ def first_flight_ends(config: ReachConfig, physics: scene_lib.Physics,
     keys = evaluate.held_out_keys(config.seed, config.flights)
     ends = np.full((len(motions), config.flights), -1)
     fires_right = np.zeros(config.flights, bool)
+    features = np.zeros((config.flights, len(FEATURES)))
     sides = evaluate.cannon_sides(rules_config)
     for side, episodes in zip(sides, np.array_split(np.arange(config.flights), len(sides))):
         side_rules = dataclasses.replace(rules_config, cannon_side=side)
@@ -88,9 +94,52 @@ def first_flight_ends(config: ReachConfig, physics: scene_lib.Physics,
                                              ending=evaluate.flight_ends(side_rules))
             ends[:, these] = flights["end"][..., 0]
             fires_right[these] = side == "left"
+            features[these] = launch_features(side_rules, backend.scene, keys[these])
             if log:
                 log(f"  episodes {these[0]}..{these[-1]} of {config.flights} (cannon {side})")
-    return {"end": ends, "fires_right": fires_right}
+    return {"end": ends, "fires_right": fires_right, "features": features}
+
+
+# What the rules draw for a first flight, as the selector reads it (the cannon's frame: the aim
+# mirrored for a cannon on the right).
+FEATURES = ("cannon_height", "aim", "speed", "shape")
+
+
+def launch_features(rules_config: rules.RulesConfig, scene: scene_lib.Scene, keys) -> np.ndarray:
+    """(n, len(FEATURES)) of the first flights of the episodes `keys` (n,)."""
+    fires_right, height, launch = evaluate.flight_launches(
+        rules_config, rules.make_consts(scene), keys, 1)
+    aim = np.where(fires_right, launch.angle[:, 0], np.pi - launch.angle[:, 0])
+    aim = np.angle(np.exp(1j * aim))
+    return np.stack([height, aim, launch.speed[:, 0], launch.shape[:, 0]], -1).astype(np.float64)
+
+
+def selector_choices(hit, features, k: int = 7, folds: int = 2, seed: int = 0) -> np.ndarray:
+    """(E,) the motion a k-nearest-neighbour selector flies on each flight: among the flights
+    of the other folds with the same shape, the k nearest in (cannon height, aim, speed), each
+    scaled by its spread, the motion that succeeded on most of them (ties: the lower index).
+    hit (K, E) bool: which motions succeed on which flights."""
+    hit = np.asarray(hit, bool)
+    K, E = hit.shape
+    x = features[:, :3] / np.maximum(features[:, :3].std(axis=0), 1e-9)
+    shape = features[:, 3].astype(int)
+    fold = np.random.default_rng(seed).permutation(E) % folds
+    choice = np.zeros(E, np.int64)
+    for f in range(folds):
+        train = np.flatnonzero(fold != f)
+        for e in np.flatnonzero(fold == f):
+            pool = train[shape[train] == shape[e]]
+            pool = pool if pool.size else train
+            near = pool[np.argsort(np.linalg.norm(x[pool] - x[e], axis=1))[:k]]
+            choice[e] = int(np.argmax(hit[:, near].sum(axis=1)))
+    return choice
+
+
+def selector_share(hit, features, k: int = 7, folds: int = 2, seed: int = 0) -> dict:
+    """The share of flights the cross-validated selector's motion succeeds on, with its
+    interval."""
+    choice = selector_choices(hit, features, k, folds, seed)
+    return {"k": k, "folds": folds, **_share(np.asarray(hit, bool)[choice, np.arange(len(choice))])}
 
 
 def _share(hit) -> dict:
@@ -114,11 +163,11 @@ def union_curve(hit, counts) -> list:
             if k <= hit.shape[0]]
 
 
-def summary(ends, fires_right) -> dict:
+def summary(ends, fires_right, features=None) -> dict:
     """What the motions reach on the flights: per outcome, the reachable share (some motion),
-    the best single motion's share, the still arm's (motion 0), and the union curve; the
-    share where every motion sends the flight to the target wall; and each cannon side's
-    reachable goal-or-cannon share."""
+    the best single motion's share, the still arm's (motion 0), the union curve and, given the
+    launches' features, the selector's share; the share where every motion sends the flight
+    to the target wall; and each cannon side's reachable goal-or-cannon share."""
     K = ends.shape[0]
     counts = sorted({min(K, 2 ** i) for i in range(K.bit_length() + 1)})
     out = {"programs": int(K), "flights": int(ends.shape[1]), "outcomes": {}}
@@ -127,6 +176,8 @@ def summary(ends, fires_right) -> dict:
         out["outcomes"][name] = {
             "reachable": _share(hit.any(axis=0)), "best_program": {"index": best, **_share(hit[best])},
             "still": _share(hit[0]), "curve": union_curve(hit, counts)}
+        if features is not None and name in WANTED + ("goal_or_cannon",):
+            out["outcomes"][name]["selector"] = selector_share(hit, features)
     out["every_program_target_wall"] = _share(outcome_masks(ends)["target_wall"].all(axis=0))
     gc = outcome_masks(ends)["goal_or_cannon"].any(axis=0)
     out["goal_or_cannon_by_side"] = {
@@ -147,6 +198,10 @@ def format_summary(report: dict) -> str:
     curve = report["outcomes"]["goal_or_cannon"]["curve"]
     lines.append("goal_or_cannon reachable with the first k motions: " + ", ".join(
         f"{c['programs']}: {c['share']:.1%}" for c in curve))
+    if "selector" in report["outcomes"]["goal_or_cannon"]:
+        sel = report["outcomes"]["goal_or_cannon"]["selector"]
+        lines.append(f"goal_or_cannon of a selector that picks a motion from the launch "
+                     f"({sel['k']} nearest launches, {sel['folds']}-fold cross-validated): {pct(sel)}")
     lines.append(f"every motion to the target wall: {pct(report['every_program_target_wall'])}; "
                  f"no motion ends the flight within the time flown: {pct(report['unended'])}")
     lines.append("goal_or_cannon reachable by cannon side: " + ", ".join(

@@ -271,12 +271,37 @@ def test_arm_contacts_make_no_energy_and_nothing_leaves_the_arena():
     _, trace = cpu.CpuBackend(full, config).run(policy_lib.make_policy(pc), genomes, keys,
                                                 900, record=True)
     assert checks.escapes(full, trace["qpos"]) == 0
-    speeds = checks.contact_speeds(full, trace["qpos"], trace["events"])
+    speeds = checks.contact_speeds(full, trace["qpos"], trace["events"], trace["shape"])
     # Enough contacts for the bound to mean something: 200 or more with mujoco 4.0.1, 196 with 4.1.0
     # (the same flights; the versions' contacts differ slightly).
     assert speeds.incoming.size >= 150
     ratio = speeds.ratio(slack=1.0)
     assert ratio.max() <= BOUND_RATIO, (ratio.max(), np.sort(ratio)[-5:])
+
+
+def test_contact_speeds_flag_a_polygon_leaving_faster_than_the_bound():
+    # A made-up trace: the arm hangs still, the polygon comes at link 1 at 2 m/s and, after the
+    # contact step, leaves at 10 m/s: over the bound. The same exit with the polygon spinning
+    # at 150 rad/s before the hit is within it (its spin energy counts as sqrt(I/m) x 150).
+    from shaper import checks
+    full = scene.load()
+    T, dt = 12, scene.CONTROL_DT
+    qpos = np.zeros((T, full.model.nq))
+    x = np.where(np.arange(T) <= 6, -0.3 + 2.0 * dt * np.arange(T), 0.0)
+    x[7:] = x[6] - 10.0 * dt * np.arange(1, T - 6)
+    origin = full.geometry.polygon_origin
+    qpos[:, full.ids.polygon_qpos[0]] = x - origin[0]
+    qpos[:, full.ids.polygon_qpos[1]] = -1.0 - origin[1]
+    events = np.zeros((T, len(rules.EVENTS)), np.int32)
+    events[6, rules.EVENTS.index("arm_contact")] = 1
+    speeds = checks.contact_speeds(full, qpos, events, np.zeros(T, int))
+    assert speeds.link.tolist() == [0.0] and speeds.links.tolist() == [1]
+    np.testing.assert_allclose(speeds.incoming, 2.0, rtol=1e-6)
+    assert speeds.ratio(slack=1.0)[0] > 3
+    qpos[:, full.ids.polygon_qpos[2]] = 150.0 * dt * np.arange(T)
+    spinning = checks.contact_speeds(full, qpos, events, np.zeros(T, int))
+    assert spinning.incoming[0] > 2.0 + 150 * np.sqrt(0.0005 / 0.12) * 0.99
+    assert spinning.ratio()[0] < 1
 
 
 def test_score_is_the_counts_points_or_the_nan_score():
