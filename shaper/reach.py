@@ -8,10 +8,11 @@ below what a policy that meets each flight with the right motion could get on fi
 the best single motion is what one fixed motion gets on all of them. The reachable share
 grows with the number of motions tried: `union_curve` shows whether it has levelled off.
 
-Between the two, `selector_share` measures a scripted policy that a network could in
+Between the two, `selector_shares` measures a scripted policy that a network could in
 principle be: it reads the launch (cannon height, aim, speed, shape: what the rules draw) and
-flies the motion that succeeded most often on the k most similar launches of other flights
-(k-nearest neighbours, cross-validated: a flight's own outcome never picks its motion).
+flies the motion that scored best on the k most similar launches of other flights (k-nearest
+neighbours, cross-validated: a flight's own outcome never picks its motion), scoring the goal
+box or the cannon 1 and, in its second form, the target wall -1.
 
 Only the first flight of an episode is measured: later flights find the arm wherever the last
 one left it, so they differ between motions.
@@ -114,13 +115,13 @@ def launch_features(rules_config: rules.RulesConfig, scene: scene_lib.Scene, key
     return np.stack([height, aim, launch.speed[:, 0], launch.shape[:, 0]], -1).astype(np.float64)
 
 
-def selector_choices(hit, features, k: int = 7, folds: int = 2, seed: int = 0) -> np.ndarray:
+def selector_choices(score, features, k: int = 7, folds: int = 2, seed: int = 0) -> np.ndarray:
     """(E,) the motion a k-nearest-neighbour selector flies on each flight: among the flights
     of the other folds with the same shape, the k nearest in (cannon height, aim, speed), each
-    scaled by its spread, the motion that succeeded on most of them (ties: the lower index).
-    hit (K, E) bool: which motions succeed on which flights."""
-    hit = np.asarray(hit, bool)
-    K, E = hit.shape
+    scaled by its spread, the motion of the highest summed score on them (ties: the lower
+    index). score (K, E): each motion's score on each flight (1 where it succeeds)."""
+    score = np.asarray(score, np.float64)
+    K, E = score.shape
     x = features[:, :3] / np.maximum(features[:, :3].std(axis=0), 1e-9)
     shape = features[:, 3].astype(int)
     fold = np.random.default_rng(seed).permutation(E) % folds
@@ -131,15 +132,25 @@ def selector_choices(hit, features, k: int = 7, folds: int = 2, seed: int = 0) -
             pool = train[shape[train] == shape[e]]
             pool = pool if pool.size else train
             near = pool[np.argsort(np.linalg.norm(x[pool] - x[e], axis=1))[:k]]
-            choice[e] = int(np.argmax(hit[:, near].sum(axis=1)))
+            choice[e] = int(np.argmax(score[:, near].sum(axis=1)))
     return choice
 
 
-def selector_share(hit, features, k: int = 7, folds: int = 2, seed: int = 0) -> dict:
-    """The share of flights the cross-validated selector's motion succeeds on, with its
-    interval."""
-    choice = selector_choices(hit, features, k, folds, seed)
-    return {"k": k, "folds": folds, **_share(np.asarray(hit, bool)[choice, np.arange(len(choice))])}
+# The selectors reported: each scores a motion 1 for a flight to the goal box or the cannon,
+# minus this for a flight to the target wall.
+TARGET_WALL_PENALTIES = (0.0, 1.0)
+
+
+def selector_shares(ends, features, penalty: float, k: int = 7, folds: int = 2,
+                    seed: int = 0) -> dict:
+    """What the cross-validated selector that scores goal-or-cannon 1 and the target wall
+    -penalty gets: each outcome's share of the flights, with its interval."""
+    masks = outcome_masks(ends)
+    choice = selector_choices(masks["goal_or_cannon"] - penalty * masks["target_wall"],
+                              features, k, folds, seed)
+    flights = np.arange(len(choice))
+    return {"target_wall_penalty": penalty, "k": k, "folds": folds,
+            **{name: _share(hit[choice, flights]) for name, hit in masks.items()}}
 
 
 def _share(hit) -> dict:
@@ -149,10 +160,12 @@ def _share(hit) -> dict:
 
 
 def outcome_masks(ends) -> dict:
-    """{name: bool array like ends}: each of WANTED, "goal_or_cannon" and "target_wall"."""
+    """{name: bool array like ends}: each of WANTED, "goal_or_cannon", "target_wall" and
+    "off_target_wall" (ended elsewhere)."""
     index = {name: evaluate.ENDS.index(name) for name in WANTED + ("target_wall",)}
     masks = {name: ends == index[name] for name in WANTED + ("target_wall",)}
     masks["goal_or_cannon"] = masks["goal_box"] | masks["cannon"]
+    masks["off_target_wall"] = (ends >= 0) & ~masks["target_wall"]
     return masks
 
 
@@ -165,9 +178,9 @@ def union_curve(hit, counts) -> list:
 
 def summary(ends, fires_right, features=None) -> dict:
     """What the motions reach on the flights: per outcome, the reachable share (some motion),
-    the best single motion's share, the still arm's (motion 0), the union curve and, given the
-    launches' features, the selector's share; the share where every motion sends the flight
-    to the target wall; and each cannon side's reachable goal-or-cannon share."""
+    the best single motion's share, the still arm's (motion 0) and the union curve; given the
+    launches' features, the selectors' shares; the share no motion ends within the time flown;
+    and each cannon side's reachable goal-or-cannon share."""
     K = ends.shape[0]
     counts = sorted({min(K, 2 ** i) for i in range(K.bit_length() + 1)})
     out = {"programs": int(K), "flights": int(ends.shape[1]), "outcomes": {}}
@@ -176,14 +189,13 @@ def summary(ends, fires_right, features=None) -> dict:
         out["outcomes"][name] = {
             "reachable": _share(hit.any(axis=0)), "best_program": {"index": best, **_share(hit[best])},
             "still": _share(hit[0]), "curve": union_curve(hit, counts)}
-        if features is not None and name in WANTED + ("goal_or_cannon",):
-            out["outcomes"][name]["selector"] = selector_share(hit, features)
-    out["every_program_target_wall"] = _share(outcome_masks(ends)["target_wall"].all(axis=0))
     gc = outcome_masks(ends)["goal_or_cannon"].any(axis=0)
     out["goal_or_cannon_by_side"] = {
         side: _share(gc[fires_right == (side == "left")]) for side in evaluate.SIDES
         if (fires_right == (side == "left")).any()}
     out["unended"] = _share((ends < 0).all(axis=0))
+    if features is not None:
+        out["selectors"] = [selector_shares(ends, features, p) for p in TARGET_WALL_PENALTIES]
     return out
 
 
@@ -198,12 +210,12 @@ def format_summary(report: dict) -> str:
     curve = report["outcomes"]["goal_or_cannon"]["curve"]
     lines.append("goal_or_cannon reachable with the first k motions: " + ", ".join(
         f"{c['programs']}: {c['share']:.1%}" for c in curve))
-    if "selector" in report["outcomes"]["goal_or_cannon"]:
-        sel = report["outcomes"]["goal_or_cannon"]["selector"]
-        lines.append(f"goal_or_cannon of a selector that picks a motion from the launch "
-                     f"({sel['k']} nearest launches, {sel['folds']}-fold cross-validated): {pct(sel)}")
-    lines.append(f"every motion to the target wall: {pct(report['every_program_target_wall'])}; "
-                 f"no motion ends the flight within the time flown: {pct(report['unended'])}")
+    for sel in report.get("selectors", ()):
+        lines.append(f"a selector that picks a motion from the launch ({sel['k']} nearest launches, "
+                     f"{sel['folds']}-fold cross-validated; target wall scored "
+                     f"-{sel['target_wall_penalty']:g}): goal_or_cannon {pct(sel['goal_or_cannon'])}, "
+                     f"target_wall {pct(sel['target_wall'])}")
+    lines.append(f"no motion ends the flight within the time flown: {pct(report['unended'])}")
     lines.append("goal_or_cannon reachable by cannon side: " + ", ".join(
         f"{side} {pct(s)}" for side, s in report["goal_or_cannon_by_side"].items()))
     return "\n".join(lines)

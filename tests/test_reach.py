@@ -55,7 +55,9 @@ def test_summary_counts_a_flight_reachable_when_any_motion_gets_there():
     assert gc["still"]["share"] == 0.0
     assert [c["share"] for c in gc["curve"]] == [0.0, 0.25, 0.5]   # with 1, 2 and 3 motions
     assert report["outcomes"]["goal_box"]["reachable"]["share"] == 0.25
-    assert report["every_program_target_wall"]["share"] == 0.0  # flight 3: motion 1 never ended it
+    off = report["outcomes"]["off_target_wall"]
+    assert off["reachable"]["share"] == 0.75     # flight 3: motion 1 never ended it, the rest hit it
+    assert off["best_program"]["share"] == 0.5 and off["still"]["share"] == 0.25
     assert report["unended"]["share"] == 0.0
     assert report["goal_or_cannon_by_side"]["left"]["share"] == 1.0
     assert report["goal_or_cannon_by_side"]["right"]["share"] == 0.0
@@ -94,4 +96,29 @@ def test_the_script_writes_its_report(tmp_path):
                               "--episodes-per-run", "1", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     assert report["flights"] == 2 and report["programs"] == 2 and report["substeps"] == 2
-    assert set(report["outcomes"]) == {"goal_box", "cannon", "target_wall", "goal_or_cannon"}
+    assert set(report["outcomes"]) == {"goal_box", "cannon", "target_wall", "goal_or_cannon",
+                                       "off_target_wall"}
+
+
+def test_the_selector_learns_which_motion_suits_which_launch():
+    # Motion 1 sends shape-0 launches to the goal box and shape-1 launches to the target wall;
+    # motion 2 the other way round; the still arm (motion 0) sends all to a safe wall. The
+    # cross-validated selector flies the right motion on every flight; scoring goal-or-cannon
+    # alone, it is indifferent to where the others go.
+    goal, target, safe = (evaluate.ENDS.index(n) for n in ("goal_box", "target_wall", "safe_wall"))
+    rng = np.random.default_rng(0)
+    shape = np.arange(40) % 2
+    features = np.stack([rng.uniform(-1, 1, 40), rng.uniform(0, 1, 40), rng.uniform(5, 9, 40),
+                         shape], -1)
+    ends = np.stack([np.full(40, safe), np.where(shape == 0, goal, target),
+                     np.where(shape == 1, goal, target)])
+    chosen = reach.selector_shares(ends, features, penalty=0.0)
+    assert chosen["goal_or_cannon"]["share"] == 1.0 and chosen["target_wall"]["share"] == 0.0
+    # A launch feature that says nothing: the shapes mixed, the selector can only guess.
+    blind = features.copy()
+    blind[:, 3] = 0
+    guess = reach.selector_shares(ends, blind, penalty=0.0)
+    assert guess["goal_or_cannon"]["share"] < 0.8
+    # Scoring the target wall -2 makes the safe still arm the better guess.
+    careful = reach.selector_shares(ends, blind, penalty=2.0)
+    assert careful["target_wall"]["share"] < guess["target_wall"]["share"]
