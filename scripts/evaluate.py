@@ -5,6 +5,7 @@
     python scripts/evaluate.py --checkpoint runs/x --substeps 8 --json eval.json   # finer physics
     python scripts/evaluate.py --checkpoint runs/x --episode-steps paper   # 60 s episodes
     python scripts/evaluate.py --flights 200 --markdown eval.md      # the baselines alone
+    python scripts/evaluate.py --checkpoint runs/x --against docs/champion   # two champions, paired
 
 Every policy flies the same flights: whole held-out episodes (never training's keys), as long
 as the champion's training episodes, half with the cannon on each side, enough of them that
@@ -43,6 +44,10 @@ def parse_args(argv=None):
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--checkpoint", help="run directory, champion.json or a checkpoint .json "
                    "(default: none, the baselines alone)")
+    p.add_argument("--against", nargs="+", default=(), metavar="CHECKPOINT",
+                   help="other champions flown on the same flights in the same batch, each "
+                        "named by its path and tested against --checkpoint flight by flight "
+                        "(they must share its network, scene and rules)")
     p.add_argument("--genome", choices=("best", "mean"), default="best",
                    help="the checkpoint's best agent, or an evolution strategy's distribution mean")
     p.add_argument("--flights", type=int, default=d.flights,
@@ -65,6 +70,31 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def against(args, config, log):
+    """--checkpoint's champion ("champion") and every --against one (named by its path) on the
+    same held-out flights, under --checkpoint's physics and episode length."""
+    import dataclasses
+    from shaper import report, rundir, settings
+    if args.checkpoint is None:
+        raise settings.UsageError("--against needs --checkpoint: the champion it is tested against")
+    names = ["champion", *map(str, args.against)]
+    if len(set(names)) < len(names):
+        raise settings.UsageError(f"--against {' '.join(map(str, args.against))}: give each "
+                                  "checkpoint once, none named 'champion'")
+    champions = {n: rundir.load_champion(p, args.genome)
+                 for n, p in zip(names, [args.checkpoint, *args.against])}
+    differ = settings.first_difference([c.config for c in champions.values()],
+                                       settings.MODEL_SETTINGS)
+    if differ:
+        name, a, b = differ
+        raise settings.UsageError(f"the champions differ in {name} ({a!r} and {b!r}): "
+                                  "evaluate them apart")
+    steps = champions["champion"].config.episode_steps
+    config = dataclasses.replace(config, episode_steps=config.steps(steps))
+    result = report.evaluate_runs(champions, config, args.substeps, log=log)
+    return dataclasses.replace(result, checkpoint=str(args.checkpoint))
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache
@@ -80,8 +110,11 @@ def main(argv=None) -> int:
             raise ValueError(f"--substeps={args.substeps}: must be >= 1")
         log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
         t0 = time.perf_counter()
-        result = evaluate.evaluate_checkpoint(args.checkpoint, config, args.substeps, log=log,
-                                              genome=args.genome)
+        if args.against:
+            result = against(args, config, log)
+        else:
+            result = evaluate.evaluate_checkpoint(args.checkpoint, config, args.substeps,
+                                                  log=log, genome=args.genome)
     except (UsageError, ValueError) as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2
@@ -91,6 +124,7 @@ def main(argv=None) -> int:
     print()
     print(evaluate.format_slices(report))
     print(evaluate.format_comparisons(report))
+    print(evaluate.format_comparisons(report, "goal_or_cannon_comparisons"))
     for gap in evaluate.missing_coverage(report):
         print(f"note: {gap}: give more --flights")
     for name, text in ((args.json, lambda: json.dumps(report, indent=1)),

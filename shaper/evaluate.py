@@ -69,8 +69,10 @@ SIDES = ("left", "right")
 # starts with the arm at rest, hanging down; later ones find it where the last one left it.
 FLIGHT_INDEX_GROUPS = ((1, 1), (2, 5), (6, 20), (21, None))
 SLICE_FAMILIES = ("cannon_side", "cannon_height", "launch_speed", "shape", "flight_index")
-# The outcome the paired comparisons test: the one the arm is there to prevent.
+# The outcome the paired comparisons test: the one the arm is there to prevent; and the ends
+# the arm is paid most for, tested too.
 COMPARED = "target_wall"
+GOAL_OR_CANNON = "goal_box+cannon"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -358,15 +360,17 @@ class Evaluation:
                 "slices": slices}
 
     def compare(self, a: str, b: str, outcome: str = COMPARED) -> dict:
-        """McNemar's mid-p test of policies `a` and `b` on `outcome`, on the flights both
-        completed. A policy of several agents (the random genomes) is tested agent against
-        agent and the weakest result (largest p) is kept: the claim must hold against each.
-        `significant` and `fewer` are for this comparison alone (see `comparisons`)."""
-        k = ENDS.index(outcome)
+        """McNemar's mid-p test of policies `a` and `b` on `outcome` (one of ENDS, or several
+        joined by '+': "goal_box+cannon"), on the flights both completed. A policy of several
+        agents (the random genomes) is tested agent against agent and the weakest result
+        (largest p) is kept: the claim must hold against each. `significant` and `fewer` are
+        for this comparison alone (see `comparisons`)."""
+        k = [ENDS.index(name) for name in outcome.split("+")]
         tests = []
         for i, j in itertools.product(self.rows(a), self.rows(b)):
             both = self.completed[i] & self.completed[j]
-            tests.append(stats.paired_test(self.end[i][both] == k, self.end[j][both] == k))
+            tests.append(stats.paired_test(np.isin(self.end[i][both], k),
+                                           np.isin(self.end[j][both], k)))
         worst = max(tests, key=lambda t: t["p_value"])
         fewer = None
         if worst["significant"]:
@@ -412,7 +416,8 @@ class Evaluation:
                 "launches": self.launches(),
                 "slices": {f: list(labels) for f, (labels, _) in self.slice_codes().items()},
                 "policies": {p: self.policy_stats(p) for p in names},
-                "comparisons": self.comparisons()}
+                "comparisons": self.comparisons(),
+                "goal_or_cannon_comparisons": self.comparisons(GOAL_OR_CANNON)}
 
 
 def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | None = None,
@@ -567,10 +572,12 @@ def format_slices(report: dict, outcome: str = COMPARED) -> str:
     return "\n".join(lines)
 
 
-def format_comparisons(report: dict) -> str:
-    """One line per pair of policies: their shares of the compared outcome and McNemar's p."""
-    comparisons = report["comparisons"]
-    lines = [f"paired tests (McNemar mid-p, the flights both completed) on the {COMPARED} share; "
+def format_comparisons(report: dict, key: str = "comparisons") -> str:
+    """One line per pair of policies: their shares of the compared outcome and McNemar's p
+    (key "goal_or_cannon_comparisons": of the goal box or the cannon)."""
+    comparisons = report.get(key, [])
+    outcome = comparisons[0]["outcome"] if comparisons else COMPARED
+    lines = [f"paired tests (McNemar mid-p, the flights both completed) on the {outcome} share; "
              f"significant: Holm-adjusted p < {stats.ALPHA} over the {len(comparisons)} "
              "comparisons of this report"]
     for c in comparisons:
@@ -608,16 +615,20 @@ def markdown(report: dict) -> str:
             for p in names:
                 s = report["policies"][p]["slices"][family][i]
                 lines.append(md_row([label, p, str(s["flights"])] + [share(s, e) for e in ends]))
-    lines += ["", f"Paired tests on the {COMPARED} share (McNemar mid-p on the flights both "
-              f"completed; significant: Holm-adjusted p < {stats.ALPHA} over the "
-              f"{len(report['comparisons'])} comparisons):", "",
-              md_row(["a", "b", "flights", "a", "b", "p", "p (Holm)", "fewer"]),
-              md_row(["---", "---"] + ["---:"] * 5 + ["---"])]
-    for c in report["comparisons"]:
-        fewer = c.get("fewer_holm", c["fewer"])
-        lines.append(md_row([c["a"], c["b"], str(c["flights"]), _percent(c["share_a"]),
-                             _percent(c["share_b"]), f"{c['p_value']:.2g}",
-                             f"{c.get('p_holm', c['p_value']):.2g}", fewer or "not significant"]))
+    for key in ("comparisons", "goal_or_cannon_comparisons"):
+        comparisons = report.get(key, [])
+        if not comparisons:
+            continue
+        lines += ["", f"Paired tests on the {comparisons[0]['outcome']} share (McNemar mid-p on "
+                  f"the flights both completed; significant: Holm-adjusted p < {stats.ALPHA} "
+                  f"over the {len(comparisons)} comparisons):", "",
+                  md_row(["a", "b", "flights", "a", "b", "p", "p (Holm)", "fewer"]),
+                  md_row(["---", "---"] + ["---:"] * 5 + ["---"])]
+        for c in comparisons:
+            fewer = c.get("fewer_holm", c["fewer"])
+            lines.append(md_row([c["a"], c["b"], str(c["flights"]), _percent(c["share_a"]),
+                                 _percent(c["share_b"]), f"{c['p_value']:.2g}",
+                                 f"{c.get('p_holm', c['p_value']):.2g}", fewer or "not significant"]))
     return "\n".join(lines)
 
 

@@ -143,6 +143,29 @@ def test_held_out_keys_are_not_training_keys():
         assert not (held[:, None] == train[None]).all(-1).any()
 
 
+def test_against_flies_two_champions_on_the_same_flights(checkpoint, tmp_path, capsys):
+    # The same genome under two paths: flight for flight the same ends, so neither the target
+    # wall nor the goal box or cannon differs, and both sit in one report beside the baselines.
+    import shutil
+    twin = tmp_path / "twin"
+    shutil.copytree(checkpoint, twin)
+    out = tmp_path / "eval.json"
+    argv = ["--checkpoint", str(checkpoint), "--against", str(twin), *SMALL_ARGS,
+            "--random-genomes", "0", "--json", str(out), "--quiet"]
+    assert evaluate_script.main(argv) == 0
+    assert "goal_box+cannon share" in capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert set(report["policies"]) == {"champion", str(twin), "still"}
+    assert report["policies"]["champion"]["outcomes"] == report["policies"][str(twin)]["outcomes"]
+    for key in ("comparisons", "goal_or_cannon_comparisons"):
+        pair = next(c for c in report[key] if {c["a"], c["b"]} == {"champion", str(twin)})
+        assert pair["a_only"] == pair["b_only"] == 0 and pair["p_value"] == 1.0
+    still = next(c for c in report["goal_or_cannon_comparisons"] if c["b"] == "still")
+    assert still["outcome"] == "goal_box+cannon"
+    assert evaluate_script.main(["--against", str(twin)]) == 2
+    assert "--against needs --checkpoint" in capsys.readouterr().err
+
+
 def test_bad_settings_exit_2(tmp_path, capsys):
     assert evaluate_script.main(["--flights", "0"]) == 2
     assert evaluate_script.main(["--episode-steps", "0"]) == 2
