@@ -327,9 +327,9 @@ def test_defaults_are_todays_rules():
 
 
 def test_presets_still_load_old_config_files(tmp_path):
-    # A config.json written before these settings existed (the kept champion's) loads with
+    # A config.json written before these settings existed (section 2c's champion's) loads with
     # today's rules; so does a paper-preset config without them.
-    for path in ("docs/champion/champion.json", "docs/residual-champion/champion.json"):
+    for path in ("docs/champion-2c/champion.json", "docs/residual-champion/champion.json"):
         old = json.loads(open(path).read())["run"]
         assert "continuing" not in old and "drag" not in old
         config = settings.RunConfig.from_json(old)
