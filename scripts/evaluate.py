@@ -83,12 +83,7 @@ def against(args, config, log):
                                   "checkpoint once, none named 'champion'")
     champions = {n: rundir.load_champion(p, args.genome)
                  for n, p in zip(names, [args.checkpoint, *args.against])}
-    differ = settings.first_difference([c.config for c in champions.values()],
-                                       settings.MODEL_SETTINGS)
-    if differ:
-        name, a, b = differ
-        raise settings.UsageError(f"the champions differ in {name} ({a!r} and {b!r}): "
-                                  "evaluate them apart")
+    report.check_one_batch(champions)
     steps = champions["champion"].config.episode_steps
     config = dataclasses.replace(config, episode_steps=config.steps(steps))
     result = report.evaluate_runs(champions, config, args.substeps, log=log)

@@ -340,11 +340,7 @@ class Program(Policy):
     def apply(self, prepared, obs):
         rates = prepared["rates"]
         names = rules.observation_names(self.rules_config)
-        # flight_age is the age over the flight's time-out, capped at 1 (rules.observe).
-        timeout = self.rules_config.flight_timeout or rules.RulesConfig.flight_timeout
-        age = obs[names.index("flight_age")] * timeout
-        if self.rules_config.obs_scaling == "program":
-            age = age * rules.PROGRAM_SHRINK
+        age = rules.input_flight_age(self.rules_config, lambda name: obs[names.index(name)])
         segment = jnp.floor(age / self.segment_seconds).astype(jnp.int32)
         inside = segment < rates.shape[0]
         ctrl = rates[jnp.clip(segment, 0, rates.shape[0] - 1)] * self.max_rate

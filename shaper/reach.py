@@ -75,7 +75,8 @@ def programs(config: ReachConfig) -> np.ndarray:
 def first_flight_ends(config: ReachConfig, physics: scene_lib.Physics,
                       rules_config: rules.RulesConfig, motions, log=None) -> dict:
     """Fly every motion (K, S, 3) on the held-out first flights: {"end": (K, E) indices into
-    evaluate.ENDS (-1: not ended within config.seconds), "fires_right": (E,) bool}."""
+    evaluate.ENDS (-1: not ended within config.seconds), "fires_right": (E,) bool, "features":
+    (E, len(FEATURES)) of each flight's launch}."""
     policy = policy_lib.Program(rules_config, segment_seconds=config.segment_seconds,
                                 max_rate=physics.max_joint_rate)
     params = {"rates": jax.numpy.asarray(motions)}
@@ -87,6 +88,8 @@ def first_flight_ends(config: ReachConfig, physics: scene_lib.Physics,
     for side, episodes in zip(sides, np.array_split(np.arange(config.flights), len(sides))):
         side_rules = dataclasses.replace(rules_config, cannon_side=side)
         backend = evaluate.cached_backend("cpu", physics, side_rules, config.threads)
+        fires_right[episodes], features[episodes] = launch_features(side_rules, backend.scene,
+                                                                    keys[episodes])
         for at in range(0, len(episodes), config.episodes_per_run):
             these = episodes[at: at + config.episodes_per_run]
             chunk = np.resize(these, config.episodes_per_run)   # one batch shape, one compile
@@ -94,8 +97,6 @@ def first_flight_ends(config: ReachConfig, physics: scene_lib.Physics,
             flights = evaluate.split_flights(trace["events"][:, :len(these)], flights=1,
                                              ending=evaluate.flight_ends(side_rules))
             ends[:, these] = flights["end"][..., 0]
-            fires_right[these] = side == "left"
-            features[these] = launch_features(side_rules, backend.scene, keys[these])
             if log:
                 log(f"  episodes {these[0]}..{these[-1]} of {config.flights} (cannon {side})")
     return {"end": ends, "fires_right": fires_right, "features": features}
@@ -106,33 +107,36 @@ def first_flight_ends(config: ReachConfig, physics: scene_lib.Physics,
 FEATURES = ("cannon_height", "aim", "speed", "shape")
 
 
-def launch_features(rules_config: rules.RulesConfig, scene: scene_lib.Scene, keys) -> np.ndarray:
-    """(n, len(FEATURES)) of the first flights of the episodes `keys` (n,)."""
+def launch_features(rules_config: rules.RulesConfig, scene: scene_lib.Scene, keys):
+    """(fires_right (n,), features (n, len(FEATURES))) of the first flights of the episodes
+    `keys` (n,), as the backends draw them (evaluate.flight_launches)."""
     fires_right, height, launch = evaluate.flight_launches(
         rules_config, rules.make_consts(scene), keys, 1)
     aim = np.where(fires_right, launch.angle[:, 0], np.pi - launch.angle[:, 0])
     aim = np.angle(np.exp(1j * aim))
-    return np.stack([height, aim, launch.speed[:, 0], launch.shape[:, 0]], -1).astype(np.float64)
+    features = np.stack([height, aim, launch.speed[:, 0], launch.shape[:, 0]], -1)
+    return np.asarray(fires_right, bool), features.astype(np.float64)
 
 
 def selector_choices(score, features, k: int = 7, folds: int = 2, seed: int = 0) -> np.ndarray:
     """(E,) the motion a k-nearest-neighbour selector flies on each flight: among the flights
-    of the other folds with the same shape, the k nearest in (cannon height, aim, speed), each
-    scaled by its spread, the motion of the highest summed score on them (ties: the lower
-    index). score (K, E): each motion's score on each flight (1 where it succeeds)."""
+    of the other folds, the k nearest in (cannon height, aim, speed), each scaled by its
+    spread, those of the same shape first, the motion of the highest summed score on them
+    (ties: the lower index). score (K, E): each motion's score on each flight (1 where it
+    succeeds)."""
     score = np.asarray(score, np.float64)
-    K, E = score.shape
+    E = score.shape[1]
     x = features[:, :3] / np.maximum(features[:, :3].std(axis=0), 1e-9)
     shape = features[:, 3].astype(int)
     fold = np.random.default_rng(seed).permutation(E) % folds
     choice = np.zeros(E, np.int64)
     for f in range(folds):
-        train = np.flatnonzero(fold != f)
-        for e in np.flatnonzero(fold == f):
-            pool = train[shape[train] == shape[e]]
-            pool = pool if pool.size else train
-            near = pool[np.argsort(np.linalg.norm(x[pool] - x[e], axis=1))[:k]]
-            choice[e] = int(np.argmax(score[:, near].sum(axis=1)))
+        test, train = np.flatnonzero(fold == f), np.flatnonzero(fold != f)
+        distance = np.linalg.norm(x[test, None] - x[None, train], axis=-1)   # (test, train)
+        # Another shape counts as farther than any launch of the same shape.
+        distance += np.where(shape[test, None] != shape[None, train], 1e6, 0.0)
+        near = train[np.argsort(distance, axis=1, kind="stable")[:, :k]]       # (test, k)
+        choice[test] = np.argmax(score[:, near].sum(axis=-1), axis=0)
     return choice
 
 
@@ -184,12 +188,13 @@ def summary(ends, fires_right, features=None) -> dict:
     K = ends.shape[0]
     counts = sorted({min(K, 2 ** i) for i in range(K.bit_length() + 1)})
     out = {"programs": int(K), "flights": int(ends.shape[1]), "outcomes": {}}
-    for name, hit in outcome_masks(ends).items():
+    masks = outcome_masks(ends)
+    for name, hit in masks.items():
         best = int(hit.mean(axis=1).argmax())
         out["outcomes"][name] = {
             "reachable": _share(hit.any(axis=0)), "best_program": {"index": best, **_share(hit[best])},
             "still": _share(hit[0]), "curve": union_curve(hit, counts)}
-    gc = outcome_masks(ends)["goal_or_cannon"].any(axis=0)
+    gc = masks["goal_or_cannon"].any(axis=0)
     out["goal_or_cannon_by_side"] = {
         side: _share(gc[fires_right == (side == "left")]) for side in evaluate.SIDES
         if (fires_right == (side == "left")).any()}

@@ -62,11 +62,18 @@ def load_champions(runs: dict, which: str = "champion") -> dict:
         hint = " (unfinished? --agents latest takes their latest checkpoints)" if which == "champion" else ""
         raise settings.UsageError(f"runs without {CHAMPION_FILES[which]}{hint}: {missing}")
     champions = {name: rundir.load_champion(f) for name, f in files.items()}
+    check_one_batch(champions, "runs")
+    return champions
+
+
+def check_one_batch(champions: dict, what: str = "champions") -> None:
+    """UsageError unless the champions ({name: Champion}) share the settings that fix the
+    model, the rules and the network (settings.MODEL_SETTINGS): else they cannot fly in one
+    batch."""
     differ = settings.first_difference([c.config for c in champions.values()], settings.MODEL_SETTINGS)
     if differ:
         name, a, b = differ
-        raise settings.UsageError(f"the runs differ in {name} ({a!r} and {b!r}): evaluate them apart")
-    return champions
+        raise settings.UsageError(f"the {what} differ in {name} ({a!r} and {b!r}): evaluate them apart")
 
 
 def evaluate_runs(champions: dict, config: evaluate_lib.EvalConfig, substeps: int | None = None,

@@ -567,8 +567,7 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
         approaching, t, z = crossing(consts, view, base=starts[0])
         toward = interception_angle(consts, view, base=starts[0])
         # The flight's age over its time-out (over the default's 10 s where there is none).
-        age = episode.flight_steps * consts.control_dt / (config.flight_timeout
-                                                          or RulesConfig.flight_timeout)
+        age = episode.flight_steps * consts.control_dt / _age_scale(config)
         parts.append(jnp.stack([approaching.astype(jnp.float32),
                                 jnp.where(approaching, jnp.minimum(t / INTERCEPT_HORIZON, 1.0), 1.0),
                                 jnp.clip(z / ARENA_HALF[1], -1.0, 1.0)]))
@@ -613,6 +612,19 @@ def input_point(config: RulesConfig, x, z):
         return ((x * _WINDOW_PX[0] - _CENTRE_PX[0]) / _PX_PER_M,
                 (_CENTRE_PX[1] - z * _WINDOW_PX[1]) / _PX_PER_M)
     return x * ARENA_HALF[0], z * ARENA_HALF[1]
+
+
+def _age_scale(config: RulesConfig) -> float:
+    """Seconds of flight age per unit of the "flight_age" input (before its cap at 1)."""
+    return config.flight_timeout or RulesConfig.flight_timeout
+
+
+def input_flight_age(config: RulesConfig, obs_of):
+    """The flight's age in seconds from its observed "flight_age" input (`obs_of(name)` reads
+    one): the inverse of `observe`'s scaling, exact up to the input's cap (the time-out, or
+    10 s where there is none)."""
+    age = obs_of("flight_age") * _age_scale(config)
+    return age * PROGRAM_SHRINK if config.obs_scaling == "program" else age
 
 
 def input_link_angles(config: RulesConfig, obs_of):
