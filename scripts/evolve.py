@@ -23,20 +23,21 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 
-def default_used(field: str) -> str | None:
-    """What a setting is when its flag is not given: the preset's value, or RunConfig's where
-    the preset sets none; per preset where they differ. None for what is not a setting."""
+def default_used(name: str) -> str | None:
+    """What a setting is when its flag is not given: the preset's value (RunConfig's where the
+    preset sets none), per preset where they differ. None for what is not a setting."""
     from shaper import settings
-    base = settings.RunConfig()
-    if not hasattr(base, field):
+    try:
+        dotted = settings.setting_name(name)
+    except settings.UsageError:
         return None
-    show = lambda v: (",".join if field == "schedule" else "/".join)(map(str, v)) \
+    show = lambda v: (",".join if dotted == "curriculum.schedule" else "/".join)(map(str, v)) \
         if isinstance(v, tuple) else str(v)
-    values = {name: show(preset.get(field, getattr(base, field)))
-              for name, preset in settings.PRESETS.items()}
+    values = {preset: show(settings.RunConfig.of(**given).get(dotted))
+              for preset, given in settings.PRESETS.items()}
     if len(set(values.values())) == 1:
         return next(iter(values.values()))
-    return "presets " + ", ".join(f"{name} {v}" for name, v in values.items())
+    return "presets " + ", ".join(f"{preset} {v}" for preset, v in values.items())
 
 
 def parse_args(argv=None):
@@ -111,7 +112,7 @@ def parse_args(argv=None):
 
 def build_config(args):
     from shaper import settings
-    given = {}
+    given = {}   # by dotted name
     for name in ("population", "parents", "generations", "episode_steps", "episodes_per_agent",
                  "crossover", "strategy", "window", "seed", "backend", "threads", "substeps",
                  "gravity", "max_joint_rate", "checkpoint_every", "single_table", "observation",
@@ -119,21 +120,21 @@ def build_config(args):
                  "learning_rate"):
         value = getattr(args, name)
         if value is not None:
-            given[name] = value
+            given[settings.setting_name(name)] = value
     for spec in args.set:
         name, sep, text = spec.partition("=")
         if not sep:
             raise settings.UsageError(f"--set={spec!r}: write SETTING=VALUE, e.g. strategy.eta0=0.05")
-        field = settings.setting_name(name)
-        if field in given:
-            raise settings.UsageError(f"--set={spec!r}: {field} is given twice")
+        dotted = settings.setting_name(name)
+        if dotted in given:
+            raise settings.UsageError(f"--set={spec!r}: {dotted} is given twice")
         try:
-            given[field] = settings.parse_value(field, text.strip())
+            given[dotted] = settings.parse_value(dotted, text.strip())
         except ValueError:
             raise settings.UsageError(f"--set={spec!r}: {text!r} is not a valid {name}") from None
     if args.hidden is not None:
         try:
-            given["hidden"] = tuple(int(h) for h in args.hidden.split("/"))
+            given["policy.hidden"] = tuple(int(h) for h in args.hidden.split("/"))
         except ValueError:
             raise settings.UsageError(f"--hidden={args.hidden!r}: give layer sizes like 100 or 64/64") from None
     modes = [m for m, on in (("schedule", args.schedule is not None), ("plateau", args.plateau),
@@ -141,23 +142,24 @@ def build_config(args):
     if len(modes) > 1:
         raise settings.UsageError(f"--{' --'.join(modes)}: choose one of --schedule, --plateau, --single")
     if modes:
-        given["curriculum"] = modes[0]
+        given["curriculum.mode"] = modes[0]
     if args.schedule is not None:
         from shaper.evolve.curriculum import parse_schedule
         try:
-            given["schedule"] = parse_schedule(args.schedule)
+            given["curriculum.schedule"] = parse_schedule(args.schedule)
         except ValueError as e:
             raise settings.UsageError(f"--schedule={args.schedule!r}: {e}") from None
-        given.setdefault("generations", sum(given["schedule"]))
+        given.setdefault("generations", sum(given["curriculum.schedule"]))
     if args.single_table is not None and not args.single:
-        given["curriculum"] = "single"
+        given["curriculum.mode"] = "single"
     if args.resume is not None:
         return None, given
     backend = given.get("backend", "auto")  # an unknown one is named by RunConfig below
     preset = args.preset or default_preset(backend)
     if preset not in settings.PRESETS:
         raise settings.UsageError(f"--preset={preset!r}: choose one of {tuple(settings.PRESETS)}")
-    return preset, settings.RunConfig(**{**settings.PRESETS[preset], **given})
+    preset_settings = {settings.setting_name(k): v for k, v in settings.PRESETS[preset].items()}
+    return preset, settings.RunConfig.of(**{**preset_settings, **given})
 
 
 def default_preset(backend: str) -> str:
@@ -222,9 +224,9 @@ def main(argv=None) -> int:
     c = configs[0]
     backend = sim.resolve(c.backend)
     what = (f"{len(configs)} runs of " if len(configs) > 1 else "")
-    print(f"shaper: {what}{c.population} agents x {c.episodes_per_agent} episodes x "
+    print(f"shaper: {what}{c.strategy.population} agents x {c.episodes_per_agent} episodes x "
           f"{c.episode_steps} steps, {c.generations} generations, strategy "
-          f"{c.strategy}, curriculum {c.curriculum}, backend {backend}"
+          f"{c.strategy.name}, curriculum {c.curriculum.mode}, backend {backend}"
           f"{' (resuming)' if resume else ''} -> {out}", flush=True)
     t0 = time.perf_counter()
     try:

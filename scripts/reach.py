@@ -53,14 +53,14 @@ def main(argv=None):
         config = reach.ReachConfig(**{f.name: getattr(args, f.name)
                                       for f in dataclasses.fields(reach.ReachConfig)})
         given = {} if args.substeps is None else {"substeps": args.substeps}
-        run = settings.RunConfig(**{**settings.PRESETS[args.preset], **given})
+        run = settings.RunConfig.of(**{**settings.PRESETS[args.preset], **given})
         for flag in ("json", "npz"):
             if getattr(args, flag) and pathlib.Path(getattr(args, flag)).is_dir():
                 raise ValueError(f"--{flag} {getattr(args, flag)}: is a directory; give a file name")
     except (ValueError, settings.UsageError) as e:
         print(f"reach.py: {e}", file=sys.stderr)
         return 2
-    physics, rules_config = run.physics(), run.rules_config()
+    physics, rules_config = run.physics, run.rules
     print(f"shaper reach: {config.flights} first flights x {config.programs} motions, "
           f"{args.preset} preset, {physics.substeps} substeps")
     start = time.perf_counter()

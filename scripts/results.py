@@ -81,7 +81,7 @@ def main(argv=None) -> int:
                                      episode_steps=args.episode_steps)
         runs = report.run_dirs(args.dirs)
         champions = report.load_champions(runs, args.agents)
-        trained = next(iter(champions.values())).config.substeps
+        trained = next(iter(champions.values())).config.physics.substeps
         fine = 4 * trained if args.fine_substeps is None else args.fine_substeps
         if fine < 0:
             raise UsageError(f"--fine-substeps={fine}: must be >= 1, or 0 for no re-check")

@@ -434,8 +434,8 @@ def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | Non
     (evaluate_checkpoint and report.evaluate_runs pass the champion's). log: called with
     progress lines, if given."""
     defaults = RunConfig()
-    physics = physics or defaults.physics()
-    rules_config = rules_config or defaults.rules_config()
+    physics = physics or defaults.physics
+    rules_config = rules_config or defaults.rules
     policy_config = policy_config or defaults.policy_config()
     config = dataclasses.replace(config, episode_steps=config.steps(defaults.episode_steps))
     policy = mixed_policy(policy_config, rules_config)
@@ -684,10 +684,10 @@ def evaluate_checkpoint(checkpoint, config: EvalConfig = EvalConfig(), substeps:
     if checkpoint is not None:
         loaded = load_champion(checkpoint, genome)
         champion, run_config = loaded.genome, loaded.config
-    physics = run_config.physics()
+    physics = run_config.physics
     if substeps is not None:
         physics = dataclasses.replace(physics, substeps=int(substeps))
     config = dataclasses.replace(config, episode_steps=config.steps(run_config.episode_steps))
-    return evaluate(config, champion, physics=physics, rules_config=run_config.rules_config(),
+    return evaluate(config, champion, physics=physics, rules_config=run_config.rules,
                     policy_config=run_config.policy_config(),
                     checkpoint=None if checkpoint is None else str(checkpoint), log=log)

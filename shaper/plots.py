@@ -10,6 +10,7 @@ import numpy as np
 
 from shaper import rules
 from shaper.rundir import read_metrics
+from shaper.settings import RunConfig, UsageError
 
 MILESTONE_COLOURS = {"contact": "#fde9c9", "safe_wall": "#d9ecf7", "goal_box": "#dff3dc",
                      "all": "#eeeeee"}
@@ -110,8 +111,11 @@ def metric_curve(run_dir, metric: str):
         raise ValueError(f"metric={metric!r}: choose one of {METRICS + tuple(rules.TABLES)}")
     run_dir = pathlib.Path(run_dir)
     rows = read_metrics(run_dir / "metrics.csv")
-    config = json.loads((run_dir / "config.json").read_text())
-    episodes = int(config.get("population", 1)) * int(config.get("episodes_per_agent", 1))
+    try:
+        config = RunConfig.from_json(json.loads((run_dir / "config.json").read_text()))
+        episodes = config.strategy.population * config.episodes_per_agent
+    except UsageError:   # not an evolution run's settings (a PPO run's): one episode a row
+        episodes = 1
     counts = np.array([[float(r[f"n_{e}"]) for e in rules.EVENTS] for r in rows]).reshape(-1, len(rules.EVENTS))
     # A generation's counts are pooled over its episodes: their points, not an episode's score.
     return c["generation"], rules.points(counts, rules.table_weights(metric)) / episodes

@@ -58,28 +58,24 @@ N_OUTPUTS = 3
 
 
 @dataclasses.dataclass(frozen=True)
-class PolicyConfig:
+class PolicySettings:
+    """The policy stage's settings, as a run declares them (RunConfig.policy); checked here.
+    A PolicyConfig adds what follows from the other stages (the inputs, the rate limit)."""
+
     hidden: tuple = (100,)
     activation: str = "linear"
     biases: bool = False
-    output_scale: float = 4.0     # network output 1 -> 4 rad/s before clipping
-    max_rate: float = 4.0         # rad/s: the scene's control range
-    inputs: int = N_INPUTS
     # "none": the network alone (the paper's). "interceptor": the network's output is added to
     # the scripted Interceptor's command (a residual policy), which reads its inputs under
     # `base_rules` (a rules.RulesConfig with the "intercept" observation).
     base: str = "none"
-    base_rules: object = None
+    output_scale: float = 0.0     # rad/s per unit of network output; 0: max_rate
     # command="world_angle", the original program's controller: output x angle_scale, clipped
     # to +-10 and then to +-pi, is link i's target world angle (pymunk's, clockwise on screen:
     # ours is its negative), and joint i's rate is angle_gain x (target - the link's world
     # angle), clipped to +-angle_rate. The world angles are read from the inputs under
     # `command_rules` (rules.input_world_angles), the rules config of the observation.
     command: str = "rate"
-    angle_scale: float = 1.1
-    angle_gain: float = 1.9 - 0.5 + 0.0005     # 1/s, as the original wrote it
-    angle_rate: float = 1.2                    # rad/s
-    command_rules: object = None
     network: str = "paper"        # see NETWORKS
 
     def __post_init__(self):
@@ -93,24 +89,58 @@ class PolicyConfig:
             raise ValueError(f"activation={self.activation!r}: choose one of {tuple(ACTIVATIONS)}")
         if any(int(h) < 1 for h in self.hidden):
             raise ValueError(f"hidden={self.hidden!r}: every layer needs >= 1 unit")
-        if int(self.inputs) < 1:
-            raise ValueError(f"inputs={self.inputs!r}: the network needs >= 1 input")
         if self.base not in BASES:
             raise ValueError(f"base={self.base!r}: choose one of {BASES}")
-        if self.base == "interceptor":
-            Interceptor(self.base_rules, max_rate=self.max_rate)   # names what it lacks
+        if not self.output_scale >= 0:
+            raise ValueError(f"output_scale={self.output_scale!r}: must be >= 0 rad/s (0: the "
+                             "joint-rate limit)")
         if self.command not in COMMANDS:
             raise ValueError(f"command={self.command!r}: choose one of {COMMANDS}")
+        if self.command == "world_angle" and self.base != "none":
+            raise ValueError(f"command='world_angle' with base={self.base!r}: the world-angle "
+                             "controller drives the network's output alone (base='none')")
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig(PolicySettings):
+    """A policy's settings and what they take from the other stages: the joint-rate limit, the
+    inputs, and the rules the base policy and the world-angle controller read."""
+
+    max_rate: float = 4.0         # rad/s: the scene's control range
+    inputs: int = N_INPUTS
+    base_rules: object = None
+    angle_scale: float = 1.1
+    angle_gain: float = 1.9 - 0.5 + 0.0005     # 1/s, as the original wrote it
+    angle_rate: float = 1.2                    # rad/s
+    command_rules: object = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        if int(self.inputs) < 1:
+            raise ValueError(f"inputs={self.inputs!r}: the network needs >= 1 input")
+        if self.base == "interceptor":
+            Interceptor(self.base_rules, max_rate=self.max_rate)   # names what it lacks
         if self.command == "world_angle":
-            if self.base != "none":
-                raise ValueError(f"command='world_angle' with base={self.base!r}: the world-angle "
-                                 "controller drives the network's output alone (base='none')")
             if not isinstance(self.command_rules, rules.RulesConfig):
                 raise ValueError("command='world_angle' reads the links' angles from the inputs: "
                                  "give command_rules, the observation's rules.RulesConfig")
             if not (self.angle_gain > 0 and self.angle_rate > 0 and self.angle_scale > 0):
                 raise ValueError(f"angle_gain={self.angle_gain!r}, angle_rate={self.angle_rate!r}, "
                                  f"angle_scale={self.angle_scale!r}: must be > 0")
+
+    @classmethod
+    def of(cls, settings: PolicySettings, rules_config, max_rate: float) -> "PolicyConfig":
+        """A run's policy: its settings, the inputs of its rules' observation, the scene's
+        joint-rate limit, and its rules for the base policy and the world-angle controller."""
+        return cls(**{f.name: getattr(settings, f.name) for f in dataclasses.fields(PolicySettings)},
+                   max_rate=max_rate, inputs=len(rules.observation_names(rules_config)),
+                   base_rules=rules_config if settings.base != "none" else None,
+                   command_rules=rules_config if settings.command != "rate" else None)
+
+    @property
+    def rate_scale(self) -> float:
+        """rad/s per unit of network output: output_scale, or the rate limit where it is 0."""
+        return self.output_scale or self.max_rate
 
     @property
     def layer_sizes(self):
@@ -218,7 +248,7 @@ class Network(Policy):
             x = act(x @ w + (0.0 if b is None else b))
         if self.config.command == "world_angle":
             return world_angle_rates(self.config, x, obs)
-        out = x * self.config.output_scale
+        out = x * self.config.rate_scale
         if self.config.base == "interceptor":
             out = out + Interceptor(self.config.base_rules, max_rate=self.config.max_rate)(None, obs)
         return jnp.clip(out, -self.config.max_rate, self.config.max_rate)

@@ -95,32 +95,34 @@ class PPOConfig:
         need(all(int(h) >= 1 for h in self.value_hidden) and self.value_hidden, "value_hidden",
              "give layer sizes >= 1")
         try:
-            self.physics()
-            self.rules_config()
+            self.physics
+            self.rules
             self.policy_run_config()
         except UsageError as e:
             raise UsageError(str(e)) from None
         except ValueError as e:
             raise UsageError(str(e)) from None
 
+    @property
     def physics(self) -> scene_lib.Physics:
         return scene_lib.Physics(substeps=self.substeps, gravity=self.gravity,
                                  max_joint_rate=self.max_joint_rate)
 
-    def rules_config(self) -> rules.RulesConfig:
+    @property
+    def rules(self) -> rules.RulesConfig:
         return rules.RulesConfig(observation=self.observation, frame=self.frame,
                                  obs_scaling=self.obs_scaling)
 
     def env_config(self):
         from shaper.env import EnvConfig
         return EnvConfig(episode_steps=self.episode_steps, table=self.table,
-                         physics=self.physics(), rules=self.rules_config())
+                         physics=self.physics, rules=self.rules)
 
     def policy_run_config(self) -> RunConfig:
         """The settings that replay the trained policy (a champion's "run"): the scene, the
         rules, the episode length and the network; the evolution-only settings keep their
         defaults and mean nothing here."""
-        return RunConfig(episode_steps=self.episode_steps, substeps=self.substeps,
+        return RunConfig.of(episode_steps=self.episode_steps, substeps=self.substeps,
                          gravity=self.gravity, max_joint_rate=self.max_joint_rate,
                          observation=self.observation, frame=self.frame,
                          obs_scaling=self.obs_scaling, hidden=tuple(self.hidden),

@@ -208,8 +208,8 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
         panels = [(a, 0, (labels or [name] * agents)[a]) for a in range(agents)]
     else:
         panels = [(0, e, f"{name}, episode {e}") for e in range(episodes)]
-    return Subject(policy=fn, params=params, keys=keys, panels=panels, physics=config.physics(),
-                   rules_config=config.rules_config(), table=table)
+    return Subject(policy=fn, params=params, keys=keys, panels=panels, physics=config.physics,
+                   rules_config=config.rules, table=table)
 
 
 def fly(subject: Subject, steps: int, threads: int | None = None):

@@ -91,10 +91,10 @@ def evaluate_runs(champions: dict, config: evaluate_lib.EvalConfig, substeps: in
                                      f"{differ[2]!r} steps: give the held-out length "
                                      "(--episode-steps)")
     config = dataclasses.replace(config, episode_steps=config.steps(first.episode_steps))
-    physics = first.physics()
+    physics = first.physics
     if substeps is not None:
         physics = dataclasses.replace(physics, substeps=int(substeps))
-    return evaluate_lib.evaluate(config, physics=physics, rules_config=first.rules_config(),
+    return evaluate_lib.evaluate(config, physics=physics, rules_config=first.rules,
                                  policy_config=first.policy_config(), log=log,
                                  champions={n: c.genome for n, c in champions.items()})
 

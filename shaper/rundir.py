@@ -36,7 +36,7 @@ import numpy as np
 
 from shaper import policy as policy_lib
 from shaper import rules
-from shaper.settings import RunConfig, UsageError
+from shaper.settings import RunConfig, UsageError, setting_name, short_name
 
 
 def _flatten(tree):
@@ -187,7 +187,7 @@ def load_champion(path, genome: str = "best") -> Champion:
     with np.load(path.with_suffix(".npz")) as z:
         if genome == "mean":
             if ES_MEAN not in z.files:
-                raise UsageError(f"{str(path)!r}: strategy {config.strategy!r} keeps no "
+                raise UsageError(f"{str(path)!r}: strategy {config.strategy.name!r} keeps no "
                                  "distribution mean: use genome 'best'")
             genome = z[ES_MEAN]
         elif "genome" in z.files:
@@ -300,22 +300,23 @@ def resumed_config(out: pathlib.Path, stored: RunConfig, asked: dict) -> RunConf
                          f"the run's {stored.generations} generations, not shorten them")
     config = stored
     if generations > stored.generations:
-        schedule = tuple(stored.schedule)
-        if stored.curriculum == "schedule":
+        schedule = tuple(stored.curriculum.schedule)
+        if stored.curriculum.mode == "schedule":
             schedule = (*schedule[:-1], schedule[-1] + generations - stored.generations)
-        config = dataclasses.replace(stored, generations=generations, schedule=schedule)
+        config = stored.replace(generations=generations, schedule=schedule)
     for name, value in asked.items():
-        have = getattr(config, name)
+        name = setting_name(name)
+        have = config.get(name)
         if isinstance(have, tuple):
             value = tuple(value)
-        if name == "schedule" and config.curriculum == "schedule":
+        if name == "curriculum.schedule" and config.curriculum.mode == "schedule":
             same = len(value) == len(have) and value[:-1] == have[:-1]
         else:
             same = name == "generations" or value == have
         if not same:
-            raise UsageError(f"--resume {str(out)!r}: its config has {name}={have!r} but this run "
-                             f"asks for {value!r}; resume with the run's own settings (only "
-                             "--generations may grow)")
+            raise UsageError(f"--resume {str(out)!r}: its config has {short_name(name)}={have!r} "
+                             f"but this run asks for {value!r}; resume with the run's own "
+                             "settings (only --generations may grow)")
     return config
 
 
@@ -328,7 +329,7 @@ def prepare_run_dir(out: pathlib.Path, config: RunConfig | None, resume: bool,
         if not cfg_path.exists():
             raise UsageError(f"--resume {str(out)!r}: no config.json there, so it is not a run")
         stored = RunConfig.from_json(json.loads(cfg_path.read_text()))
-        asked = dataclasses.asdict(config) if config is not None else dict(settings or {})
+        asked = config.flat() if config is not None else dict(settings or {})
         config = resumed_config(out, stored, asked)
         if not _checkpoint_paths(out / "checkpoints"):
             raise UsageError(f"--resume {str(out)!r}: no checkpoint yet (checkpoints/latest.json)")

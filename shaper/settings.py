@@ -5,6 +5,7 @@ the trainer."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -14,7 +15,6 @@ from shaper import rules
 from shaper import scene as scene_lib
 from shaper import sim
 from shaper.evolve import curriculum as curriculum_lib
-from shaper.evolve import ga as ga_lib
 from shaper.evolve import strategies as strategies_lib
 
 BACKENDS = sim.BACKENDS
@@ -31,213 +31,197 @@ def check_setting(config, ok: bool, name: str, valid: str, flag: str = "--") -> 
         raise UsageError(f"{flag}{name.replace('_', '-')}={getattr(config, name)!r}: {valid}")
 
 
-# The run's names of the stage settings whose stage names them otherwise.
-STAGE_NAMES = {"mode": "curriculum", "plateau_window": "window", "base": "base_policy",
-               "max_rate": "max_joint_rate"}
+# The stages whose settings make up a run's, each declared and checked in its own module.
+STAGES = {"physics": scene_lib.Physics, "rules": rules.RulesConfig,
+          "policy": policy_lib.PolicySettings, "strategy": strategies_lib.StrategyConfig,
+          "curriculum": curriculum_lib.CurriculumConfig}
+# A stage setting's short name (its flag, and its name in config.json files written before
+# the settings were nested) is its own, except these.
+SHORT_NAMES = {"strategy.name": "strategy", "curriculum.mode": "curriculum",
+               "policy.base": "base_policy"}
 
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """Every setting of a training run: the run's own (generations, episodes, seed, backend,
-    checkpoints) and the stages' (physics, rules, policy, strategy, curriculum), whose defaults
-    and checks are the stages' own; the derived settings below make each stage's config, the
-    links between them resolved there. Defaults: the paper's GA at its size."""
+    """A training run's settings: the run's own few (how long, how many episodes, the seed,
+    the backend, checkpoints) and each stage's config (physics, rules, policy, strategy,
+    curriculum), declared and checked in its stage. The links between stages (the policy's
+    inputs and rate limit, the GA's plateau window, the curriculum's table, the interceptor's
+    inputs) are resolved here, in policy_config and strategy_config. Defaults: the paper's GA
+    at its size. Build one with `RunConfig.of(substeps=4, **{"strategy.eta0": 0.05})` or
+    change one with `config.replace(...)`: settings by their dotted or short names."""
 
-    population: int = ga_lib.GAConfig.population
-    parents: int = ga_lib.GAConfig.parents
     generations: int = 700
     episode_steps: int = 7200
     episodes_per_agent: int = 1
-    crossover: str = ga_lib.GAConfig.crossover
-    mutation: str = ga_lib.GAConfig.mutation
-    normalisation: str = ga_lib.GAConfig.normalisation
-    eta0: float = ga_lib.GAConfig.eta0
-    eta_decay: float = ga_lib.GAConfig.eta_decay
-    eta_floor: float = ga_lib.GAConfig.eta_floor
-    gamma0: float = ga_lib.GAConfig.gamma0
-    gamma_decay: float = ga_lib.GAConfig.gamma_decay
-    gamma_floor: float = ga_lib.GAConfig.gamma_floor
-    strategy: str = "ga"
-    curriculum: str = curriculum_lib.CurriculumConfig.mode   # plateau | schedule | single
-    schedule: tuple = curriculum_lib.CurriculumConfig.schedule   # generations per milestone
-    single_table: str = curriculum_lib.CurriculumConfig.single_table   # single mode's table
-    window: int = curriculum_lib.CurriculumConfig.window   # the plateau rule's (milestones, mutation)
     seed: int = 0
     backend: str = "auto"
     threads: int = 0                       # cpu backend; 0: all cores
-    substeps: int = scene_lib.Physics.substeps
-    gravity: float = scene_lib.Physics.gravity
-    max_joint_rate: float = scene_lib.Physics.max_joint_rate
-    drag: float = scene_lib.Physics.drag              # the original's drag on flying polygons: 0.02
-    spin_kept: float = scene_lib.Physics.spin_kept    # and its spin halving: 0.5
-    shapes: tuple = scene_lib.Physics.shapes
-    obs_scaling: str = rules.RulesConfig.obs_scaling
-    observation: str = rules.RulesConfig.observation
-    frame: str = rules.RulesConfig.frame
-    count_per_step: bool = rules.RulesConfig.count_per_step
-    # The episode rules' launches and scoring (rules.RulesConfig); defaults: this re-creation's.
-    cannon_side: str = rules.RulesConfig.cannon_side
-    cannon_height: tuple = rules.RulesConfig.cannon_height
-    aim_at_target: bool = rules.RulesConfig.aim_at_target
-    whole_degrees: bool = rules.RulesConfig.whole_degrees
-    flight_timeout: float = rules.RulesConfig.flight_timeout
-    contact_dv: float = rules.RulesConfig.contact_dv
-    continuing: tuple = rules.RulesConfig.continuing
-    goal: str = rules.RulesConfig.goal
-    hidden: tuple = policy_lib.PolicyConfig.hidden
-    activation: str = policy_lib.PolicyConfig.activation
-    biases: bool = policy_lib.PolicyConfig.biases
-    # "paper": the evolved network; "brax_ppo": Brax's PPO policy (scripts/ppo.py writes it
-    # into its champions' settings, policy.NETWORKS)
-    network: str = policy_lib.PolicyConfig.network
-    base_policy: str = policy_lib.PolicyConfig.base   # "interceptor": a residual policy
-    command: str = policy_lib.PolicyConfig.command   # "world_angle": the original's controller
-    output_scale: float = 0.0              # rad/s per unit of network output; 0: max_joint_rate
-    sigma: float = strategies_lib.ESConfig.sigma   # openes / cmaes / sep_cmaes
-    learning_rate: float = strategies_lib.ESConfig.learning_rate   # openes
     checkpoint_every: int = 25
+    physics: scene_lib.Physics = scene_lib.Physics()
+    rules: rules.RulesConfig = rules.RulesConfig()
+    policy: policy_lib.PolicySettings = policy_lib.PolicySettings()
+    strategy: strategies_lib.StrategyConfig = strategies_lib.StrategyConfig()
+    curriculum: curriculum_lib.CurriculumConfig = curriculum_lib.CurriculumConfig()
 
     def __post_init__(self):
-        # The run's own settings, and the links between the stages' settings, are checked
-        # here; every other setting is checked once, by its stage's config (built below).
+        # The run's own settings, and the links between the stages', are checked here; every
+        # other setting was checked by its stage's config when that was made.
         need = functools.partial(check_setting, self)
         for name in ("generations", "episode_steps", "episodes_per_agent", "checkpoint_every"):
             need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name,
                  "must be an integer >= 1")
         need(isinstance(self.threads, int) and self.threads >= 0, "threads", "must be an integer >= 0 (0: all cores)")
         need(self.backend in BACKENDS, "backend", f"choose one of {BACKENDS}")
-        need(self.strategy in strategies_lib.STRATEGIES, "strategy", f"choose one of {strategies_lib.STRATEGIES}")
-        need(self.strategy != "openes" or self.population % 2 == 0, "population",
-             "openes samples antithetic pairs: use an even population")
-        need(self.single_table in rules.TABLES, "single_table", f"choose one of {tuple(rules.TABLES)}")
-        need(self.output_scale >= 0, "output_scale", "must be >= 0 rad/s (0: the joint-rate limit)")
-        try:
-            rules_config = self.rules_config()
-            need(self.base_policy != "interceptor" or policy_lib.interceptor_can_read(rules_config),
-                 "base_policy", "the interceptor reads the predicted crossing: add --observation "
-                 "intercept (or sincos_intercept)")
-            self.physics(), self.curriculum_config(), self.policy_config(), self.strategy_config()
-        except UsageError:
-            raise
-        except ValueError as e:   # a stage's "name=value: why", named as the run's flag
-            name, _, rest = str(e).partition("=")
-            raise UsageError(f"--{STAGE_NAMES.get(name, name).replace('_', '-')}={rest}") from None
+        for stage, cls in STAGES.items():
+            if not isinstance(getattr(self, stage), cls):
+                raise UsageError(f"{stage}={getattr(self, stage)!r}: must be a {cls.__module__}.{cls.__name__}")
+        if self.curriculum.single_table not in rules.TABLES:
+            raise UsageError(f"--single-table={self.curriculum.single_table!r}: choose one of "
+                             f"{tuple(rules.TABLES)}")
+        if self.policy.base == "interceptor" and not policy_lib.interceptor_can_read(self.rules):
+            raise UsageError(f"--base-policy={self.policy.base!r}: the interceptor reads the "
+                             "predicted crossing: add --observation intercept (or sincos_intercept)")
+        with flags_named("policy"):
+            self.policy_config()
+        with flags_named("strategy"):
+            self.strategy_config()
 
-    # ------------------------------------------------------------------ derived settings
-    def physics(self) -> scene_lib.Physics:
-        return scene_lib.Physics(substeps=self.substeps, gravity=self.gravity,
-                                 max_joint_rate=self.max_joint_rate, drag=self.drag,
-                                 spin_kept=self.spin_kept, shapes=tuple(self.shapes))
-
-    def rules_config(self) -> rules.RulesConfig:
-        return rules.RulesConfig(obs_scaling=self.obs_scaling, observation=self.observation,
-                                 frame=self.frame,
-                                 count_per_step=self.count_per_step, cannon_side=self.cannon_side,
-                                 cannon_height=tuple(self.cannon_height),
-                                 aim_at_target=self.aim_at_target, whole_degrees=self.whole_degrees,
-                                 flight_timeout=self.flight_timeout, contact_dv=self.contact_dv,
-                                 continuing=tuple(self.continuing), goal=self.goal)
-
+    # ------------------------------------------------------------------ the links
     def policy_config(self) -> policy_lib.PolicyConfig:
-        rules_config = self.rules_config()
-        return policy_lib.PolicyConfig(hidden=tuple(self.hidden), activation=self.activation,
-                                       biases=self.biases,
-                                       output_scale=self.output_scale or self.max_joint_rate,
-                                       max_rate=self.max_joint_rate,
-                                       inputs=len(rules.observation_names(rules_config)),
-                                       base=self.base_policy,
-                                       base_rules=rules_config if self.base_policy != "none" else None,
-                                       command=self.command,
-                                       command_rules=rules_config if self.command != "rate" else None,
-                                       network=self.network)
+        """The policy's settings with the inputs of the rules' observation and the physics'
+        joint-rate limit."""
+        return policy_lib.PolicyConfig.of(self.policy, self.rules, self.physics.max_joint_rate)
 
     def strategy_config(self):
-        """The strategy's own settings: a GAConfig for the GA, an ESConfig for evosax's."""
-        if self.strategy == "ga":
-            return self.ga_config()
-        return strategies_lib.ESConfig(population=self.population, sigma=self.sigma,
-                                       learning_rate=self.learning_rate)
+        """The strategy's own config (a GAConfig for the GA, an ESConfig for evosax's), with the
+        curriculum's plateau window."""
+        return self.strategy.resolve(plateau_window=self.curriculum.window)
 
-    def ga_config(self) -> ga_lib.GAConfig:
-        return ga_lib.GAConfig(population=self.population, parents=self.parents,
-                               crossover=self.crossover, mutation=self.mutation,
-                               normalisation=self.normalisation,
-                               eta0=self.eta0, eta_decay=self.eta_decay, eta_floor=self.eta_floor,
-                               gamma0=self.gamma0, gamma_decay=self.gamma_decay,
-                               gamma_floor=self.gamma_floor, plateau_window=self.window)
+    # ------------------------------------------------------------------ by name
+    @classmethod
+    def of(cls, **settings) -> "RunConfig":
+        """RunConfig() with `settings`, by their dotted or short names."""
+        return cls().replace(**settings)
 
-    def curriculum_config(self) -> curriculum_lib.CurriculumConfig:
-        return curriculum_lib.CurriculumConfig(mode=self.curriculum, window=self.window,
-                                               schedule=tuple(self.schedule),
-                                               single_table=self.single_table)
+    def replace(self, **settings) -> "RunConfig":
+        """This config with `settings` changed, by their dotted ('physics.substeps') or short
+        ('substeps') names; UsageError names a bad one, as its flag."""
+        own, staged = {}, {}
+        for name, value in settings.items():
+            stage, dot, field = setting_name(name).partition(".")
+            if dot:
+                staged.setdefault(stage, {})[field] = value
+            else:
+                own[stage] = value
+        stages = {}
+        for stage, fields in staged.items():
+            with flags_named(stage):
+                stages[stage] = dataclasses.replace(getattr(self, stage), **fields)
+        return dataclasses.replace(self, **own, **stages)
 
+    def get(self, name: str):
+        """A setting's value by its dotted or short name."""
+        stage, dot, field = setting_name(name).partition(".")
+        return getattr(getattr(self, stage), field) if dot else getattr(self, stage)
+
+    def flat(self) -> dict:
+        """{dotted name: value} of every setting."""
+        return {name: self.get(name) for name in NAMES}
+
+    # ------------------------------------------------------------------ config.json
     def to_json(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
     @classmethod
     def from_json(cls, d: dict) -> "RunConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise UsageError(f"config.json has unknown settings {sorted(unknown)}")
+        """A config.json's settings: nested by stage, or flat by short names (the files written
+        before the settings were nested: settings they lack have their defaults, which is what
+        ran)."""
         d = dict(d)
-        # Runs from before the setting had the paper's inputs (the default is now "sincos").
-        # Settings added later are absent from older files: their defaults are what ran.
-        d.setdefault("observation", "paper")
-        for name in TUPLE_SETTINGS:
-            if name in d:
-                d[name] = tuple(d[name])
-        return cls(**d)
+        if not any(isinstance(d.get(stage), dict) for stage in STAGES):
+            # Runs from before the setting had the paper's inputs (the default is now "sincos").
+            d.setdefault("observation", "paper")
+            d = {setting_name(k) if _known(k) else k: v for k, v in d.items()}
+        else:
+            d = {**{k: v for k, v in d.items() if k not in STAGES},
+                 **{f"{stage}.{k}": v for stage in STAGES for k, v in d.get(stage, {}).items()}}
+        unknown = sorted(k for k in d if k not in NAMES)
+        if unknown:
+            raise UsageError(f"config.json has unknown settings {unknown}")
+        return cls.of(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
-# RunConfig's tuple settings (JSON has lists) and the type of their items (for --vary, --set).
-TUPLE_SETTINGS = {"schedule": int, "hidden": int, "shapes": str, "cannon_height": float,
-                  "continuing": str}
+RUN_SETTINGS = tuple(f.name for f in dataclasses.fields(RunConfig) if f.name not in STAGES)
+# Every setting's dotted name (the run's own: plain), and every short name's dotted one.
+NAMES = (*RUN_SETTINGS, *(f"{stage}.{f.name}" for stage, cls in STAGES.items()
+                          for f in dataclasses.fields(cls)))
+SHORT = {SHORT_NAMES.get(n, n.partition(".")[2] or n): n for n in NAMES}
+assert len(SHORT) == len(NAMES), "two stages' settings share a short name"
 
 
-# Every stage setting of a run by its dotted name, stage.setting (the stage's own name for it):
-# the RunConfig field it is. `--vary` and `--set` take these or the fields' own names.
-SECTIONS = {
-    "physics": {n: n for n in ("substeps", "gravity", "max_joint_rate", "drag", "spin_kept",
-                               "shapes")},
-    "rules": {n: n for n in ("obs_scaling", "observation", "frame", "count_per_step",
-                             "cannon_side", "cannon_height", "aim_at_target", "whole_degrees",
-                             "flight_timeout", "contact_dv", "continuing", "goal")},
-    "policy": {"hidden": "hidden", "activation": "activation", "biases": "biases",
-               "base": "base_policy", "output_scale": "output_scale", "command": "command",
-               "network": "network"},
-    "strategy": {"name": "strategy", **{n: n for n in (
-        "population", "parents", "crossover", "mutation", "normalisation", "eta0", "eta_decay", "eta_floor",
-        "gamma0", "gamma_decay", "gamma_floor", "sigma", "learning_rate")}},
-    "curriculum": {"mode": "curriculum", "schedule": "schedule", "single_table": "single_table",
-                   "window": "window"},
-}
+def _known(name: str) -> bool:
+    try:
+        setting_name(name)
+        return True
+    except UsageError:
+        return False
+
+
+def short_name(name: str) -> str:
+    """A setting's short name (its flag's, without the dashes) from its dotted one."""
+    return SHORT_NAMES.get(name, name.partition(".")[2] or name)
+
+
+@contextlib.contextmanager
+def flags_named(stage: str):
+    """Turns a stage config's ValueError "field=value: why" into the UsageError
+    "--flag=value: why" of the run's setting (a stage's PolicyConfig and GAConfig name some
+    links by their own names: max_rate, plateau_window)."""
+    try:
+        yield
+    except UsageError:
+        raise
+    except ValueError as e:
+        name, eq, rest = str(e).partition("=")
+        dotted = f"{stage}.{name}"
+        dotted = {"policy.max_rate": "physics.max_joint_rate",
+                  "strategy.plateau_window": "curriculum.window"}.get(dotted, dotted)
+        if eq and dotted in NAMES:
+            raise UsageError(f"--{short_name(dotted).replace('_', '-')}={rest}") from None
+        raise UsageError(f"{stage}: {e}") from None
 
 
 def setting_name(name: str) -> str:
-    """The RunConfig field of a setting's name: a field's own ('eta0', 'max-joint-rate') or a
-    dotted one ('strategy.eta0', 'curriculum.mode'). UsageError naming the valid ones."""
-    fields = {f.name for f in dataclasses.fields(RunConfig)}
-    stage, dot, rest = name.strip().replace("-", "_").partition(".")
-    if dot and rest in SECTIONS.get(stage, {}):
-        return SECTIONS[stage][rest]
-    if not dot and stage in fields:
-        return stage
-    dotted = [f"{st}.{n}" for st, names in SECTIONS.items() for n in names]
-    raise UsageError(f"{name!r} is not a setting: give one of {dotted} or a run setting "
-                     f"({sorted(fields - set().union(*[set(v.values()) for v in SECTIONS.values()]))})")
+    """The dotted name of a setting named by it ('strategy.eta0', 'curriculum.mode') or by its
+    short name ('eta0', 'max-joint-rate', 'curriculum'). UsageError naming the valid ones."""
+    key = name.strip().replace("-", "_")
+    if key in NAMES and (key in RUN_SETTINGS or "." in key):
+        return key
+    if key in SHORT:
+        return SHORT[key]
+    raise UsageError(f"{name!r} is not a setting: give one of {[n for n in NAMES if '.' in n]} "
+                     f"or a run setting ({list(RUN_SETTINGS)})")
 
 
-def parse_value(field: str, text: str):
-    """A setting's value from text, of the RunConfig field's type (tuples split on '/':
-    'schedule=300/300/100'). ValueError if it is not one."""
-    default = next(f.default for f in dataclasses.fields(RunConfig) if f.name == field)
+def default_of(name: str):
+    """A setting's default (RunConfig()'s)."""
+    return RunConfig().get(name)
+
+
+def parse_value(name: str, text: str):
+    """A setting's value from text, of the type of its default (tuples split on '/':
+    'schedule=300/300/100', items of the default's items' type). ValueError if it is not one."""
+    default = default_of(name)
     if isinstance(default, bool):
         if text.lower() not in ("true", "false", "1", "0"):
             raise ValueError(text)
         return text.lower() in ("true", "1")
     if isinstance(default, tuple):
-        return tuple(TUPLE_SETTINGS.get(field, int)(x) for x in text.split("/") if x)
+        item = type(default[0]) if default else str
+        return tuple(item(x) for x in text.split("/") if x)
+    if default is None:
+        raise ValueError(f"{name} cannot be given as text")
     return type(default)(text)
 
 
@@ -297,11 +281,7 @@ PRESETS = {
 
 # Settings that fix the model, the rules and the policy network: agents that differ in none of
 # them can fly in one batch (a sweep's champions on held-out flights).
-MODEL_SETTINGS = ("substeps", "gravity", "max_joint_rate", "drag", "spin_kept", "shapes",
-                  "obs_scaling", "observation", "frame", "count_per_step", "cannon_side",
-                  "cannon_height", "aim_at_target", "whole_degrees", "flight_timeout", "contact_dv",
-                  "continuing", "goal", "hidden", "activation", "biases", "network", "base_policy",
-                  "output_scale", "command")
+MODEL_SETTINGS = tuple(n for n in NAMES if n.partition(".")[0] in ("physics", "rules", "policy"))
 # And runs stepped together (a sweep) must share the backend and the shape of the batched call too.
 SHARED_SETTINGS = ("backend", "threads", *MODEL_SETTINGS, "episode_steps", "episodes_per_agent")
 
@@ -312,6 +292,6 @@ def first_difference(configs, settings=SHARED_SETTINGS):
     first = configs[0]
     for c in configs[1:]:
         for name in settings:
-            if getattr(c, name) != getattr(first, name):
-                return name, getattr(first, name), getattr(c, name)
+            if c.get(name) != first.get(name):
+                return name, first.get(name), c.get(name)
     return None

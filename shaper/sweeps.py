@@ -5,13 +5,12 @@ run; `--vary SETTING=V1,V2` and `--seeds N` make the runs (sweep_configs)."""
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import json
 import pathlib
 
 from shaper.rundir import atomic_write
-from shaper.settings import RunConfig, UsageError, first_difference, parse_value, setting_name
+from shaper.settings import RunConfig, UsageError, default_of, first_difference, parse_value, setting_name
 
 
 def check_shared(configs):
@@ -27,7 +26,7 @@ def check_shared(configs):
 def parse_vary(spec: str) -> tuple:
     """'curriculum=schedule,single' -> ('curriculum', ['schedule', 'single']), each value
     converted to the setting's type (tuples split on '/': 'schedule=300/300/100'). A setting
-    is named as a RunConfig field or by its dotted name ('strategy.eta0=0.05,0.5'); the name is
+    is named by its short name or its dotted one ('strategy.eta0=0.05,0.5'); the name is
     returned as given (it labels the runs)."""
     name, sep, values = spec.partition("=")
     name = name.strip()
@@ -45,7 +44,7 @@ def parse_vary(spec: str) -> tuple:
             return parse_value(field, text)
         except ValueError:
             raise UsageError(f"--vary={spec!r}: {text!r} is not a valid {name} "
-                             f"(like {getattr(RunConfig(), field)!r})") from None
+                             f"(like {default_of(field)!r})") from None
     return name, [convert(v.strip()) for v in values.split(",")]
 
 
@@ -61,10 +60,10 @@ def sweep_configs(base: RunConfig, seeds, vary=()) -> dict:
         for seed in seeds:
             settings = dict(zip(names, combo), seed=int(seed))
             changes = dict(zip(fields, combo), seed=int(seed))
-            if changes.get("curriculum") == "schedule" and "schedule" in changes:
-                changes.setdefault("generations", sum(changes["schedule"]))
+            if changes.get("curriculum.mode") == "schedule" and "curriculum.schedule" in changes:
+                changes.setdefault("generations", sum(changes["curriculum.schedule"]))
             try:
-                config = dataclasses.replace(base, **changes)
+                config = base.replace(**changes)
             except UsageError as e:
                 raise UsageError(f"run {settings}: {e}") from None
             label = "-".join(f"{k}={'/'.join(map(str, v)) if isinstance(v, tuple) else v}"

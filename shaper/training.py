@@ -51,23 +51,23 @@ class Trainer:
 
     def __init__(self, config: RunConfig, backend=None):
         self.config = config
-        self.scene = scene_lib.load(config.physics())
-        self.rules_config = config.rules_config()
+        self.scene = scene_lib.load(config.physics)
+        self.rules_config = config.rules
         self.policy_config = config.policy_config()
         self.policy = policy_lib.make_policy(self.policy_config)
         self.backend = backend or sim.make_backend(config.backend, self.scene, self.rules_config,
                                                    threads=config.threads or None)
         n_genes = self.policy_config.n_genes
-        self.strategy = strategies_lib.make_strategy(config.strategy, config.strategy_config(),
+        self.strategy = strategies_lib.make_strategy(config.strategy.name, config.strategy_config(),
                                                      n_genes)
-        self.curriculum_config = config.curriculum_config()
+        self.curriculum_config = config.curriculum
         self.table_names = curriculum_lib.tables(self.curriculum_config)
         self.tables = jnp.stack([jnp.asarray(rules.table_weights(t)) for t in self.table_names])
         self.key = jax.random.key(config.seed)
 
     def init(self) -> TrainState:
         k_init, k_strategy = jax.random.split(jax.random.fold_in(self.key, -1 % 2**31))
-        population = policy_lib.init_population(self.policy_config, k_init, self.config.population)
+        population = policy_lib.init_population(self.policy_config, k_init, self.config.strategy.population)
         return TrainState(strategy=self.strategy.init(k_strategy, population),
                           curriculum=curriculum_lib.init(self.curriculum_config),
                           generation=jnp.int32(0))
@@ -96,7 +96,7 @@ class Trainer:
     @property
     def steps_per_generation(self) -> int:
         c = self.config
-        return c.population * c.episodes_per_agent * c.episode_steps
+        return c.strategy.population * c.episodes_per_agent * c.episode_steps
 
 
 def make_generation(trainers, backend):
@@ -107,7 +107,7 @@ def make_generation(trainers, backend):
     elsewhere ask and tell are jitted around the backend's call."""
     trainers = list(trainers)
     policy, steps = trainers[0].policy, trainers[0].config.episode_steps
-    sizes = [t.config.population for t in trainers]
+    sizes = [t.config.strategy.population for t in trainers]
 
     def ask(states, k_asks, episode_keys):
         """Every run's population and episode keys, stacked for one call."""

@@ -188,4 +188,4 @@ def test_schedule_parsing_and_config_checks():
         CurriculumConfig(mode="weekly")
     with pytest.raises(ValueError, match="2 entries"):
         CurriculumConfig(mode="schedule", schedule=(300, 300))
-    assert CurriculumConfig().min_generations == 100  # defaults to the window
+    assert CurriculumConfig().least_generations == 100  # defaults to the window

@@ -136,7 +136,7 @@ def test_same_seed_same_numbers_and_same_flights_for_everyone(monkeypatch):
 
 def test_held_out_keys_are_not_training_keys():
     held = np.asarray(jax.random.key_data(evaluate.held_out_keys(0, 64)))
-    trainer = Trainer(RunConfig(population=4, parents=2, episodes_per_agent=8), backend=object())
+    trainer = Trainer(RunConfig.of(population=4, parents=2, episodes_per_agent=8), backend=object())
     for generation in range(20):
         _, keys = trainer.generation_keys(generation)
         train = np.asarray(jax.random.key_data(keys))

@@ -108,7 +108,7 @@ def test_mjx_generations_trace_once():
     # GPU host). It traced twice when the first states were placed unlike the call's outputs,
     # and again for the evosax strategies, whose fresh state holds weak-typed floats.
     from shaper import settings, training
-    trainers = [training.Trainer(settings.RunConfig(
+    trainers = [training.Trainer(settings.RunConfig.of(
         backend="mjx", population=4, parents=2, generations=3, episode_steps=8,
         episodes_per_agent=1, curriculum="single", single_table="contact", strategy=name,
         **settings.GENTLE_MUTATION)) for name in ("ga", "openes", "sep_cmaes")]
@@ -157,9 +157,9 @@ def test_original_rules_and_drag_agree_on_both():
     physics as a velocity change: both backends fly the same until the first contact, and
     their events, the continuing hits included, agree step by step while the arm is untouched."""
     from shaper import settings
-    original = settings.RunConfig(**settings.PRESETS["original"])
-    scn = scene.load(original.physics())
-    config = original.rules_config()
+    original = settings.RunConfig.of(**settings.PRESETS["original"])
+    scn = scene.load(original.physics)
+    config = original.rules
     keys = jax.random.split(jax.random.key(4), 3)   # the second flies twice to the floor first
     rc, tc = cpu.CpuBackend(scn, config).run(policy_lib.Still(), jnp.zeros((1, 1)), keys, STEPS,
                                              record=True)
@@ -177,6 +177,6 @@ def test_original_rules_and_drag_agree_on_both():
         assert diff < 1e-3, (ep, u, diff)
     assert fired >= 2
     # The drag acted, well beyond that agreement: without it the same flight goes elsewhere.
-    plain = scene.load(dataclasses.replace(original.physics(), drag=0.0, spin_kept=1.0))
+    plain = scene.load(dataclasses.replace(original.physics, drag=0.0, spin_kept=1.0))
     _, tp = cpu.CpuBackend(plain, config).run(policy_lib.Still(), jnp.zeros((1, 1)), keys, 45, record=True)
     assert np.abs(tp["qpos"][0, 0, 35:45] - tc["qpos"][0, 0, 35:45]).max() > 1e-2

@@ -70,11 +70,11 @@ def test_native_loop_gives_the_batch_loops_episodes_under_the_originals_rules():
     # --preset original: its drag (a velocity change the rules write back every step), hits
     # that go on, goal box sides, no time-out, the world-angle controller of random networks.
     from shaper import settings
-    original = settings.RunConfig(**settings.PRESETS["original"])
+    original = settings.RunConfig.of(**settings.PRESETS["original"])
     pc = original.policy_config()
     params = policy_lib.init_population(pc, jax.random.key(3), 3)
     keys = jax.random.split(jax.random.key(5), 2)
-    runs = both(scene.load(original.physics()), original.rules_config(),
+    runs = both(scene.load(original.physics), original.rules,
                 policy_lib.make_policy(pc), params, keys, 900)
     assert_same(runs["batch"], runs["native"])
     c = outcomes(runs["native"][0])

@@ -1,6 +1,7 @@
 """The policy's inputs: named layouts, the 'intercept' predictions, and the scripted interceptor."""
 
 import dataclasses
+import json
 import math
 
 import jax
@@ -85,21 +86,22 @@ def test_link_angles_read_back_from_the_inputs(scaling):
 
 
 def test_network_inputs_follow_the_observation():
-    config = settings.RunConfig(observation="intercept")
+    config = settings.RunConfig.of(observation="intercept")
     pc = config.policy_config()
     assert pc.inputs == len(rules.OBSERVATIONS["intercept"])
     assert pc.n_genes == pc.inputs * 100 + 100 * 3
-    assert settings.RunConfig(observation="paper").policy_config().n_genes == 3100
-    assert settings.RunConfig().observation == "sincos"          # new runs: 32 inputs
+    assert settings.RunConfig.of(observation="paper").policy_config().n_genes == 3100
+    assert settings.RunConfig().rules.observation == "sincos"          # new runs: 32 inputs
     assert settings.RunConfig().policy_config().n_genes == 32 * 100 + 300
     # A run's config.json keeps the inputs it trained with; one from before the setting had
     # the paper's.
-    old = settings.RunConfig(observation="paper").to_json()
-    assert settings.RunConfig.from_json(old).observation == "paper"
-    del old["observation"]
-    assert settings.RunConfig.from_json(old).observation == "paper"
+    paper = settings.RunConfig.of(observation="paper")
+    assert settings.RunConfig.from_json(paper.to_json()).rules.observation == "paper"
+    old = json.loads(json.dumps({settings.short_name(n): v for n, v in paper.flat().items()}))
+    del old["observation"]   # a flat config.json, as written then
+    assert settings.RunConfig.from_json(old).rules.observation == "paper"
     with pytest.raises(settings.UsageError, match="observation='radar'"):
-        settings.RunConfig(observation="radar")
+        settings.RunConfig.of(observation="radar")
 
 
 def test_interceptor_stands_in_the_way():
@@ -121,9 +123,9 @@ def test_interceptor_stands_in_the_way():
 
 
 def test_interceptor_flies_beside_the_champion():
-    rc = settings.RunConfig(observation="intercept")
+    rc = settings.RunConfig.of(observation="intercept")
     result = evaluate.evaluate(evaluate.EvalConfig(flights=40, episode_steps=1200, random_genomes=1), None,
-                               physics=rc.physics(), rules_config=rc.rules_config(),
+                               physics=rc.physics, rules_config=rc.rules,
                                policy_config=rc.policy_config())
     report = result.to_json()["policies"]
     assert set(report) == {"random", "still", "interceptor"}
@@ -142,19 +144,19 @@ def test_interceptor_turns_through_the_far_side():
 
 
 def test_residual_policy_adds_the_network_to_the_interceptor():
-    rc = settings.RunConfig(observation="intercept", base_policy="interceptor", output_scale=0.5)
+    rc = settings.RunConfig.of(observation="intercept", base_policy="interceptor", output_scale=0.5)
     pc = rc.policy_config()
     net = policy_lib.make_policy(pc)
-    icpt = policy_lib.Interceptor(rc.rules_config())
-    obs = jnp.asarray(list(observed(rc.rules_config(), view(pos=(-4.0, 1.0), vel=(8.0, -2.0),
+    icpt = policy_lib.Interceptor(rc.rules)
+    obs = jnp.asarray(list(observed(rc.rules, view(pos=(-4.0, 1.0), vel=(8.0, -2.0),
                                                                joints=(0.3, 0.1, 0.0))).values()))
     np.testing.assert_allclose(net(jnp.zeros(pc.n_genes), obs), icpt(None, obs), atol=1e-6)
     genome = policy_lib.init_population(pc, jax.random.key(0), 1)[0]
-    plain = policy_lib.make_policy(settings.RunConfig(observation="intercept", output_scale=0.5).policy_config())
+    plain = policy_lib.make_policy(settings.RunConfig.of(observation="intercept", output_scale=0.5).policy_config())
     expected = np.clip(np.asarray(plain(genome, obs)) + np.asarray(icpt(None, obs)), -4.0, 4.0)
     np.testing.assert_allclose(net(genome, obs), expected, atol=1e-5)
     with pytest.raises(settings.UsageError, match="base-policy='interceptor'.*observation intercept"):
-        settings.RunConfig(base_policy="interceptor")
+        settings.RunConfig.of(base_policy="interceptor")
 
 
 @pytest.mark.parametrize("scaling", ("program", "metric"))
@@ -246,4 +248,4 @@ def test_frame_is_checked():
     with pytest.raises(ValueError, match="frame='flipped'"):
         rules.RulesConfig(frame="flipped")
     with pytest.raises(settings.UsageError, match="frame='flipped'"):
-        settings.RunConfig(frame="flipped")
+        settings.RunConfig.of(frame="flipped")

@@ -15,9 +15,9 @@ from shaper.sim import cpu, episode
 
 from helpers import outcomes
 
-ORIGINAL = settings.RunConfig(**settings.PRESETS["original"])
-RULES = ORIGINAL.rules_config()
-PHYSICS = ORIGINAL.physics()
+ORIGINAL = settings.RunConfig.of(**settings.PRESETS["original"])
+RULES = ORIGINAL.rules
+PHYSICS = ORIGINAL.physics
 SCENE = scene.load(PHYSICS)              # the original's arrow alone, with its drag
 CONSTS = rules.make_consts(SCENE)
 ALL = rules.table_weights("all")         # the original program's scores, all at once
@@ -264,13 +264,13 @@ def test_controller_setting_is_checked():
     with pytest.raises(ValueError, match="command_rules"):
         policy_lib.PolicyConfig(command="world_angle")
     with pytest.raises(settings.UsageError, match="command"):
-        settings.RunConfig(command="world_angle", base_policy="interceptor", observation="intercept")
+        settings.RunConfig.of(command="world_angle", base_policy="interceptor", observation="intercept")
 
 
 # ------------------------------------------------------------------------- the GA's operators
 
 def test_single_point_crossover_is_the_originals_default_here():
-    assert ORIGINAL.ga_config().crossover == "single_point"
+    assert ORIGINAL.strategy_config().crossover == "single_point"
     a, b = jnp.zeros(50), jnp.ones(50)
     child = np.asarray(ga.single_point_crossover(jax.random.key(4), a, b))
     cut = int(np.argmax(child))
@@ -296,7 +296,7 @@ def test_upward_swap_mutation_nudges_only_the_swapped_genes_in_0_gamma():
 
 
 def test_the_originals_ga_breeds_clipped_children():
-    cfg = ORIGINAL.ga_config()
+    cfg = ORIGINAL.strategy_config()
     assert (cfg.mutation, cfg.normalisation) == ("swap_up", "clip")
     g = ga.GA(cfg, n_genes=64)
     state = g.init(jax.random.key(0), jnp.full((16, 64), 0.999))
@@ -316,13 +316,13 @@ def test_every_rule_is_a_checked_setting():
                        (dict(mutation="swap_down"), "mutation"),
                        (dict(cannon_side="top"), "cannon.side")):
         with pytest.raises(settings.UsageError, match=match):
-            settings.RunConfig(**bad)
+            settings.RunConfig.of(**bad)
 
 
 def test_defaults_are_todays_rules():
     c = settings.RunConfig()
-    assert c.rules_config() == rules.RulesConfig() and c.physics() == scene.Physics()
-    assert c.ga_config() == ga.GAConfig(crossover="uniform")
+    assert c.rules == rules.RulesConfig() and c.physics == scene.Physics()
+    assert c.strategy_config() == ga.GAConfig(crossover="uniform")
     assert c.policy_config().command == "rate"
 
 
@@ -333,16 +333,20 @@ def test_presets_still_load_old_config_files(tmp_path):
         old = json.loads(open(path).read())["run"]
         assert "continuing" not in old and "drag" not in old
         config = settings.RunConfig.from_json(old)
-        assert config.rules_config() == dataclasses.replace(
-            rules.RulesConfig(), observation=config.observation, obs_scaling=config.obs_scaling,
-            frame=config.frame, count_per_step=config.count_per_step)
-        assert config.physics().drag == 0.0 and config.policy_config().command == "rate"
-    paper = settings.RunConfig(**settings.PRESETS["paper"]).to_json()
+        assert config.rules == dataclasses.replace(
+            rules.RulesConfig(), observation=config.rules.observation,
+            obs_scaling=config.rules.obs_scaling, frame=config.rules.frame,
+            count_per_step=config.rules.count_per_step)
+        assert config.physics.drag == 0.0 and config.policy_config().command == "rate"
+    paper = settings.RunConfig.of(**settings.PRESETS["paper"])
+    # config.json by short names, as written before the settings were nested by stage
+    flat = json.loads(json.dumps({settings.short_name(n): v for n, v in paper.flat().items()}))
     for new in ("normalisation", "drag", "spin_kept", "shapes", "cannon_side", "cannon_height",
                 "aim_at_target", "whole_degrees", "flight_timeout", "contact_dv", "continuing",
                 "goal", "command"):
-        paper.pop(new)
-    assert settings.RunConfig.from_json(paper) == settings.RunConfig(**settings.PRESETS["paper"])
+        flat.pop(new)
+    assert settings.RunConfig.from_json(flat) == paper
+    assert settings.RunConfig.from_json(paper.to_json()) == paper
     # The original preset's own file round-trips, tuples included.
     assert settings.RunConfig.from_json(json.loads(json.dumps(ORIGINAL.to_json()))) == ORIGINAL
 

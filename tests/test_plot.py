@@ -21,11 +21,11 @@ def fake_run(path, seed, curriculum=True, generations=30, population=8):
     rng = np.random.default_rng(seed)
     path.mkdir(parents=True)
     if curriculum:
-        config = RunConfig(population=population, parents=2, generations=generations,
+        config = RunConfig.of(population=population, parents=2, generations=generations,
                            curriculum="schedule", schedule=(10, 10, 10), seed=seed)
         milestones = ["contact"] * 10 + ["safe_wall"] * 10 + ["goal_box"] * 10
     else:
-        config = RunConfig(population=population, parents=2, generations=generations,
+        config = RunConfig.of(population=population, parents=2, generations=generations,
                            curriculum="single", seed=seed)
         milestones = ["all"] * generations
     (path / "config.json").write_text(json.dumps(config.to_json()))
@@ -99,7 +99,7 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
 
 def test_plots_a_real_run(tmp_path):
     from shaper import training
-    config = RunConfig(population=4, parents=2, generations=3, episode_steps=120,
+    config = RunConfig.of(population=4, parents=2, generations=3, episode_steps=120,
                        curriculum="schedule", schedule=(1, 1, 1), backend="cpu")
     training.train(config, tmp_path / "run", progress=False)
     assert plot_script.main([str(tmp_path / "run"), "--out", str(tmp_path / "scores.png")]) == 0

@@ -69,7 +69,7 @@ def test_evolutions_inputs_reach_the_environment_and_the_replay():
     its champion replays with the same."""
     config = ppo.PPOConfig(**ppo.PRESETS["cpu"], observation="sincos_intercept", frame="cannon",
                            obs_scaling="metric")
-    for rules_config in (config.env_config().rules, config.policy_run_config().rules_config()):
+    for rules_config in (config.env_config().rules, config.policy_run_config().rules):
         assert (rules_config.observation, rules_config.frame, rules_config.obs_scaling) == \
             ("sincos_intercept", "cannon", "metric")
 
@@ -87,7 +87,7 @@ def test_ppo_smoke_run_evaluates_like_a_champion(tmp_path):
     for name in ("champion", "checkpoints/latest", "checkpoints/eval_001"):
         assert (out / f"{name}.json").exists() and (out / f"{name}.npz").exists()
     champion = load_champion(out)
-    assert champion.config.network == "brax_ppo"
+    assert champion.config.policy.network == "brax_ppo"
     assert champion.genome.shape == (champion.config.policy_config().n_genes,)
     # evaluate.py --checkpoint RUN as for an evolved champion (longer episodes, so that
     # flights complete; few of them).

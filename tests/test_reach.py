@@ -16,7 +16,7 @@ from shaper import policy as policy_lib
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
 import reach as reach_script  # noqa: E402
 
-DEFEND = settings.RunConfig(**settings.PRESETS["defend"])
+DEFEND = settings.RunConfig.of(**settings.PRESETS["defend"])
 
 
 def obs_at(rules_config, age_seconds):
@@ -27,7 +27,7 @@ def obs_at(rules_config, age_seconds):
 
 
 def test_program_flies_each_segment_then_holds_still():
-    rules_config = DEFEND.rules_config()
+    rules_config = DEFEND.rules
     program = policy_lib.Program(rules_config, segment_seconds=0.25, max_rate=4.0)
     rates = jnp.asarray([[1.0, -1.0, 0.5], [0.0, 0.25, -0.5]])
     for age, want in ((0.0, [4, -4, 2]), (0.2, [4, -4, 2]), (0.3, [0, 1, -2]), (0.6, [0, 0, 0])):
@@ -37,9 +37,9 @@ def test_program_flies_each_segment_then_holds_still():
 
 def test_program_needs_the_flight_age():
     with pytest.raises(ValueError, match="observation='sincos'.*flight_age"):
-        policy_lib.Program(dataclasses.replace(DEFEND.rules_config(), observation="sincos"))
+        policy_lib.Program(dataclasses.replace(DEFEND.rules, observation="sincos"))
     with pytest.raises(ValueError, match="segment_seconds=0"):
-        policy_lib.Program(DEFEND.rules_config(), segment_seconds=0)
+        policy_lib.Program(DEFEND.rules, segment_seconds=0)
 
 
 def test_summary_counts_a_flight_reachable_when_any_motion_gets_there():
@@ -69,7 +69,7 @@ def test_the_still_motion_ends_first_flights_as_the_evaluations_still_arm():
     """Motion 0 is the still arm: on the same held-out keys its first flights end as those of
     the evaluation's still arm (the same episodes, sides and physics)."""
     config = reach.ReachConfig(flights=4, programs=3, seconds=2.0, episodes_per_run=2)
-    physics, rules_config = DEFEND.physics(), DEFEND.rules_config()
+    physics, rules_config = DEFEND.physics, DEFEND.rules
     flown = reach.first_flight_ends(config, physics, rules_config, reach.programs(config))
     held_out = evaluate.evaluate(
         evaluate.EvalConfig(flights=3, episode_steps=config.steps, random_genomes=0,

@@ -17,7 +17,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
-    base = settings.RunConfig(population=4, parents=2, generations=2, episode_steps=60,
+    base = settings.RunConfig.of(population=4, parents=2, generations=2, episode_steps=60,
                          curriculum="single", window=2, backend="cpu")
     vary = [("crossover", ["uniform", "average"])]
     runs = sweeps.sweep_configs(base, range(2), vary)
@@ -84,7 +84,7 @@ def test_results_of_a_sweep(sweep, tmp_path):
 
 
 def test_results_refuse_an_unfinished_run(tmp_path):
-    config = settings.RunConfig(population=4, parents=2, generations=3, episode_steps=30,
+    config = settings.RunConfig.of(population=4, parents=2, generations=3, episode_steps=30,
                            curriculum="single", window=2, backend="cpu")
     training.train(config, tmp_path / "cut", progress=False, stop_after=1)
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(tmp_path / "cut")],

@@ -18,7 +18,7 @@ from run_helpers import (ROOT, SMALL, TINY, assert_same_final, evolve_script, fi
 
 
 def test_resume_equals_uninterrupted(tmp_path):
-    config = settings.RunConfig(**TINY)
+    config = settings.RunConfig.of(**TINY)
     training.train(config, tmp_path / "whole", progress=False)
     training.train(config, tmp_path / "cut", progress=False, stop_after=3)
     # A kill between the metrics row and the checkpoint: the row of generation 3 is there
@@ -59,7 +59,7 @@ def test_kill_9_then_resume(tmp_path):
 
 
 def test_bad_resume_and_out_leave_files_alone(tmp_path):
-    config = settings.RunConfig(**TINY)
+    config = settings.RunConfig.of(**TINY)
     training.train(config, tmp_path / "a", progress=False)
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "a").rglob("*")}
     result = evolve_script("--resume", str(tmp_path / "a"), "--population", "8")
@@ -80,7 +80,7 @@ def test_damaged_checkpoint_resumes_from_the_newest_intact(tmp_path, capsys):
     # A run cut after generation 3 (latest: 3, gen_00002 on disk) whose latest checkpoint is
     # then damaged: the resume starts from gen_00002, says so, redoes generation 3 and ends
     # as the untouched run does.
-    config = settings.RunConfig(**SMALL)
+    config = settings.RunConfig.of(**SMALL)
     training.train(config, tmp_path / "whole", progress=False)
     for name, damage, file in (("truncated", truncate, "latest.npz"),
                                ("garbled", garble, "latest.npz"),
@@ -104,7 +104,7 @@ def test_damaged_checkpoint_resumes_from_the_newest_intact(tmp_path, capsys):
 
 
 def test_one_writer_per_run_dir(tmp_path):
-    config = settings.RunConfig(**SMALL)
+    config = settings.RunConfig.of(**SMALL)
     out = tmp_path / "run"
     training.train(config, out, progress=False, stop_after=2)
     holder = rundir.RunLock(out)
@@ -139,8 +139,8 @@ def test_one_writer_per_run_dir(tmp_path):
 
 def test_resume_extends_a_finished_run(tmp_path):
     # A finished 4-generation run resumed to 6 is the 6-generation run of the same seed.
-    short = settings.RunConfig(**{**SMALL, "generations": 4})
-    longer = settings.RunConfig(**{**SMALL, "generations": 6})
+    short = settings.RunConfig.of(**{**SMALL, "generations": 4})
+    longer = settings.RunConfig.of(**{**SMALL, "generations": 6})
     training.train(short, tmp_path / "ext", progress=False)
     training.train(longer, tmp_path / "ext", resume=True, progress=False)
     training.train(longer, tmp_path / "fresh", progress=False)
@@ -153,15 +153,15 @@ def test_resume_extends_a_finished_run(tmp_path):
     # Shortening, or any other setting, is refused by name.
     for bad, named in (({"generations": 5}, "generations=5"), ({"generations": 8, "seed": 1}, "seed=0")):
         with pytest.raises(settings.UsageError, match=named):
-            training.train(settings.RunConfig(**{**SMALL, **bad}), tmp_path / "ext", resume=True, progress=False)
+            training.train(settings.RunConfig.of(**{**SMALL, **bad}), tmp_path / "ext", resume=True, progress=False)
     # In schedule mode the last milestone grows: 2,1,1 extended by 2 is the run of 2,1,3.
     sched = dict(SMALL, curriculum="schedule", schedule=(2, 1, 1), generations=4)
-    training.train(settings.RunConfig(**sched), tmp_path / "sched", progress=False)
+    training.train(settings.RunConfig.of(**sched), tmp_path / "sched", progress=False)
     result = evolve_script("--resume", str(tmp_path / "sched"), "--generations", "6", "--no-progress")
     assert result.returncode == 0, result.stderr
     stored = json.loads((tmp_path / "sched" / "config.json").read_text())
-    assert (stored["generations"], stored["schedule"]) == (6, [2, 1, 3])
-    training.train(settings.RunConfig(**{**sched, "schedule": (2, 1, 3), "generations": 6}),
+    assert (stored["generations"], stored["curriculum"]["schedule"]) == (6, [2, 1, 3])
+    training.train(settings.RunConfig.of(**{**sched, "schedule": (2, 1, 3), "generations": 6}),
               tmp_path / "sched-fresh", progress=False)
     assert rows(tmp_path / "sched") == rows(tmp_path / "sched-fresh")
     assert_same_final(tmp_path / "sched", tmp_path / "sched-fresh")
@@ -169,7 +169,7 @@ def test_resume_extends_a_finished_run(tmp_path):
 
 def test_checkpoints_keep_the_generations_best_agents(tmp_path):
     # Not the whole population: its best CHECKPOINT_AGENTS, best first; the champion is the first.
-    config = settings.RunConfig(**{**TINY, "population": rundir.CHECKPOINT_AGENTS + 4, "parents": 4,
+    config = settings.RunConfig.of(**{**TINY, "population": rundir.CHECKPOINT_AGENTS + 4, "parents": 4,
                               "generations": 2, "curriculum": "single", "strategy": "openes"})
     training.train(config, tmp_path, progress=False)
     kept = final(tmp_path)
@@ -179,7 +179,7 @@ def test_checkpoints_keep_the_generations_best_agents(tmp_path):
     # An evolution strategy's mean replays too; a GA has none, and says so.
     mean = rundir.load_champion(tmp_path, genome="mean")
     np.testing.assert_array_equal(mean.genome, kept[rundir.ES_MEAN])
-    ga = settings.RunConfig(**{**TINY, "generations": 1, "curriculum": "single"})
+    ga = settings.RunConfig.of(**{**TINY, "generations": 1, "curriculum": "single"})
     training.train(ga, tmp_path / "ga", progress=False)
     with pytest.raises(settings.UsageError, match="keeps no distribution mean"):
         rundir.load_champion(tmp_path / "ga", genome="mean")

@@ -6,14 +6,14 @@ import re
 import numpy as np
 import pytest
 
-from shaper import rules, rundir, settings, sweeps, training
+from shaper import rules, rundir, scene, settings, sweeps, training
 
 from helpers import lowerings
 from run_helpers import TINY, evolve_module, evolve_script, final, rows
 
 
 def test_same_seed_same_run(tmp_path):
-    config = settings.RunConfig(**TINY)
+    config = settings.RunConfig.of(**TINY)
     drawn = []
     training.train(config, tmp_path / "a", progress=False, refresh_plot=drawn.append)
     training.train(config, tmp_path / "b", progress=False)
@@ -21,13 +21,13 @@ def test_same_seed_same_run(tmp_path):
     a, b = final(tmp_path / "a"), final(tmp_path / "b")
     np.testing.assert_array_equal(a["population"], b["population"])
     champion = json.loads((tmp_path / "a" / "champion.json").read_text())
-    assert champion["generation"] == 4 and champion["run"]["population"] == 6
+    assert champion["generation"] == 4 and champion["run"]["strategy"]["population"] == 6
     # A milestone switch saved the whole population.
     assert (tmp_path / "a" / "checkpoints" / "switch_00002.npz").exists()
     # The plot is refreshed after the checkpointed generations: 2 (a checkpoint and a switch),
     # 3 (a switch) and 4 (the last).
     assert drawn == [tmp_path / "a"] * 3
-    other = settings.RunConfig(**{**TINY, "seed": 1})
+    other = settings.RunConfig.of(**{**TINY, "seed": 1})
     training.train(other, tmp_path / "c", progress=False)
     assert not np.array_equal(final(tmp_path / "c")["population"], a["population"])
 
@@ -37,7 +37,7 @@ def test_every_checkpoint_names_its_best_agent(tmp_path, strategy):
     # evaluate.py --checkpoint replays a checkpoint's best agent, also of a run cut short; an
     # evosax strategy keeps only its distribution, so the checkpoint saves the generation's
     # population and scores beside it. The last checkpoint's best is the run's champion.
-    config = settings.RunConfig(**{**TINY, "strategy": strategy, "curriculum": "single"})
+    config = settings.RunConfig.of(**{**TINY, "strategy": strategy, "curriculum": "single"})
     training.train(config, tmp_path, progress=False)
     champion = rundir.load_champion(tmp_path)
     latest = rundir.load_champion(tmp_path / "checkpoints" / "latest.json")
@@ -84,7 +84,7 @@ def test_learns_under_the_contact_table(tmp_path):
     # cleared it for seeds 1 and 2 but not 0, so that claim is not made here.)
     import jax
     from shaper import policy as policy_lib
-    config = settings.RunConfig(population=16, generations=20, episode_steps=600,
+    config = settings.RunConfig.of(population=16, generations=20, episode_steps=600,
                                 episodes_per_agent=2, curriculum="single", single_table="contact",
                                 strategy="openes", sigma=0.1, learning_rate=0.05,
                                 observation="sincos_intercept", frame="cannon",
@@ -104,8 +104,8 @@ def test_learns_under_the_contact_table(tmp_path):
 def test_runs_stepped_together_equal_runs_alone(tmp_path):
     # Two runs of different seeds, populations and curricula in one batched call: each one's
     # generations are exactly those it has alone, and a cut sweep resumes to the same end.
-    a = settings.RunConfig(**TINY)
-    b = settings.RunConfig(**{**TINY, "seed": 1, "population": 4, "curriculum": "single"})
+    a = settings.RunConfig.of(**TINY)
+    b = settings.RunConfig.of(**{**TINY, "seed": 1, "population": 4, "curriculum": "single"})
     training.train_many([a, b], [tmp_path / "sa", tmp_path / "sb"], progress=False)
     training.train(a, tmp_path / "a", progress=False)
     training.train(b, tmp_path / "b", progress=False)
@@ -121,9 +121,9 @@ def test_runs_stepped_together_equal_runs_alone(tmp_path):
 
 
 def test_runs_that_cannot_share_a_call_are_refused(tmp_path):
-    a = settings.RunConfig(**TINY)
+    a = settings.RunConfig.of(**TINY)
     with pytest.raises(settings.UsageError, match="episode-steps"):
-        training.train_many([a, settings.RunConfig(**{**TINY, "episode_steps": 60})],
+        training.train_many([a, settings.RunConfig.of(**{**TINY, "episode_steps": 60})],
                        [tmp_path / "a", tmp_path / "b"], progress=False)
     assert not (tmp_path / "a").exists()
 
@@ -138,7 +138,7 @@ def test_sweep_cli_names_runs_and_resumes(tmp_path):
     assert names == ["crossover=uniform-seed=0", "crossover=uniform-seed=1",
                      "crossover=average-seed=0", "crossover=average-seed=1"]
     assert all((out / n / "champion.json").exists() for n in names)
-    assert json.loads((out / names[3] / "config.json").read_text())["crossover"] == "average"
+    assert json.loads((out / names[3] / "config.json").read_text())["strategy"]["crossover"] == "average"
     result = evolve_script("--resume", str(out), "--no-progress")   # all done: nothing to redo
     assert result.returncode == 0, result.stderr
     for bad, named in ((["--vary", "crossover=twopoint"], "crossover='twopoint'"),
@@ -154,7 +154,7 @@ def test_cpu_generations_compile_once():
     # generation 2 compiled all four again when the first generation's states were not
     # committed to a device and its outputs were.
     for name in ("ga", "openes"):
-        trainer = training.Trainer(settings.RunConfig(
+        trainer = training.Trainer(settings.RunConfig.of(
             backend="cpu", population=4, parents=2, generations=3, episode_steps=8,
             episodes_per_agent=1, curriculum="single", single_table="contact", strategy=name,
             **settings.GENTLE_MUTATION))
@@ -208,21 +208,50 @@ def test_summary_names_the_target_share_and_the_champions_held_out_flights(tmp_p
     assert lo <= share <= hi and int(held.group(4)) >= 1
 
 
+def test_settings_nest_the_stages_own_and_resolve_their_links_once():
+    # A run's settings hold each stage's own config, with that stage's defaults and checks;
+    # the links between stages are resolved from them, not copied.
+    config = settings.RunConfig.of(substeps=4, **{"curriculum.window": 7, "strategy.population": 8,
+                                                   "rules.observation": "intercept"})
+    assert config.physics == scene.Physics(substeps=4)
+    assert config.strategy_config().plateau_window == 7 == config.curriculum.least_generations
+    assert config.replace(window=9).curriculum.least_generations == 9   # follows the window
+    assert config.policy_config().inputs == len(rules.OBSERVATIONS["intercept"])
+    assert config.policy_config().rate_scale == config.physics.max_joint_rate
+    assert config.get("population") == config.get("strategy.population") == 8
+    for stage, cls in settings.STAGES.items():
+        assert getattr(settings.RunConfig(), stage) == cls()
+    # config.json nests the stages; the flat files of earlier runs still load.
+    saved = config.to_json()
+    assert saved["physics"]["substeps"] == 4 and "substeps" not in saved
+    assert settings.RunConfig.from_json(saved) == config
+    flat = {settings.short_name(n): v for n, v in config.flat().items()}
+    assert settings.RunConfig.from_json(json.loads(json.dumps(flat))) == config
+    with pytest.raises(settings.UsageError, match=r"unknown settings \['bogus'\]"):
+        settings.RunConfig.from_json({**saved, "bogus": 1})
+    # A stage's own check names the run's flag.
+    with pytest.raises(settings.UsageError, match=r"^--parents=8: must be an integer with"):
+        config.replace(parents=8)
+    with pytest.raises(settings.UsageError, match=r"^--window=0: must be an integer >= 1"):
+        config.replace(**{"curriculum.window": 0})
+
+
 def test_settings_by_dotted_name_and_help_shows_the_defaults_used():
     assert sweeps.parse_vary("strategy.eta0=0.05,0.5") == ("strategy.eta0", [0.05, 0.5])
-    assert settings.setting_name("curriculum.mode") == "curriculum"
-    assert settings.setting_name("rules.goal") == "goal" and settings.setting_name("policy.command") == "command"
+    assert settings.setting_name("curriculum") == "curriculum.mode"
+    assert settings.setting_name("goal") == "rules.goal" and settings.setting_name("base-policy") == "policy.base"
     assert settings.setting_name("max-joint-rate") == settings.setting_name("physics.max_joint_rate")
-    runs = sweeps.sweep_configs(settings.RunConfig(**TINY), [0], [sweeps.parse_vary("strategy.eta0=0.05,0.5")])
-    assert {name: c.eta0 for name, c in runs.items()} == {"strategy.eta0=0.05-seed=0": 0.05,
+    runs = sweeps.sweep_configs(settings.RunConfig.of(**TINY), [0], [sweeps.parse_vary("strategy.eta0=0.05,0.5")])
+    assert {name: c.strategy.eta0 for name, c in runs.items()} == {"strategy.eta0=0.05-seed=0": 0.05,
                                                           "strategy.eta0=0.5-seed=0": 0.5}
     with pytest.raises(settings.UsageError, match="twice"):
-        sweeps.sweep_configs(settings.RunConfig(**TINY), [0], [sweeps.parse_vary("eta0=0.1"),
+        sweeps.sweep_configs(settings.RunConfig.of(**TINY), [0], [sweeps.parse_vary("eta0=0.1"),
                                                                sweeps.parse_vary("strategy.eta0=0.2")])
     evolve = evolve_module()
     _, config = evolve.build_config(evolve.parse_args(
         ["--preset", "paper", "--set", "strategy.mutation=swap", "--set", "rules.count_per_step=true"]))
-    assert config.mutation == "swap" and config.count_per_step and config.population == 16
+    assert config.strategy.mutation == "swap" and config.rules.count_per_step
+    assert config.strategy.population == 16
     shown = evolve_script("--help").stdout
     assert "(default: presets paper 16, cpu 32, gpu 512, defend 64, original 16)" in " ".join(shown.split())
     assert "None" not in shown
@@ -235,9 +264,9 @@ def test_bare_run_picks_the_preset_of_its_backend(monkeypatch):
     evolve = evolve_module()
     monkeypatch.setattr(sim, "gpu_available", lambda: False)
     preset, config = evolve.build_config(evolve.parse_args([]))
-    assert preset == "defend" and config == settings.RunConfig(**settings.PRESETS["defend"])
+    assert preset == "defend" and config == settings.RunConfig.of(**settings.PRESETS["defend"])
     assert evolve.build_config(evolve.parse_args(["--backend", "mjx"]))[0] == "defend"
     monkeypatch.setattr(sim, "gpu_available", lambda: True)
     preset, config = evolve.build_config(evolve.parse_args([]))
-    assert preset == "gpu" and config.population == 512
+    assert preset == "gpu" and config.strategy.population == 512
     assert evolve.build_config(evolve.parse_args(["--backend", "cpu"]))[0] == "defend"

@@ -152,10 +152,8 @@ class CurriculumConfig:
             raise ValueError(f"window={self.window!r}: must be an integer >= 1")
         if not self.gain >= 0:
             raise ValueError(f"gain={self.gain!r}: must be >= 0")
-        min_gens = self.window if self.min_generations is None else self.min_generations
-        if int(min_gens) < 0:
+        if self.least_generations < 0:
             raise ValueError(f"min_generations={self.min_generations!r}: must be >= 0")
-        object.__setattr__(self, "min_generations", int(min_gens))
         schedule = self.schedule
         if isinstance(schedule, str):
             schedule = parse_schedule(schedule)
@@ -170,6 +168,12 @@ class CurriculumConfig:
         object.__setattr__(self, "schedule", schedule)
         if self.mode == "single" and not (isinstance(self.single_table, str) and self.single_table):
             raise ValueError(f"single_table={self.single_table!r}: must be a table name")
+
+    @property
+    def least_generations(self) -> int:
+        """min_generations, or the window where it is None (kept None, so that a changed
+        window moves it too)."""
+        return int(self.window if self.min_generations is None else self.min_generations)
 
 
 @pytree.dataclass
@@ -227,7 +231,7 @@ def update(
         switched = can_advance & (generations >= quota)
     else:  # plateau
         flat = plateaued(history, count, config.window, config.gain)
-        switched = can_advance & flat & (generations >= config.min_generations)
+        switched = can_advance & flat & (generations >= config.least_generations)
 
     state = CurriculumState(
         milestone=state.milestone + switched.astype(jnp.int32),

@@ -97,6 +97,50 @@ class ESConfig:
             raise ValueError(f"learning_rate={self.learning_rate!r}: must be > 0")
 
 
+@dataclasses.dataclass(frozen=True)
+class StrategyConfig:
+    """The strategy stage's settings, as a run declares them (RunConfig.strategy): which
+    strategy (`name`) and the tunables of each; the chosen one's are checked by its own config,
+    which `resolve` builds (GAConfig for the GA, ESConfig for evosax's). Defaults: the paper's
+    GA at its size."""
+
+    name: str = "ga"
+    population: int = GAConfig.population
+    parents: int = GAConfig.parents                 # the GA's
+    crossover: str = GAConfig.crossover
+    mutation: str = GAConfig.mutation
+    normalisation: str = GAConfig.normalisation
+    eta0: float = GAConfig.eta0
+    eta_decay: float = GAConfig.eta_decay
+    eta_floor: float = GAConfig.eta_floor
+    gamma0: float = GAConfig.gamma0
+    gamma_decay: float = GAConfig.gamma_decay
+    gamma_floor: float = GAConfig.gamma_floor
+    sigma: float = ESConfig.sigma                   # evosax's
+    learning_rate: float = ESConfig.learning_rate
+
+    def __post_init__(self):
+        if self.name not in STRATEGIES:
+            raise ValueError(f"name={self.name!r}: choose one of {STRATEGIES}")
+        if self.name == "openes" and isinstance(self.population, int) and self.population % 2:
+            raise ValueError(f"population={self.population!r}: openes samples antithetic pairs: "
+                             "use an even population")
+        self.resolve()
+
+    def resolve(self, plateau_window: int = GAConfig.plateau_window):
+        """The chosen strategy's config (make_strategy's), with the GA's plateau window (the
+        curriculum's, which RunConfig links)."""
+        if self.name == "ga":
+            return GAConfig(population=self.population, parents=self.parents,
+                            crossover=self.crossover, mutation=self.mutation,
+                            normalisation=self.normalisation, eta0=self.eta0,
+                            eta_decay=self.eta_decay, eta_floor=self.eta_floor,
+                            gamma0=self.gamma0, gamma_decay=self.gamma_decay,
+                            gamma_floor=self.gamma_floor, plateau_window=plateau_window)
+        return ESConfig(population=self.population, sigma=self.sigma,
+                        learning_rate=self.learning_rate)
+
+
 @pytree.dataclass
 class ESState:
     """An evosax state plus the key its next tell uses (our tell takes no key)."""
