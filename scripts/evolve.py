@@ -33,8 +33,8 @@ def default_used(name: str) -> str | None:
         return None
     show = lambda v: (",".join if dotted == "curriculum.schedule" else "/".join)(map(str, v)) \
         if isinstance(v, tuple) else str(v)
-    values = {preset: show(settings.RunConfig.of(**given).get(dotted))
-              for preset, given in settings.PRESETS.items()}
+    values = {preset: show(settings.preset_config(preset).get(dotted))
+              for preset in settings.PRESETS}
     if len(set(values.values())) == 1:
         return next(iter(values.values()))
     return "presets " + ", ".join(f"{preset} {v}" for preset, v in values.items())
@@ -158,8 +158,7 @@ def build_config(args):
     preset = args.preset or default_preset(backend)
     if preset not in settings.PRESETS:
         raise settings.UsageError(f"--preset={preset!r}: choose one of {tuple(settings.PRESETS)}")
-    preset_settings = {settings.setting_name(k): v for k, v in settings.PRESETS[preset].items()}
-    return preset, settings.RunConfig.of(**{**preset_settings, **given})
+    return preset, settings.preset_config(preset).replace(**given)
 
 
 def default_preset(backend: str) -> str:

@@ -142,7 +142,7 @@ class RunConfig:
         if not any(isinstance(d.get(stage), dict) for stage in STAGES):
             # Runs from before the setting had the paper's inputs (the default is now "sincos").
             d.setdefault("observation", "paper")
-            d = {setting_name(k) if _known(k) else k: v for k, v in d.items()}
+            d = {SHORT.get(k, k): v for k, v in d.items()}
         else:
             d = {**{k: v for k, v in d.items() if k not in STAGES},
                  **{f"{stage}.{k}": v for stage in STAGES for k, v in d.get(stage, {}).items()}}
@@ -152,25 +152,17 @@ class RunConfig:
         return cls.of(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
+def short_name(name: str) -> str:
+    """A setting's short name (its flag's, without the dashes) from its dotted one."""
+    return SHORT_NAMES.get(name, name.partition(".")[2] or name)
+
+
 RUN_SETTINGS = tuple(f.name for f in dataclasses.fields(RunConfig) if f.name not in STAGES)
 # Every setting's dotted name (the run's own: plain), and every short name's dotted one.
 NAMES = (*RUN_SETTINGS, *(f"{stage}.{f.name}" for stage, cls in STAGES.items()
                           for f in dataclasses.fields(cls)))
-SHORT = {SHORT_NAMES.get(n, n.partition(".")[2] or n): n for n in NAMES}
+SHORT = {short_name(n): n for n in NAMES}
 assert len(SHORT) == len(NAMES), "two stages' settings share a short name"
-
-
-def _known(name: str) -> bool:
-    try:
-        setting_name(name)
-        return True
-    except UsageError:
-        return False
-
-
-def short_name(name: str) -> str:
-    """A setting's short name (its flag's, without the dashes) from its dotted one."""
-    return SHORT_NAMES.get(name, name.partition(".")[2] or name)
 
 
 @contextlib.contextmanager
@@ -196,7 +188,7 @@ def setting_name(name: str) -> str:
     """The dotted name of a setting named by it ('strategy.eta0', 'curriculum.mode') or by its
     short name ('eta0', 'max-joint-rate', 'curriculum'). UsageError naming the valid ones."""
     key = name.strip().replace("-", "_")
-    if key in NAMES and (key in RUN_SETTINGS or "." in key):
+    if key in NAMES:
         return key
     if key in SHORT:
         return SHORT[key]
@@ -277,6 +269,12 @@ PRESETS = {
                      flight_timeout=0.0, drag=0.02, spin_kept=0.5, command="world_angle",
                      crossover="single_point", mutation="swap_up", normalisation="clip"),
 }
+
+
+@functools.cache
+def preset_config(name: str) -> RunConfig:
+    """A preset's RunConfig (made once)."""
+    return RunConfig.of(**PRESETS[name])
 
 
 # Settings that fix the model, the rules and the policy network: agents that differ in none of
