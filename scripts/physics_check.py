@@ -21,14 +21,24 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 
+PHYSICS_FLAGS = ("substeps", "solver_iterations", "ls_iterations", "joint_gain")
+
+
 def main(argv=None) -> int:
+    from shaper import scene as scene_lib
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
     p.add_argument("--agents", type=int, default=32, help="random networks")
     p.add_argument("--episodes", type=int, default=2, help="episodes per agent")
     p.add_argument("--steps", type=int, default=1200, help="control steps per episode")
-    p.add_argument("--substeps", type=int, default=None, help="physics steps per control step")
+    # The physics settings the energy of arm contacts depends on (README, "Physics you can
+    # trust"); each defaults to the model's (shaper.scene.Physics).
+    for name, kind, what in zip(PHYSICS_FLAGS, (int, int, int, float), (
+            "physics steps per control step", "Newton iterations", "Newton line-search iterations",
+            "scale of the velocity servos' kv")):
+        p.add_argument("--" + name.replace("_", "-"), type=kind,
+                       default=getattr(scene_lib.Physics(), name), help=what)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args(argv)
@@ -39,7 +49,10 @@ def main(argv=None) -> int:
     import numpy as np
     from shaper import checks, evaluate, rules, scene
     from shaper import policy as policy_lib
-    physics = scene.Physics() if args.substeps is None else scene.Physics(substeps=args.substeps)
+    try:
+        physics = scene.Physics(**{name: getattr(args, name) for name in PHYSICS_FLAGS})
+    except ValueError as e:
+        p.error(str(e))
     config = policy_lib.PolicyConfig(inputs=len(rules.observation_names(rules.RulesConfig())))
     backend = evaluate.cached_backend(args.backend, physics, rules.RulesConfig())
     genomes = jax.numpy.asarray(evaluate.random_genomes(config, args.seed, args.agents))
@@ -53,7 +66,8 @@ def main(argv=None) -> int:
                           "over_1_with_1ms_slack": int((slack[rows] > 1).sum()),
                           "largest_ratio_with_1ms_slack": float(slack[rows].max(initial=0.0))}
     worst = int(np.argmax(ratio)) if ratio.size else None
-    report = {"backend": args.backend, "substeps": physics.substeps, "agents": args.agents,
+    report = {"backend": args.backend, **{name: getattr(physics, name) for name in PHYSICS_FLAGS},
+              "agents": args.agents,
               "episodes": args.episodes, "steps": args.steps, "contacts": int(ratio.size),
               "largest_ratio": float(ratio.max(initial=0.0)),
               "over_1": int((ratio > 1).sum()), "over_1_with_1ms_slack": int((slack > 1).sum()),

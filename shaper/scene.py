@@ -83,6 +83,11 @@ class Physics:
         if not 0 < self.max_joint_rate <= MAX_JOINT_RATE:
             raise ValueError(f"max_joint_rate={self.max_joint_rate!r}: must be in (0, {MAX_JOINT_RATE:g}] "
                              "rad/s (faster arms break the physics)")
+        if not self.joint_gain > 0:
+            raise ValueError(f"joint_gain={self.joint_gain!r}: must be > 0 (1: the model's kv)")
+        for name in ("solver_iterations", "ls_iterations"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r}: must be an integer >= 1")
         if not self.gravity >= 0:
             raise ValueError(f"gravity={self.gravity!r}: give the magnitude, >= 0 m/s^2")
         if not self.drag >= 0:

@@ -304,6 +304,25 @@ def test_contact_speeds_flag_a_polygon_leaving_faster_than_the_bound():
     assert spinning.ratio()[0] < 1
 
 
+def test_physics_check_script_takes_the_physics_and_names_bad_values(tmp_path, capsys):
+    import json
+    import pathlib
+    import sys
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
+    import physics_check
+    out = tmp_path / "check.json"
+    assert physics_check.main(["--agents", "2", "--episodes", "1", "--steps", "120",
+                               "--ls-iterations", "6", "--joint-gain", "0.5",
+                               "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert (report["ls_iterations"], report["joint_gain"], report["substeps"]) == (6, 0.5, 2)
+    assert report["escapes"] == 0 and report["contacts"] >= 0
+    with pytest.raises(SystemExit):
+        physics_check.main(["--joint-gain", "0", "--json", str(tmp_path / "bad.json")])
+    assert "joint_gain=0.0" in capsys.readouterr().err
+    assert not (tmp_path / "bad.json").exists()
+
+
 def test_score_is_the_counts_points_or_the_nan_score():
     counts = np.zeros((2, 3, len(rules.EVENTS)), np.int32)
     counts[..., rules.EVENTS.index("arm_contact")] = 4

@@ -142,9 +142,14 @@ def test_physics_options():
     assert one.model.nsensor == len(scene.OBJECTS) and one.shapes == ("square",)
     assert one.model.geom_dataid[one.ids.polygon_geom] == one.model.mesh("square").id
     assert np.all(scene.load(scene.Physics(max_joint_rate=1.2)).model.actuator_ctrlrange == [-1.2, 1.2])
+    tuned = scene.load(scene.Physics(solver_iterations=8, ls_iterations=6, joint_gain=0.5)).model
+    assert (tuned.opt.iterations, tuned.opt.ls_iterations) == (8, 6)
+    np.testing.assert_allclose(tuned.actuator_gainprm[:, 0], 0.5 * scene.load().model.actuator_gainprm[:, 0])
 
 
-@pytest.mark.parametrize("bad", [dict(substeps=0), dict(max_joint_rate=0.0), dict(gravity=-1.0)])
+@pytest.mark.parametrize("bad", [dict(substeps=0), dict(max_joint_rate=0.0), dict(gravity=-1.0),
+                                 dict(joint_gain=0.0), dict(solver_iterations=0),
+                                 dict(ls_iterations=0)])
 def test_bad_physics_named(bad):
     (name, value), = bad.items()
     with pytest.raises(ValueError, match=name):
