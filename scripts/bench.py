@@ -58,7 +58,12 @@ SCORE_TABLE = "all"
 # mjx.step left out (what the rules, the policy and relaunches cost alone). (A still arm's
 # episodes are no measure of the physics: what no agent changes, vmap computes once.)
 MJX_KINDS = ("bare", "bare_picked", "episode", "episode_one_shape", "episode_no_physics")
-MJX_VARIANTS = ("as_is", "box_walls", "box_goal", "newton8", "pairs2", "no_contacts")
+# Variants of the physics settings alone (shaper.scene.Physics fields over the scene's):
+# Newton 8/8, and the energy fix of README "Physics you can trust" at 6/6 and 8/8.
+PHYSICS_VARIANTS = {"newton8": dict(solver_iterations=8, ls_iterations=8),
+                    "energy_fix": dict(solver_iterations=6, ls_iterations=6, joint_gain=0.5),
+                    "energy_fix8": dict(solver_iterations=8, ls_iterations=8, joint_gain=0.5)}
+MJX_VARIANTS = ("as_is", "box_walls", "box_goal", *PHYSICS_VARIANTS, "pairs2", "no_contacts")
 # The paper's inputs (28-100-3), as BENCHMARKS.md measured them, whatever new runs default to.
 BENCH_OBSERVATION = "paper"
 
@@ -493,7 +498,7 @@ def variant_model(scene, name: str):
     import math
     import mujoco
     from shaper import scene as scene_lib
-    spec = scene_lib.load_spec(scene.physics)
+    spec = scene_lib.load_spec(dataclasses.replace(scene.physics, **PHYSICS_VARIANTS.get(name, {})))
     spec.geom("polygon").meshname = scene.shapes[0]
     nan = [math.nan] * 6
     if name == "box_walls":
@@ -506,13 +511,11 @@ def variant_model(scene, name: str):
                                 ("goal_back", (1.0, 0, 0), (0.05, 0.5, 0.8))):
             g = spec.geom(side)
             g.type, g.fromto, g.pos, g.size = mujoco.mjtGeom.mjGEOM_BOX, nan, pos, size
-    elif name == "newton8":
-        spec.option.iterations = spec.option.ls_iterations = 8
     elif name == "pairs2":
         spec.add_numeric(name="max_geom_pairs", data=[2])
     elif name == "no_contacts":
         spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
-    elif name != "as_is":
+    elif name not in ("as_is", *PHYSICS_VARIANTS):
         raise ValueError(f"variant {name!r}: choose one of {MJX_VARIANTS}")
     return spec.compile()
 

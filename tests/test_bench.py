@@ -69,3 +69,20 @@ def test_bad_arguments_exit_with_usage_error():
     with pytest.raises(SystemExit) as e:
         bench.parse_args(["--populations", "0"])
     assert e.value.code == 2
+
+
+def test_physics_variants_change_only_their_settings():
+    """The MJX scene variants of the physics settings alone (bench.PHYSICS_VARIANTS): the
+    solver's iterations and the servos' gain as named, everything else the scene's."""
+    import numpy as np
+    from shaper import scene
+    bench = _load_bench()
+    as_is = bench.variant_model(scene.load(), "as_is")
+    fix = bench.variant_model(scene.load(), "energy_fix")
+    assert (fix.opt.iterations, fix.opt.ls_iterations) == (6, 6)
+    assert (as_is.opt.iterations, as_is.opt.ls_iterations) == (4, 4)
+    np.testing.assert_allclose(fix.actuator_gainprm[:, 0], 0.5 * as_is.actuator_gainprm[:, 0])
+    np.testing.assert_allclose(fix.actuator_biasprm[:, 2], 0.5 * as_is.actuator_biasprm[:, 2])
+    assert fix.ngeom == as_is.ngeom and fix.opt.timestep == as_is.opt.timestep
+    with pytest.raises(ValueError, match="energy_fix"):
+        bench.variant_model(scene.load(), "no_such_variant")
