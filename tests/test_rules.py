@@ -126,12 +126,19 @@ def _side_of_links(scn, qpos):
     return cross.reshape(shape), along.reshape(shape)
 
 
-def test_no_pass_through_arm_links():
+# The default physics and the energy fix of README "Physics you can trust" (Newton 6/6, the
+# servos at half their gains), which must keep what the default keeps before it can replace it.
+PHYSICS = {"default": scene.Physics(),
+           "energy_fix": scene.Physics(solver_iterations=6, ls_iterations=6, joint_gain=0.5)}
+
+
+@pytest.mark.parametrize("physics", PHYSICS)
+def test_no_pass_through_arm_links(physics):
     # The fastest links against the fastest launches, every shape: the straight arm swung at
     # the limit (its tip at 14 m/s) both ways, and the wrist alone. Folding joints are left
     # out: links pass through each other, and a polygon caught between two of them has no
     # way out but through one.
-    full = scene.load()
+    full = scene.load(PHYSICS[physics])
     config = rules.RulesConfig(speed=(FASTEST, FASTEST))
     policies = jnp.array([[4.0, 0, 0], [-4.0, 0, 0], [0, 0, 4.0], [0, 0, -4.0]])
     result, trace = run(config, Held(), policies, episodes=4, steps=1200, scn=full)
@@ -146,12 +153,15 @@ def test_no_pass_through_arm_links():
     assert crossing.sum() == 0
 
 
-def test_actuators_track_under_load():
+@pytest.mark.parametrize("physics", PHYSICS)
+def test_actuators_track_under_load(physics):
     # Each joint alone at the limit, either way, the others held: 90 % of the command (joint
     # rates relative to the parent link) within 4 control steps, with the arm's weight on it.
+    # (Measured on 2026-12-17: from control step 2 at the default, 3 with the energy fix.)
     commands = jnp.concatenate([jnp.eye(3) * 4.0, -jnp.eye(3) * 4.0])
-    result, trace = run(aimed(5.0, FASTEST, 0.5), Held(), commands, steps=16)
-    q = trace["qpos"][:, 0][..., ARROW.ids.arm_qpos]
+    arrow = scene.load(PHYSICS[physics], shapes=("arrow",))
+    result, trace = run(aimed(5.0, FASTEST, 0.5), Held(), commands, steps=16, scn=arrow)
+    q = trace["qpos"][:, 0][..., arrow.ids.arm_qpos]
     rate = np.diff(q, axis=1) / scene.CONTROL_DT
     moving = np.asarray(commands) != 0
     assert np.all(np.abs(rate[:, 4:][np.broadcast_to(moving[:, None], rate[:, 4:].shape)]) > 0.9 * 4.0), rate
