@@ -248,7 +248,8 @@ PRESETS = {
     # One GPU: DEFEND with 8x the agents (4,096 simulations a generation, where one card's
     # episodes run near their full rate: BENCHMARKS.md), for a less noisy gradient estimate
     # each generation, and a checkpoint every 10 generations for the curve. On an H200: 5 min
-    # 17 s, its champion at 0.8 % target wall held out (RESULTS.md section 2f).
+    # 17 s, its champion at 0.8 % target wall held out; on an H100 268 s of generations, its
+    # champion at 0.6 % (RESULTS.md section 2f).
     "gpu": dict(DEFEND, population=512, parents=32, checkpoint_every=10),
     "defend": DEFEND,
     # The original pymunk program's rules as read in its code (../shared/reference), at the
