@@ -58,11 +58,9 @@ SCORE_TABLE = "all"
 # mjx.step left out (what the rules, the policy and relaunches cost alone). (A still arm's
 # episodes are no measure of the physics: what no agent changes, vmap computes once.)
 MJX_KINDS = ("bare", "bare_picked", "episode", "episode_one_shape", "episode_no_physics")
-# Variants of the physics settings alone (shaper.scene.Physics fields over the scene's):
-# Newton 8/8, and the energy fix of README "Physics you can trust" at 6/6 and 8/8.
-PHYSICS_VARIANTS = {"newton8": dict(solver_iterations=8, ls_iterations=8),
-                    "energy_fix": dict(solver_iterations=6, ls_iterations=6, joint_gain=0.5),
-                    "energy_fix8": dict(solver_iterations=8, ls_iterations=8, joint_gain=0.5)}
+# Variants of the physics settings alone: Newton 8/8, and the energy fix (scene.ENERGY_FIX)
+# as it is and at 8/8 (physics_variant).
+PHYSICS_VARIANTS = ("newton8", "energy_fix", "energy_fix8")
 MJX_VARIANTS = ("as_is", "box_walls", "box_goal", *PHYSICS_VARIANTS, "pairs2", "no_contacts")
 # The paper's inputs (28-100-3), as BENCHMARKS.md measured them, whatever new runs default to.
 BENCH_OBSERVATION = "paper"
@@ -493,12 +491,20 @@ def _is_oom(error: Exception) -> bool:
     return "resource_exhausted" in text or "out of memory" in text or isinstance(error, MemoryError)
 
 
+def physics_variant(name: str) -> dict:
+    """The shaper.scene.Physics fields a PHYSICS_VARIANTS choice changes ({} for the others)."""
+    from shaper import scene as scene_lib
+    newton8 = dict(solver_iterations=8, ls_iterations=8)
+    return {"newton8": newton8, "energy_fix": scene_lib.ENERGY_FIX,
+            "energy_fix8": {**scene_lib.ENERGY_FIX, **newton8}}.get(name, {})
+
+
 def variant_model(scene, name: str):
     """The scene's model (its first shape in play) with one MJX_VARIANTS choice changed."""
     import math
     import mujoco
     from shaper import scene as scene_lib
-    spec = scene_lib.load_spec(dataclasses.replace(scene.physics, **PHYSICS_VARIANTS.get(name, {})))
+    spec = scene_lib.load_spec(dataclasses.replace(scene.physics, **physics_variant(name)))
     spec.geom("polygon").meshname = scene.shapes[0]
     nan = [math.nan] * 6
     if name == "box_walls":

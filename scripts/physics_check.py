@@ -25,7 +25,7 @@ PHYSICS_FLAGS = ("substeps", "solver_iterations", "ls_iterations", "joint_gain")
 
 
 def main(argv=None) -> int:
-    from shaper import scene as scene_lib
+    from shaper import scene
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
@@ -34,11 +34,12 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=1200, help="control steps per episode")
     # The physics settings the energy of arm contacts depends on (README, "Physics you can
     # trust"); each defaults to the model's (shaper.scene.Physics).
-    for name, kind, what in zip(PHYSICS_FLAGS, (int, int, int, float), (
-            "physics steps per control step", "Newton iterations", "Newton line-search iterations",
-            "scale of the velocity servos' kv")):
-        p.add_argument("--" + name.replace("_", "-"), type=kind,
-                       default=getattr(scene_lib.Physics(), name), help=what)
+    defaults = scene.Physics()
+    for name, what in zip(PHYSICS_FLAGS, ("physics steps per control step", "Newton iterations",
+                                          "Newton line-search iterations",
+                                          "scale of the velocity servos' kv")):
+        default = getattr(defaults, name)
+        p.add_argument("--" + name.replace("_", "-"), type=type(default), default=default, help=what)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args(argv)
@@ -47,7 +48,7 @@ def main(argv=None) -> int:
             p.error(f"--{name}={getattr(args, name)}: must be >= 1")
     import jax
     import numpy as np
-    from shaper import checks, evaluate, rules, scene
+    from shaper import checks, evaluate, rules
     from shaper import policy as policy_lib
     try:
         physics = scene.Physics(**{name: getattr(args, name) for name in PHYSICS_FLAGS})

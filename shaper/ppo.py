@@ -95,23 +95,17 @@ class PPOConfig:
         need(all(int(h) >= 1 for h in self.value_hidden) and self.value_hidden, "value_hidden",
              "give layer sizes >= 1")
         try:
-            self.physics
-            self.rules
-            self.policy_run_config()
-        except UsageError as e:
-            raise UsageError(str(e)) from None
+            self.policy_run_config()   # the scene's, the rules' and the network's own checks
         except ValueError as e:
             raise UsageError(str(e)) from None
 
     @property
     def physics(self) -> scene_lib.Physics:
-        return scene_lib.Physics(substeps=self.substeps, gravity=self.gravity,
-                                 max_joint_rate=self.max_joint_rate)
+        return self.policy_run_config().physics
 
     @property
     def rules(self) -> rules.RulesConfig:
-        return rules.RulesConfig(observation=self.observation, frame=self.frame,
-                                 obs_scaling=self.obs_scaling)
+        return self.policy_run_config().rules
 
     def env_config(self):
         from shaper.env import EnvConfig
@@ -123,11 +117,11 @@ class PPOConfig:
         rules, the episode length and the network; the evolution-only settings keep their
         defaults and mean nothing here."""
         return RunConfig.of(episode_steps=self.episode_steps, substeps=self.substeps,
-                         gravity=self.gravity, max_joint_rate=self.max_joint_rate,
-                         observation=self.observation, frame=self.frame,
-                         obs_scaling=self.obs_scaling, hidden=tuple(self.hidden),
-                         activation=self.activation, biases=True, network="brax_ppo",
-                         curriculum="single", single_table=self.table, seed=self.seed)
+                            gravity=self.gravity, max_joint_rate=self.max_joint_rate,
+                            observation=self.observation, frame=self.frame,
+                            obs_scaling=self.obs_scaling, hidden=tuple(self.hidden),
+                            activation=self.activation, biases=True, network="brax_ppo",
+                            curriculum="single", single_table=self.table, seed=self.seed)
 
     @property
     def steps_per_update(self) -> int:

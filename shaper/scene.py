@@ -108,6 +108,12 @@ class Physics:
         return dataclasses.replace(self, substeps=self.substeps * factor)
 
 
+# The energy fix of README "Physics you can trust", not yet the default: Newton 6/6 and the
+# velocity servos at half their gains end the arm contacts' energy gains at the default step.
+# `dataclasses.replace(physics, **ENERGY_FIX)`; a run: --set physics.<name>=<value> for each.
+ENERGY_FIX = {"solver_iterations": 6, "ls_iterations": 6, "joint_gain": 0.5}
+
+
 @dataclasses.dataclass(frozen=True)
 class SceneIds:
     """Indices of named model elements, looked up once."""

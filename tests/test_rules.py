@@ -1,5 +1,9 @@
 """Episode rules on the cpu backend: scripted scenarios give exactly the expected events."""
 
+import json
+import pathlib
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,6 +14,9 @@ from shaper import rules, scene
 from shaper.sim import cpu
 
 from helpers import FASTEST, Held, Spin, aimed, outcomes, polygon_xz
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
+import physics_check  # noqa: E402
 
 CONTACT = rules.table_weights("contact")
 # The largest ratio (with 1 m/s of slack) over the energy test's 200-odd contacts was 1.6, one contact; the
@@ -128,8 +135,7 @@ def _side_of_links(scn, qpos):
 
 # The default physics and the energy fix of README "Physics you can trust" (Newton 6/6, the
 # servos at half their gains), which must keep what the default keeps before it can replace it.
-PHYSICS = {"default": scene.Physics(),
-           "energy_fix": scene.Physics(solver_iterations=6, ls_iterations=6, joint_gain=0.5)}
+PHYSICS = {"default": scene.Physics(), "energy_fix": scene.Physics(**scene.ENERGY_FIX)}
 
 
 @pytest.mark.parametrize("physics", PHYSICS)
@@ -315,11 +321,6 @@ def test_contact_speeds_flag_a_polygon_leaving_faster_than_the_bound():
 
 
 def test_physics_check_script_takes_the_physics_and_names_bad_values(tmp_path, capsys):
-    import json
-    import pathlib
-    import sys
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
-    import physics_check
     out = tmp_path / "check.json"
     assert physics_check.main(["--agents", "2", "--episodes", "1", "--steps", "120",
                                "--ls-iterations", "6", "--joint-gain", "0.5",
