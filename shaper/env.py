@@ -116,6 +116,7 @@ class ShaperEnv:
     def reset(self, rng) -> State:
         """A new episode from key `rng`: the cannon's place, the launches, the first flight."""
         (episode, pool, reset, data, shape), _ = self.backend.start(rng)
+        data = self.backend.current(data, shape)   # a State's data is current, as Playground's
         obs = episode_lib.first_observation(self.config.rules, self.consts, episode,
                                             data.qpos, data.qvel, data.sensordata, reset)
         info = {"episode": episode, "pool": pool, "shape": shape, "step": jnp.int32(0)}

@@ -132,7 +132,12 @@ class MjxBackend:
 
     def start(self, key):
         """Episode start, shared by every agent that meets it: ((episode, pool, reset, data,
-        shape), placement)."""
+        shape), placement). `data` holds the start's state (the fields mjx.step reads) but not
+        what mjx.forward derives from it (kinematics, contacts, sensors): mjx.step derives
+        those itself, and the first view reads only qpos and qvel (a launch masks the touch
+        sensors). Tracing a forward here was about 40 % of the episodes' trace, the most of a
+        warm start's wait (BENCHMARKS.md); `current` computes it for callers that show the
+        state (shaper.env)."""
         episode, pool, reset, placement = rules.reset_episode(self.config, self.consts, key)
         data = self._data0
         ids = self.ids
@@ -141,9 +146,12 @@ class MjxBackend:
                                     .at[ids.goal_mocap].set(placement.goal_pos),
             mocap_quat=data.mocap_quat.at[ids.goal_mocap].set(placement.goal_quat))
         data, shape = self.apply_reset(data, reset, reset.shape)
-        # Kinematics and contacts of the start state, so the first view is current.
-        data = mjx.forward(self.shaped(shape), data)
         return (episode, pool, reset, data, shape), placement
+
+    def current(self, data, shape):
+        """`data` with what mjx.forward derives from its state (kinematics, contacts, sensors)
+        under shape index `shape`'s model: a state as MuJoCo's tools expect to show it."""
+        return mjx.forward(self.shaped(shape), data)
 
     def physics_step(self, data, shape, ctrl):
         """One control step's physics of one simulation: `ctrl` (3,) held for the scene's
@@ -157,11 +165,16 @@ class MjxBackend:
         """One control step's physics of every simulation (leading axes (P, E)): the scene's
         substeps of mjx.step, each simulation with its shape's model. The loop over substeps
         holds the vmaps (a loop inside them is batched again, at tracing time), and each
-        simulation's shape rows are picked once per control step."""
-        both = lambda f: jax.vmap(jax.vmap(f))
-        rows = both(self._shape_rows_of)(shape)
-        step = both(lambda rows, d: mjx.step(self._with_shape(rows), d))
-        return jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: step(rows, d), data)
+        simulation's shape rows are picked once per control step. The physics needs no
+        agent or episode axis: one vmap over the (P x E) simulations batches mjx.step once
+        at tracing time, where two nested vmaps batched it twice."""
+        batch, n = shape.shape, shape.size
+        flat = lambda tree: jax.tree.map(lambda x: x.reshape((n,) + x.shape[len(batch):]), tree)
+        rows = jax.vmap(self._shape_rows_of)(flat(shape))
+        step = jax.vmap(lambda rows, d: mjx.step(self._with_shape(rows), d))
+        data = jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: step(rows, d),
+                                 flat(data))
+        return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), data)
 
     def _rules_step(self, policy, record, params, pool, data, shape, episode):
         """One simulation's rules after its physics, and its next command."""
