@@ -7,6 +7,8 @@
         --out fig8.png                                            # mean and spread over seeds (Fig 8)
     python scripts/plot.py --sweep runs/fig8 --out fig8.png       # the same, grouped by a sweep's runs
     python scripts/plot.py --slices eval.json --out slices.png    # target-wall share per slice
+    python scripts/plot.py --curve es:r1.json,r2.json ppo:r3.json --out curves.png
+                                                                  # held-out share against steps
     python scripts/plot.py --figures original:runs/o/a,runs/o/b paper:runs/p/a --out figs.png
                                                                   # beside the paper's Figs 5-8
 
@@ -39,6 +41,9 @@ def parse_args(argv=None):
                    help="an evaluate.py or results.py report (its training physics): the "
                         "target-wall share per slice of the flights, one series per policy, "
                         "95 %% intervals as error bars")
+    p.add_argument("--curve", nargs="+", metavar="LABEL:REPORT.json,REPORT.json",
+                   help="evaluate.py reports of checkpoints, a colour per label: the held-out "
+                        "target-wall share against the steps each had trained, a line per run")
     p.add_argument("--figures", nargs="+", metavar="LABEL:RUN,RUN",
                    help="runs beside the paper's Figures 5-8, a colour per label: a milestone "
                         "run's windows go to Figures 5-7, a single-table run to Figure 8")
@@ -81,6 +86,22 @@ def main(argv=None) -> int:
                 plots.slices_png(data, args.out, title=args.title)
             except ValueError as e:
                 raise ValueError(f"--slices {args.slices!r}: {e}") from None
+            print(f"wrote {args.out}")
+            return 0
+        if args.curve:
+            if args.runs or args.compare or args.sweep or args.heldout or args.figures:
+                raise ValueError("give --curve alone, without runs, --compare, --sweep, "
+                                 "--heldout or --figures")
+            groups = {}
+            for label, files in parse_groups(args.curve, "--curve").items():
+                groups[label] = []
+                for f in files:
+                    try:
+                        groups[label].append(json.loads(pathlib.Path(f).read_text()))
+                    except (OSError, ValueError) as e:
+                        raise ValueError(f"--curve {f!r}: not a readable evaluate.py report "
+                                         f"({e})") from None
+            plots.steps_curve_png(groups, args.out, title=args.title)
             print(f"wrote {args.out}")
             return 0
         if args.figures:

@@ -9,7 +9,7 @@ import pathlib
 import numpy as np
 
 from shaper import rules
-from shaper.rundir import read_metrics
+from shaper.rundir import read_metrics, trained_so_far
 from shaper.settings import RunConfig, UsageError
 
 MILESTONE_COLOURS = {"contact": "#fde9c9", "safe_wall": "#d9ecf7", "goal_box": "#dff3dc",
@@ -216,6 +216,50 @@ def heldout_png(reports: dict, path, shares=("target", "goal+cannon"), title: st
     axes[-1].legend(loc="lower right", fontsize=8)
     if title:
         fig.suptitle(title)
+    _save(fig, path)
+
+
+def curve_points(reports, outcome: str = "target_wall") -> dict:
+    """{run directory: [(steps, share, low, high)] in order of steps} from evaluate.py reports
+    of checkpoints (each report's "checkpoint"; its "champion" policy's share of `outcome` with
+    the 95 % interval), with the steps each checkpoint had trained (rundir.trained_so_far)."""
+    runs = {}
+    for data in reports:
+        if "checkpoint" not in data or "champion" not in data.get("policies", {}):
+            raise ValueError("a report without a checkpoint's champion: write it with "
+                             "evaluate.py --checkpoint ... --json")
+        path = pathlib.Path(data["checkpoint"])
+        run_dir = path if path.is_dir() else (path.parent if path.stem == "champion"
+                                              else path.parent.parent)
+        champion = data["policies"]["champion"]
+        low, high = champion["intervals"][outcome]
+        runs.setdefault(str(run_dir), []).append(
+            (trained_so_far(path)["steps"], champion["outcomes"][outcome], low, high))
+    return {run: sorted(points) for run, points in runs.items()}
+
+
+def steps_curve_png(groups: dict, path, outcome: str = "target_wall", goal: float | None = 0.05,
+                    title: str | None = None):
+    """Held-out share of `outcome` against simulated control steps: a line per run (a colour
+    per group, e.g. a training method), the 95 % intervals as error bars, `goal` as a dashed
+    line. groups: {label: [evaluate.py report, ...]} (curve_points)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.2), dpi=100)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (label, reports) in enumerate(groups.items()):
+        for k, points in enumerate(curve_points(reports, outcome).values()):
+            steps, share, low, high = (np.array(v, float) for v in zip(*points))
+            ax.errorbar(steps / 1e6, 100 * share, yerr=100 * np.stack([share - low, high - share]),
+                        color=colours[i % len(colours)], marker="o", ms=3, lw=1.2, capsize=2,
+                        label=label if k == 0 else None)
+    if goal is not None:
+        ax.axhline(100 * goal, color="0.3", ls="--", lw=1, label=f"{100 * goal:g} %")
+    ax.set_xlabel("simulated control steps, millions")
+    ax.set_ylabel(f"held-out {outcome.replace('_', ' ')} share, %")
+    ax.set_ylim(bottom=0)
+    ax.set_title(title or " vs ".join(groups), pad=14)
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
     _save(fig, path)
 
 

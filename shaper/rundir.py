@@ -248,6 +248,35 @@ def read_metrics(path) -> list:
         return list(csv.DictReader(f))
 
 
+def trained_so_far(path) -> dict:
+    """How much training a checkpoint (or champion) at `path` had: {"steps": simulated control
+    steps, "seconds": the run's wall clock to it}. A PPO checkpoint (shaper.ppo) keeps its
+    steps (env_steps) and its metrics.csv the elapsed seconds of each evaluation; an evolution
+    run's is its generation x population x episodes x episode steps (the run's config), its
+    seconds the sum of the generations' wall_seconds (in a sweep, the whole sweep's)."""
+    path = pathlib.Path(path)
+    if path.is_dir():
+        path = path / "champion.json"
+    path = path.with_suffix(".json")
+    if not path.exists():
+        raise UsageError(f"checkpoint {str(path)!r} does not exist: give a run directory, its "
+                         "champion.json or a checkpoint .json")
+    meta = json.loads(path.read_text())
+    run_dir = path.parent if path.name == "champion.json" else path.parent.parent
+    rows = read_metrics(run_dir / "metrics.csv")
+    if "env_steps" in meta:
+        done = [r for r in rows if int(r["env_steps"]) <= int(meta["env_steps"])]
+        return {"steps": int(meta["env_steps"]),
+                "seconds": float(done[-1]["elapsed_seconds"]) if done else math.nan}
+    config = RunConfig.from_json(meta["run"] if "run" in meta else
+                                 json.loads((run_dir / "config.json").read_text()))
+    generation = int(meta["generation"])
+    per = config.strategy.population * config.episodes_per_agent * config.episode_steps
+    done = [float(r["wall_seconds"]) for r in rows if int(r["generation"]) <= generation]
+    return {"steps": generation * per,
+            "seconds": sum(done) if len(done) == generation else math.nan}
+
+
 # ------------------------------------------------------------------------------ run directory
 
 LOCK_NAME = "run.lock"

@@ -191,3 +191,44 @@ def test_runs_beside_the_papers_figures(tmp_path, capsys):
     plt.close(fig)
     assert plot_script.main(["--figures", "nolabel", "--out", str(out)]) == 2
     assert "--figures 'nolabel'" in capsys.readouterr().err
+
+
+def fake_report(checkpoint, share):
+    """An evaluate.py report of `checkpoint` whose champion sent `share` to the target wall."""
+    return {"checkpoint": str(checkpoint), "policies": {"champion": {
+        "outcomes": {"target_wall": share}, "intervals": {"target_wall": [share - 0.01, share + 0.01]}}}}
+
+
+def test_curve_of_checkpoints_against_their_steps(tmp_path, capsys):
+    from shaper.rundir import trained_so_far
+    es = fake_run(tmp_path / "es", 0, curriculum=False, generations=6, population=8)
+    rows = list(csv.DictReader(open(es / "metrics.csv")))
+    with open(es / "metrics.csv", "w", newline="") as f:   # with the generations' wall clock
+        w = csv.DictWriter(f, fieldnames=[*rows[0], "wall_seconds"])
+        w.writeheader()
+        w.writerows({**r, "wall_seconds": 2.0} for r in rows)
+    (es / "checkpoints").mkdir()
+    (es / "checkpoints" / "gen_00004.json").write_text(json.dumps({"generation": 4}))
+    config = RunConfig.from_json(json.loads((es / "config.json").read_text()))
+    per = 8 * config.episodes_per_agent * config.episode_steps
+    assert trained_so_far(es / "checkpoints" / "gen_00004.json") == {"steps": 4 * per, "seconds": 8.0}
+    ppo = tmp_path / "ppo"
+    (ppo / "checkpoints").mkdir(parents=True)
+    (ppo / "metrics.csv").write_text("eval,env_steps,elapsed_seconds\n0,0,1.5\n1,1000,9.0\n2,2000,17.0\n")
+    (ppo / "checkpoints" / "eval_001.json").write_text(json.dumps({"generation": 1, "env_steps": 1000}))
+    assert trained_so_far(ppo / "checkpoints" / "eval_001.json") == {"steps": 1000, "seconds": 9.0}
+    reports = []
+    for name, data in (("a", fake_report(es / "checkpoints" / "gen_00004.json", 0.3)),
+                       ("b", fake_report(ppo / "checkpoints" / "eval_001.json", 0.2))):
+        reports.append(tmp_path / f"{name}.json")
+        reports[-1].write_text(json.dumps(data))
+    points = plots.curve_points([json.loads(reports[0].read_text())])
+    assert points == {str(es): [(4 * per, 0.3, pytest.approx(0.29), pytest.approx(0.31))]}
+    out = tmp_path / "curve.png"
+    assert plot_script.main(["--curve", f"es:{reports[0]}", f"ppo:{reports[1]}", "--out", str(out)]) == 0
+    assert png_size(out) == (800, 420)
+    # A file that is not a report of a checkpoint is refused by name, and nothing is written.
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"policies": {}}))
+    assert plot_script.main(["--curve", f"es:{bad}", "--out", str(tmp_path / "no.png")]) == 2
+    assert "without a checkpoint" in capsys.readouterr().err and not (tmp_path / "no.png").exists()
