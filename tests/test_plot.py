@@ -193,7 +193,7 @@ def test_runs_beside_the_papers_figures(tmp_path, capsys):
     assert "--figures 'nolabel'" in capsys.readouterr().err
 
 
-def fake_report(checkpoint, share):
+def checkpoint_report(checkpoint, share):
     """An evaluate.py report of `checkpoint` whose champion sent `share` to the target wall."""
     return {"checkpoint": str(checkpoint), "policies": {"champion": {
         "outcomes": {"target_wall": share}, "intervals": {"target_wall": [share - 0.01, share + 0.01]}}}}
@@ -218,8 +218,8 @@ def test_curve_of_checkpoints_against_their_steps(tmp_path, capsys):
     (ppo / "checkpoints" / "eval_001.json").write_text(json.dumps({"generation": 1, "env_steps": 1000}))
     assert trained_so_far(ppo / "checkpoints" / "eval_001.json") == {"steps": 1000, "seconds": 9.0}
     reports = []
-    for name, data in (("a", fake_report(es / "checkpoints" / "gen_00004.json", 0.3)),
-                       ("b", fake_report(ppo / "checkpoints" / "eval_001.json", 0.2))):
+    for name, data in (("a", checkpoint_report(es / "checkpoints" / "gen_00004.json", 0.3)),
+                       ("b", checkpoint_report(ppo / "checkpoints" / "eval_001.json", 0.2))):
         reports.append(tmp_path / f"{name}.json")
         reports[-1].write_text(json.dumps(data))
     points = plots.curve_points([json.loads(reports[0].read_text())])
