@@ -9,7 +9,7 @@ import pathlib
 import numpy as np
 
 from shaper import rules
-from shaper.rundir import read_metrics, trained_so_far
+from shaper.rundir import read_checkpoint, read_metrics, trained_so_far
 from shaper.settings import RunConfig, UsageError
 
 MILESTONE_COLOURS = {"contact": "#fde9c9", "safe_wall": "#d9ecf7", "goal_box": "#dff3dc",
@@ -228,9 +228,7 @@ def curve_points(reports, outcome: str = "target_wall") -> dict:
         if "checkpoint" not in data or "champion" not in data.get("policies", {}):
             raise ValueError("a report without a checkpoint's champion: write it with "
                              "evaluate.py --checkpoint ... --json")
-        path = pathlib.Path(data["checkpoint"])
-        run_dir = path if path.is_dir() else (path.parent if path.stem == "champion"
-                                              else path.parent.parent)
+        path, _, run_dir = read_checkpoint(data["checkpoint"])
         champion = data["policies"]["champion"]
         low, high = champion["intervals"][outcome]
         runs.setdefault(str(run_dir), []).append(

@@ -160,6 +160,30 @@ ES_MEAN = "state/.strategy.inner.mean"
 GENOMES = ("best", "mean")
 
 
+def checkpoint_json(path) -> pathlib.Path:
+    """The .json of a checkpoint given as a run directory (its champion), a champion or a
+    checkpoint, with or without its suffix."""
+    path = pathlib.Path(path)
+    return (path / "champion.json" if path.is_dir() else path).with_suffix(".json")
+
+
+def read_checkpoint(path) -> tuple:
+    """(its .json, what it holds, its run directory) of a checkpoint (checkpoint_json), or a
+    UsageError naming a path that does not exist."""
+    path = checkpoint_json(path)
+    if not path.exists():
+        raise UsageError(f"checkpoint {str(path)!r} does not exist: give a run directory, its "
+                         "champion.json or a checkpoint .json")
+    run_dir = path.parent if path.name == "champion.json" else path.parent.parent
+    return path, json.loads(path.read_text()), run_dir
+
+
+def _run_config(meta: dict, run_dir: pathlib.Path) -> RunConfig:
+    """The RunConfig a checkpoint replays under: its own, or its run directory's."""
+    return RunConfig.from_json(meta["run"] if "run" in meta else
+                               json.loads((run_dir / "config.json").read_text()))
+
+
 def load_champion(path, genome: str = "best") -> Champion:
     """Load a champion from a run directory, its champion.{npz,json}, or any checkpoint
     (the best agent of that checkpoint's population; in an evosax strategy's checkpoint
@@ -169,21 +193,11 @@ def load_champion(path, genome: str = "best") -> Champion:
     run directory's or champion's: its latest)."""
     if genome not in GENOMES:
         raise UsageError(f"genome={genome!r}: choose one of {GENOMES}")
-    path = pathlib.Path(path)
-    if path.is_dir():
-        path = path / "champion.json"
-    path = path.with_suffix(".json")
+    path = checkpoint_json(path)
     if genome == "mean" and path.name == "champion.json":
         path = path.parent / "checkpoints" / "latest.json"
-    if not path.exists():
-        raise UsageError(f"checkpoint {str(path)!r} does not exist: give a run directory, its "
-                         "champion.json or a checkpoint .json")
-    meta = json.loads(path.read_text())
-    run_dir = path.parent if path.name == "champion.json" else path.parent.parent
-    if "run" in meta:
-        config = RunConfig.from_json(meta["run"])
-    else:
-        config = RunConfig.from_json(json.loads((run_dir / "config.json").read_text()))
+    path, meta, run_dir = read_checkpoint(path)
+    config = _run_config(meta, run_dir)
     with np.load(path.with_suffix(".npz")) as z:
         if genome == "mean":
             if ES_MEAN not in z.files:
@@ -254,26 +268,15 @@ def trained_so_far(path) -> dict:
     steps (env_steps) and its metrics.csv the elapsed seconds of each evaluation; an evolution
     run's is its generation x population x episodes x episode steps (the run's config), its
     seconds the sum of the generations' wall_seconds (in a sweep, the whole sweep's)."""
-    path = pathlib.Path(path)
-    if path.is_dir():
-        path = path / "champion.json"
-    path = path.with_suffix(".json")
-    if not path.exists():
-        raise UsageError(f"checkpoint {str(path)!r} does not exist: give a run directory, its "
-                         "champion.json or a checkpoint .json")
-    meta = json.loads(path.read_text())
-    run_dir = path.parent if path.name == "champion.json" else path.parent.parent
+    _, meta, run_dir = read_checkpoint(path)
     rows = read_metrics(run_dir / "metrics.csv")
     if "env_steps" in meta:
         done = [r for r in rows if int(r["env_steps"]) <= int(meta["env_steps"])]
         return {"steps": int(meta["env_steps"]),
                 "seconds": float(done[-1]["elapsed_seconds"]) if done else math.nan}
-    config = RunConfig.from_json(meta["run"] if "run" in meta else
-                                 json.loads((run_dir / "config.json").read_text()))
     generation = int(meta["generation"])
-    per = config.strategy.population * config.episodes_per_agent * config.episode_steps
     done = [float(r["wall_seconds"]) for r in rows if int(r["generation"]) <= generation]
-    return {"steps": generation * per,
+    return {"steps": generation * _run_config(meta, run_dir).steps_per_generation,
             "seconds": sum(done) if len(done) == generation else math.nan}
 
 

@@ -93,6 +93,12 @@ class RunConfig:
         joint-rate limit."""
         return policy_lib.PolicyConfig.of(self.policy, self.rules, self.physics.max_joint_rate)
 
+    @property
+    def steps_per_generation(self) -> int:
+        """Control steps a generation simulates: population x episodes x episode steps (the
+        budget evolution and PPO are compared on)."""
+        return self.strategy.population * self.episodes_per_agent * self.episode_steps
+
     def strategy_config(self):
         """The strategy's own config (a GAConfig for the GA, an ESConfig for evosax's), with the
         curriculum's plateau window."""

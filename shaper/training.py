@@ -95,8 +95,7 @@ class Trainer:
 
     @property
     def steps_per_generation(self) -> int:
-        c = self.config
-        return c.strategy.population * c.episodes_per_agent * c.episode_steps
+        return self.config.steps_per_generation
 
 
 def make_generation(trainers, backend):
