@@ -17,7 +17,8 @@ threads: C MuJoCo stepping with fixed ctrl and no rules, by the fastest of Batch
 (one call per control step), Batch.rollout and mujoco.rollout.Rollout (both in chunks of
 --rollout-chunk control steps) and the native stepper in an XLA loop.
 
-mjx records: "bare" is jit(scan(vmap(mjx.step))) over N copies of the scene's data, no rules;
+mjx records: "bare" is jit(scan(vmap(step))) of the backend's step (shaper.sim.mjx.step: mjx.step
+with the arm's contacts mended) over N copies of the scene's data, no rules;
 "episode" is MjxBackend.run (policy and rules) for N = P agents x E episodes. compile_seconds
 is the first call minus the steady-state median.
 """
@@ -61,7 +62,10 @@ MJX_KINDS = ("bare", "bare_picked", "episode", "episode_one_shape", "episode_no_
 # Variants of the physics settings alone: Newton 8/8, and the energy fix (scene.ENERGY_FIX)
 # as it is and at 8/8 (physics_variant).
 PHYSICS_VARIANTS = ("newton8", "energy_fix", "energy_fix8")
-MJX_VARIANTS = ("as_is", "box_walls", "box_goal", *PHYSICS_VARIANTS, "pairs2", "no_contacts")
+# mjx_capsule_mesh: MJX's own capsule-mesh contact in place of the mend (shaper.sim.collision),
+# what the mend costs.
+MJX_VARIANTS = ("as_is", "box_walls", "box_goal", *PHYSICS_VARIANTS, "pairs2",
+                "mjx_capsule_mesh", "no_contacts")
 # The paper's inputs (28-100-3), as BENCHMARKS.md measured them, whatever new runs default to.
 BENCH_OBSERVATION = "paper"
 
@@ -521,7 +525,7 @@ def variant_model(scene, name: str):
         spec.add_numeric(name="max_geom_pairs", data=[2])
     elif name == "no_contacts":
         spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
-    elif name not in ("as_is", *PHYSICS_VARIANTS):
+    elif name not in ("as_is", "mjx_capsule_mesh", *PHYSICS_VARIANTS):
         raise ValueError(f"variant {name!r}: choose one of {MJX_VARIANTS}")
     return spec.compile()
 
@@ -533,9 +537,12 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
     import jax
     import numpy as np
     from mujoco import mjx
+    from shaper.sim import mjx as mjx_backend
     from shaper.sim.mjx import MjxBackend
     substeps = scene.physics.substeps
     nstep = args.mjx_steps * substeps
+    # The backend's step (the arm's contacts mended), or MJX's own for that variant.
+    mjx_step = mjx.step if variant == "mjx_capsule_mesh" else mjx_backend.step
     mj_model = variant_model(scene, variant)
     model = mjx.put_model(mj_model)
     data0 = mjx.make_data(mj_model)
@@ -545,7 +552,7 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
     # Fixed random joint-rate commands: the arms move, the polygon falls from its XML place.
     datas = jax.vmap(lambda ctrl: data0.replace(ctrl=ctrl))(rates)
     datas = jax.block_until_ready(datas)
-    step = jax.vmap(mjx.step, in_axes=(None, 0))
+    step = jax.vmap(mjx_step, in_axes=(None, 0))
 
     def run(m, d):
         d, _ = jax.lax.scan(lambda d, _: (step(m, d), None), d, None, length=nstep)
@@ -558,7 +565,7 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
 
         def control(shape, d):
             m = backend.shaped(shape)
-            return jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), d)
+            return jax.lax.fori_loop(0, substeps, lambda _, d: mjx_step(m, d), d)
 
         def run(m, d):
             del m

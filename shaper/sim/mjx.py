@@ -12,7 +12,21 @@ from mujoco import mjx
 
 from shaper import rules
 from shaper import scene as scene_lib
+from shaper.sim import collision
 from shaper.sim import episode as episode_lib
+
+
+def step(m, d):
+    """mjx.step with the arm's contacts mended (shaper.sim.collision): every physics step of
+    this backend, its environment and its benchmarks."""
+    with collision.mended():
+        return mjx.step(m, d)
+
+
+def forward(m, d):
+    """mjx.forward under the same contacts as `step`."""
+    with collision.mended():
+        return mjx.forward(m, d)
 
 
 def _pad_convex(convex, size):
@@ -151,7 +165,7 @@ class MjxBackend:
     def current(self, data, shape):
         """`data` with what mjx.forward derives from its state (kinematics, contacts, sensors)
         under shape index `shape`'s model: a state as MuJoCo's tools expect to show it."""
-        return mjx.forward(self.shaped(shape), data)
+        return forward(self.shaped(shape), data)
 
     def physics_step(self, data, shape, ctrl):
         """One control step's physics of one simulation: `ctrl` (3,) held for the scene's
@@ -159,7 +173,7 @@ class MjxBackend:
         is the same for a (P, E) batch)."""
         m = self.shaped(shape)
         data = data.replace(ctrl=ctrl)
-        return jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: mjx.step(m, d), data)
+        return jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: step(m, d), data)
 
     def _physics(self, shape, data):
         """One control step's physics of every simulation (leading axes (P, E)): the scene's
@@ -171,8 +185,8 @@ class MjxBackend:
         batch, n = shape.shape, shape.size
         flat = lambda tree: jax.tree.map(lambda x: x.reshape((n,) + x.shape[len(batch):]), tree)
         rows = jax.vmap(self._shape_rows_of)(flat(shape))
-        step = jax.vmap(lambda rows, d: mjx.step(self._with_shape(rows), d))
-        data = jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: step(rows, d),
+        step_all = jax.vmap(lambda rows, d: step(self._with_shape(rows), d))
+        data = jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: step_all(rows, d),
                                  flat(data))
         return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), data)
 

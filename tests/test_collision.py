@@ -1,0 +1,144 @@
+"""The mended capsule-mesh contact (shaper.sim.collision) against C MuJoCo's, link by link.
+
+Random placements of each shape near a random point of a random link, the arm in a random
+pose: C MuJoCo's contacts of every link with the polygon (mj_forward) against the mend's on the
+same geom poses. The mend must find every contact C MuJoCo finds, at C MuJoCo's depth, with its
+normal. MJX's own function misses some and points others along y (README, "Physics you can
+trust")."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco.mjx._src.collision_types import ConvexInfo, GeomInfo
+
+from shaper import scene as scene_lib
+from shaper.sim import collision
+from shaper.sim import mjx as sim_mjx
+
+SCENE = scene_lib.load()
+PLACEMENTS = 150          # per shape
+# C MuJoCo's contacts this deep or deeper must be found; the mend's this deep must be C's too.
+CLEAR = 2e-3
+
+
+def placements(model, ids, rng, n):
+    """(n, nq) qpos: the arm in a random pose, the polygon within 0.25 m (x and z) of a random
+    point of a random link, at a random angle."""
+    data = mujoco.MjData(model)
+    origin = SCENE.geometry.polygon_origin
+    out = []
+    for _ in range(n):
+        data.qpos[:] = model.qpos0
+        data.qpos[ids.arm_qpos] = rng.uniform(-np.pi, np.pi, 3)
+        mujoco.mj_kinematics(model, data)
+        link = rng.integers(3)
+        a, b = data.site_xpos[ids.link_start_sites[link]], data.site_xpos[ids.link_end_sites[link]]
+        point = a + rng.uniform() * (b - a)
+        xz = point[[0, 2]] + rng.uniform(-0.25, 0.25, 2)
+        data.qpos[ids.polygon_qpos] = (*(xz - origin), rng.uniform(-np.pi, np.pi))
+        out.append(data.qpos.copy())
+    return np.array(out)
+
+
+def c_contacts(model, qpos, links, polygon):
+    """Per placement and link: C MuJoCo's deepest contact (dist, normal from link to polygon),
+    dist +inf where there is none; and every link's geom pose."""
+    data = mujoco.MjData(model)
+    n = len(qpos)
+    dist = np.full((n, 3), np.inf)
+    normal = np.zeros((n, 3, 3))
+    pose = np.zeros((n, 4, 12))     # links then the polygon: xpos (3) and xmat (9)
+    for i, q in enumerate(qpos):
+        data.qpos[:] = q
+        mujoco.mj_forward(model, data)
+        for c in data.contact[:data.ncon]:
+            pair = {int(c.geom1), int(c.geom2)}
+            for k, g in enumerate(links):
+                if pair == {g, polygon} and c.dist < dist[i, k]:
+                    sign = 1.0 if c.geom1 == g else -1.0   # frame[:3]: geom1 to geom2
+                    dist[i, k], normal[i, k] = c.dist, sign * np.array(c.frame[:3])
+        for k, g in enumerate((*links, polygon)):
+            pose[i, k] = np.concatenate([data.geom_xpos[g], data.geom_xmat[g]])
+    return dist, normal, pose
+
+
+@pytest.fixture(scope="module")
+def compared():
+    """{shape: (C's dist, C's normal, the mend's dist, the mend's normal)}, each (n, 3 links)."""
+    rng = np.random.default_rng(0)
+    ids = SCENE.ids
+    links = [SCENE.model.geom(f"link{i}").id for i in (1, 2, 3)]
+    radius = float(SCENE.model.geom_size[links[0], 0])
+    half = jnp.asarray(SCENE.model.geom_size[links, 1])
+    convex = sim_mjx.shape_convex(SCENE)
+
+    @jax.jit
+    def mend(shape, pose):
+        """The mend's deepest contact of each link with the polygon: (3,) dist, (3, 3) normal."""
+        mesh = jax.tree.map(lambda x: x[shape], convex)
+        info = ConvexInfo(pos=pose[3, :3], mat=pose[3, 3:].reshape(3, 3), size=jnp.zeros(3),
+                          vert=mesh.vert, face=mesh.face, face_normal=mesh.face_normal,
+                          edge=mesh.edge, edge_face_normal=mesh.edge_face_normal)
+
+        def one(p, h):
+            cap = GeomInfo(pos=p[:3], mat=p[3:].reshape(3, 3), size=jnp.array([radius, h, 0.0]))
+            dist, _, n = collision._capsule_convex(cap, info)
+            k = jnp.argmin(dist)
+            return dist[k], n[k]
+        return jax.vmap(one)(pose[:3], half)
+
+    out = {}
+    for s, (name, model) in enumerate(zip(SCENE.shapes, SCENE.shape_models)):
+        qpos = placements(model, ids, rng, PLACEMENTS)
+        c_dist, c_normal, pose = c_contacts(model, qpos, links, ids.polygon_geom)
+        m_dist, m_normal = jax.vmap(mend, in_axes=(None, 0))(s, jnp.asarray(pose))
+        out[name] = (c_dist, c_normal, np.asarray(m_dist), np.asarray(m_normal))
+    return out
+
+
+@pytest.mark.parametrize("shape", scene_lib.SHAPES)
+def test_finds_what_c_mujoco_finds(compared, shape):
+    c_dist, _, m_dist, _ = compared[shape]
+    assert (c_dist < 0).sum() >= 20, "too few contacts to compare"
+    missed = (c_dist < -CLEAR) & ~(m_dist < 0)
+    extra = (m_dist < -CLEAR) & ~(c_dist < 0)
+    assert not missed.any(), f"{missed.sum()} of C MuJoCo's contacts missed"
+    assert not extra.any(), f"{extra.sum()} contacts C MuJoCo does not have"
+
+
+@pytest.mark.parametrize("shape", scene_lib.SHAPES)
+def test_depth_and_normal_as_c_mujoco(compared, shape):
+    c_dist, c_normal, m_dist, m_normal = compared[shape]
+    both = (c_dist < 0) & (m_dist < 0)
+    err = np.abs(c_dist - m_dist)[both]
+    assert np.median(err) < 1e-3 and np.quantile(err, 0.9) < 5e-3, (np.median(err), err.max())
+    # A polygon cut deeper than its half-depth (0.1 m) ties with the end caps: both engines may
+    # then push along y, either way. Elsewhere the normals must lie in the plane, as C's do.
+    planar = both & (np.abs(c_normal[..., 1]) < 0.5)
+    assert planar.sum() >= 10
+    assert (np.abs(m_normal[..., 1])[planar] < 0.5).all(), "a normal along y"
+    cos = np.einsum("...d,...d", c_normal, m_normal)[planar]
+    assert np.quantile(cos, 0.1) > np.cos(np.radians(10)), np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def test_backend_steps_use_the_mend(monkeypatch):
+    """shaper.sim.mjx traces its steps with the mend, and leaves MJX's table as it was."""
+    from mujoco import mjx
+    from mujoco.mjx._src import collision_driver
+    from mujoco.mjx._src.types import GeomType
+    key = (GeomType.CAPSULE, GeomType.MESH)
+    own = collision_driver._COLLISION_FUNC[key]
+    seen = []
+
+    def spy(*args):
+        seen.append(True)
+        return real(*args)
+    real = collision.capsule_convex
+    spy.ncon = real.ncon
+    monkeypatch.setattr(collision, "capsule_convex", spy)
+    model = SCENE.shape_models[0]
+    jax.make_jaxpr(sim_mjx.step)(mjx.put_model(model), mjx.put_data(model, mujoco.MjData(model)))
+    assert seen, "the mend was not traced"
+    assert collision_driver._COLLISION_FUNC[key] is own
