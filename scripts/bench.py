@@ -59,9 +59,10 @@ SCORE_TABLE = "all"
 # mjx.step left out (what the rules, the policy and relaunches cost alone). (A still arm's
 # episodes are no measure of the physics: what no agent changes, vmap computes once.)
 MJX_KINDS = ("bare", "bare_picked", "episode", "episode_one_shape", "episode_no_physics")
-# Variants of the physics settings alone: Newton 8/8, and the energy fix (scene.ENERGY_FIX)
-# as it is and at 8/8 (physics_variant).
-PHYSICS_VARIANTS = ("newton8", "energy_fix", "energy_fix8")
+# Variants of the physics settings alone (physics_variant): Newton 8/8, and the physics before
+# 2026-12-21 (scene.PHYSICS_BEFORE: Newton 4/4, the servos' full gains; the step of a physics
+# step of that timestep, so rates per physics step compare).
+PHYSICS_VARIANTS = ("newton8", "before")
 # mjx_capsule_mesh: MJX's own capsule-mesh contact in place of the mend (shaper.sim.collision),
 # what the mend costs.
 MJX_VARIANTS = ("as_is", "box_walls", "box_goal", *PHYSICS_VARIANTS, "pairs2",
@@ -498,9 +499,8 @@ def _is_oom(error: Exception) -> bool:
 def physics_variant(name: str) -> dict:
     """The shaper.scene.Physics fields a PHYSICS_VARIANTS choice changes ({} for the others)."""
     from shaper import scene as scene_lib
-    newton8 = dict(solver_iterations=8, ls_iterations=8)
-    return {"newton8": newton8, "energy_fix": scene_lib.ENERGY_FIX,
-            "energy_fix8": {**scene_lib.ENERGY_FIX, **newton8}}.get(name, {})
+    return {"newton8": dict(solver_iterations=8, ls_iterations=8),
+            "before": scene_lib.PHYSICS_BEFORE}.get(name, {})
 
 
 def variant_model(scene, name: str):

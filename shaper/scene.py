@@ -57,14 +57,17 @@ ORIGINAL_ARROW_MOMENT = 0.0118
 class Physics:
     """Physics and scene settings. `substeps` physics steps make one 1/120 s control step."""
 
-    substeps: int = 2
+    # 3 physics steps per control step, Newton 6/6 and the velocity servos at half the XML's
+    # gains (since 2026-12-21; PHYSICS_BEFORE for what ran before): the physics under which no
+    # arm contact gains energy, pinches included, on C MuJoCo and on MJX, nothing escapes, and
+    # every outcome share stays within 1.6 points of a 4x finer step (README, "Physics you can
+    # trust").
+    substeps: int = 3
     gravity: float = 5.0          # m/s^2 downwards; the original's 500 px/s^2. The paper: 10.
     max_joint_rate: float = 4.0   # rad/s, the velocity actuators' control range
-    joint_gain: float = 1.0       # scales the velocity actuators' kv (per joint, in the XML)
-    # Newton iterations: 4 and 4 move no outcome share of random networks or a still arm by
-    # more than 1 point from 8 and 8 (BENCHMARKS.md), at 1.6x the MJX step rate.
-    solver_iterations: int = 4
-    ls_iterations: int = 4
+    joint_gain: float = 0.5       # scales the velocity actuators' kv (per joint, in the XML)
+    solver_iterations: int = 6    # Newton iterations
+    ls_iterations: int = 6        # and its line-search iterations
     # The original program's drag on a flying polygon, once per control step (its frame, 1/120
     # s): an impulse of (1 - |d|) x speed^2 x drag x mass against the flight, at the point
     # `drag_tail` behind the centre along the polygon's heading (its local +x: the arrow's
@@ -108,10 +111,10 @@ class Physics:
         return dataclasses.replace(self, substeps=self.substeps * factor)
 
 
-# The energy fix of README "Physics you can trust", not yet the default: Newton 6/6 and the
-# velocity servos at half their gains end the arm contacts' energy gains at the default step.
-# `dataclasses.replace(physics, **ENERGY_FIX)`; a run: --set physics.<name>=<value> for each.
-ENERGY_FIX = {"solver_iterations": 6, "ls_iterations": 6, "joint_gain": 0.5}
+# The physics before 2026-12-21: 2 substeps, Newton 4/4, the servos at the XML's gains. Arm
+# contacts there gained energy now and then (README). A config.json that lacks one of these
+# settings ran with it (settings.RunConfig.from_json fills them in).
+PHYSICS_BEFORE = {"substeps": 2, "solver_iterations": 4, "ls_iterations": 4, "joint_gain": 1.0}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -143,7 +143,7 @@ class RunConfig:
     def from_json(cls, d: dict) -> "RunConfig":
         """A config.json's settings: nested by stage, or flat by short names (the files written
         before the settings were nested: settings they lack have their defaults, which is what
-        ran)."""
+        ran; but the physics of scene.PHYSICS_BEFORE, the defaults when they were written)."""
         d = dict(d)
         if not any(isinstance(d.get(stage), dict) for stage in STAGES):
             # Runs from before the setting had the paper's inputs (the default is now "sincos").
@@ -155,6 +155,9 @@ class RunConfig:
         unknown = sorted(k for k in d if k not in NAMES)
         if unknown:
             raise UsageError(f"config.json has unknown settings {unknown}")
+        # The physics defaults changed on 2026-12-21: what a file lacks ran with the old ones.
+        for field, value in scene_lib.PHYSICS_BEFORE.items():
+            d.setdefault(f"physics.{field}", value)
         return cls.of(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 

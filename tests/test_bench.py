@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+from shaper import scene
+
 BENCH = pathlib.Path(__file__).resolve().parent.parent / "scripts" / "bench.py"
 
 
@@ -44,11 +46,12 @@ def test_cpu_bench_writes_documented_json(tmp_path):
     paths = set(bench.CEILING_PATHS) - (set() if "native" in loops else {"native"})
     for record in report["results"]:
         assert record["backend"] == "cpu"
-        assert record["population"] == 4 and record["threads"] == 1 and record["substeps"] == 2
+        assert record["population"] == 4 and record["threads"] == 1
+        assert record["substeps"] == scene.Physics().substeps
         for key in ("steps_per_second", "physics_steps_per_second", "ceiling_steps_per_second",
                     "ratio", "seconds"):
             assert record[key] > 0, key
-        assert record["physics_steps_per_second"] == pytest.approx(2 * record["steps_per_second"])
+        assert record["physics_steps_per_second"] == pytest.approx(record["substeps"] * record["steps_per_second"])
         assert record["ceiling_path"] in bench.CEILING_PATHS
         assert set(record["ceiling_by_path"]) == paths
         assert record["ceiling_steps_per_second"] == max(record["ceiling_by_path"].values())
@@ -75,14 +78,15 @@ def test_physics_variants_change_only_their_settings():
     """The MJX scene variants of the physics settings alone (bench.PHYSICS_VARIANTS): the
     solver's iterations and the servos' gain as named, everything else the scene's."""
     import numpy as np
-    from shaper import scene
     bench = _load_bench()
     as_is = bench.variant_model(scene.load(), "as_is")
-    fix = bench.variant_model(scene.load(), "energy_fix")
-    assert (fix.opt.iterations, fix.opt.ls_iterations) == (6, 6)
-    assert (as_is.opt.iterations, as_is.opt.ls_iterations) == (4, 4)
-    np.testing.assert_allclose(fix.actuator_gainprm[:, 0], 0.5 * as_is.actuator_gainprm[:, 0])
-    np.testing.assert_allclose(fix.actuator_biasprm[:, 2], 0.5 * as_is.actuator_biasprm[:, 2])
-    assert fix.ngeom == as_is.ngeom and fix.opt.timestep == as_is.opt.timestep
-    with pytest.raises(ValueError, match="energy_fix"):
+    before = bench.variant_model(scene.load(), "before")
+    assert (as_is.opt.iterations, as_is.opt.ls_iterations) == (6, 6)
+    assert (before.opt.iterations, before.opt.ls_iterations) == (4, 4)
+    np.testing.assert_allclose(before.actuator_gainprm[:, 0], 2 * as_is.actuator_gainprm[:, 0])
+    np.testing.assert_allclose(before.actuator_biasprm[:, 2], 2 * as_is.actuator_biasprm[:, 2])
+    assert before.ngeom == as_is.ngeom
+    assert np.isclose(before.opt.timestep, scene.CONTROL_DT / 2)
+    assert np.isclose(as_is.opt.timestep, scene.CONTROL_DT / 3)
+    with pytest.raises(ValueError, match="before"):
         bench.variant_model(scene.load(), "no_such_variant")

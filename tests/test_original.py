@@ -250,12 +250,15 @@ def test_world_angle_controller_holds_the_links_at_their_targets():
     _, trace = backend.run(policy, jnp.zeros((1, 1)), jax.random.split(jax.random.key(0), 1),
                            600, record=True)
     world = np.cumsum(trace["qpos"][0, 0][:, SCENE.ids.arm_qpos], axis=-1)
-    # Within 0.08 rad: the velocity servos sag under the links' weight (the wrist's kv 120
-    # against its 6 N m gives 0.05 rad/s, 0.04 rad at the controller's gain).
-    np.testing.assert_allclose(world[-1], -1.1 * np.asarray(out), atol=0.08)
+    # Within 0.1 rad: the velocity servos sag under the links' weight (the wrist's kv 120 at
+    # the default half gain against its 6 N m gives 0.1 rad/s, 0.08 rad at the controller's
+    # gain).
+    np.testing.assert_allclose(world[-1], -1.1 * np.asarray(out), atol=0.1)
     joints = trace["qpos"][0, 0][:, SCENE.ids.arm_qpos]
     rate = np.abs(np.diff(joints, axis=0)) / scene.CONTROL_DT
-    assert 1.1 < rate.max() < 1.2 * 1.05     # each joint's rate is capped at 1.2 rad/s
+    # Each joint's command is capped at 1.2 rad/s; a falling link's servo lets it run faster
+    # by its gravity torque over kv (0.14 rad/s here at the default half gains).
+    assert 1.1 < rate.max() < 1.2 + 0.16
 
 
 def test_controller_setting_is_checked():
@@ -338,7 +341,12 @@ def test_presets_still_load_old_config_files(tmp_path):
             obs_scaling=config.rules.obs_scaling, frame=config.rules.frame,
             count_per_step=config.rules.count_per_step)
         assert config.physics.drag == 0.0 and config.policy_config().command == "rate"
+        # They ran with the physics defaults of their day, not today's.
+        assert config.physics == dataclasses.replace(
+            scene.Physics(**scene.PHYSICS_BEFORE), shapes=config.physics.shapes)
     paper = settings.RunConfig.of(**settings.PRESETS["paper"])
+    # A file that names every physics setting keeps them all.
+    assert settings.RunConfig.from_json(paper.to_json()).physics == scene.Physics()
     # config.json by short names, as written before the settings were nested by stage
     flat = json.loads(json.dumps({settings.short_name(n): v for n, v in paper.flat().items()}))
     for new in ("normalisation", "drag", "spin_kept", "shapes", "cannon_side", "cannon_height",

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shaper import evaluate, reach, rules, settings
+from shaper import evaluate, reach, rules, scene, settings
 from shaper import policy as policy_lib
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
@@ -95,7 +95,8 @@ def test_the_script_writes_its_report(tmp_path):
     assert reach_script.main(["--flights", "2", "--programs", "2", "--seconds", "1.5",
                               "--episodes-per-run", "1", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert report["flights"] == 2 and report["programs"] == 2 and report["substeps"] == 2
+    assert report["flights"] == 2 and report["programs"] == 2
+    assert report["substeps"] == scene.Physics().substeps
     assert set(report["outcomes"]) == {"goal_box", "cannon", "target_wall", "goal_or_cannon",
                                        "off_target_wall"}
 

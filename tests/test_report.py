@@ -9,9 +9,10 @@ import sys
 import numpy as np
 import pytest
 
-from shaper import evaluate, report, settings, sweeps, training
+from shaper import evaluate, report, scene, settings, sweeps, training
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+COARSE = scene.Physics().substeps     # the default physics step, against --fine-substeps 4
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +43,7 @@ def test_results_of_a_sweep(sweep, tmp_path):
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
     data = json.loads(out.read_text())
-    assert list(data["reports"]) == ["2 substeps", "4 substeps"]
+    assert list(data["reports"]) == [f"{COARSE} substeps", "4 substeps"]
     assert set(data["summary"]) == {"crossover=uniform", "crossover=average", "(random)", "(still)"}
     for label, rep in data["reports"].items():
         assert rep["physics"]["substeps"] == int(label.split()[0])
@@ -55,20 +56,20 @@ def test_results_of_a_sweep(sweep, tmp_path):
         got = data["summary"]["crossover=average"][label]["target"]
         want = [rep["policies"][f"crossover=average-seed={s}"]["outcomes"]["target_wall"] for s in (0, 1)]
         np.testing.assert_allclose(got, want)
-    assert "| crossover=uniform | 2 | 2 substeps |" in result.stdout
+    assert f"| crossover=uniform | 2 | {COARSE} substeps |" in result.stdout
     # No group's mean can move further than its furthest-moving run.
     shifts = data["largest_shifts"]
     assert shifts["single_run"]["points"] >= shifts["group_mean"]["points"] - 1e-9
-    assert "largest change from 2 substeps to 4 substeps" in result.stdout
+    assert f"largest change from {COARSE} substeps to 4 substeps" in result.stdout
     # The largest change of any outcome of any policy, with both values.
     o = shifts["any_outcome"]
     coarse, fine = (data["reports"][label]["policies"][o["policy"]]["outcomes"][o["outcome"]]
-                    for label in ("2 substeps", "4 substeps"))
+                    for label in (f"{COARSE} substeps", "4 substeps"))
     assert (o["coarse"], o["fine"]) == (coarse, fine)
     assert o["points"] == pytest.approx(100 * abs(fine - coarse))
     for rep in data["reports"].values():
         every = [(p, e) for p in rep["policies"] for e in evaluate.ENDS]
-        assert max(abs(rep["policies"][p]["outcomes"][e] - data["reports"]["2 substeps"]["policies"][p]["outcomes"][e])
+        assert max(abs(rep["policies"][p]["outcomes"][e] - data["reports"][f"{COARSE} substeps"]["policies"][p]["outcomes"][e])
                    for p, e in every) <= o["points"] / 100 + 1e-12
         # Every pair of policies tested on the same flights: champions against each other
         # and against each baseline.
@@ -76,10 +77,10 @@ def test_results_of_a_sweep(sweep, tmp_path):
         assert n == 6 and len(rep["comparisons"]) == n * (n - 1) // 2
     assert "McNemar" in result.stdout and "episodes of 240 control steps" in md.read_text()
     # Each run's row: its flights and every share with its interval.
-    p = data["reports"]["2 substeps"]["policies"]["crossover=uniform-seed=0"]
+    p = data["reports"][f"{COARSE} substeps"]["policies"]["crossover=uniform-seed=0"]
     lo, hi = report.share_intervals(p)["target"]
     assert lo <= p["outcomes"]["target_wall"] <= hi
-    assert (f"| crossover=uniform-seed=0 | 2 substeps | {p['flights']} | "
+    assert (f"| crossover=uniform-seed=0 | {COARSE} substeps | {p['flights']} | "
             f"{100 * p['outcomes']['target_wall']:.1f} % [{100 * lo:.1f}-{100 * hi:.1f}]") in result.stdout
 
 
@@ -98,7 +99,7 @@ def test_results_refuse_an_unfinished_run(tmp_path):
                              "--random-genomes", "0", "--quiet", "--json", str(out)],
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
-    assert sum(json.loads(out.read_text())["reports"]["2 substeps"]["policies"]["cut"]["outcomes"].values()) == pytest.approx(1.0)
+    assert sum(json.loads(out.read_text())["reports"][f"{COARSE} substeps"]["policies"]["cut"]["outcomes"].values()) == pytest.approx(1.0)
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(tmp_path)],
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2 and "neither a run nor a sweep" in result.stderr

@@ -93,10 +93,11 @@ def test_timeout_ends_a_stuck_flight():
 
 def test_fastest_launches_never_leave_the_arena():
     # >= 1,000 launches at top speed, from the full raw angle ranges, both sides, every shape,
-    # with the arm spinning every joint at the limit.
+    # with the arm spinning every joint at the limit. (The spun arm's folded links cage about
+    # a tenth of the polygons near its base until their flight times out.)
     full = scene.load()
     config = rules.RulesConfig(speed=(FASTEST, FASTEST), aim_at_target=False)
-    result, trace = run(config, Spin(4.0), jnp.zeros((4, 1)), episodes=8, steps=5400, scn=full)
+    result, trace = run(config, Spin(4.0), jnp.zeros((4, 1)), episodes=11, steps=5400, scn=full)
     assert outcomes(result)["launches"] >= 1000
     xz = polygon_xz(full, trace["qpos"])
     g = full.geometry
@@ -133,9 +134,10 @@ def _side_of_links(scn, qpos):
     return cross.reshape(shape), along.reshape(shape)
 
 
-# The default physics and the energy fix of README "Physics you can trust" (Newton 6/6, the
-# servos at half their gains), which must keep what the default keeps before it can replace it.
-PHYSICS = {"default": scene.Physics(), "energy_fix": scene.Physics(**scene.ENERGY_FIX)}
+# The default physics, and at its step the Newton 6/6 and half gains of the default alone (the
+# energy fix of README "Physics you can trust" was first measured at 2 substeps): both keep
+# the links solid.
+PHYSICS = {"default": scene.Physics(), "two_substeps": scene.Physics(substeps=2)}
 
 
 @pytest.mark.parametrize("physics", PHYSICS)
@@ -323,10 +325,11 @@ def test_contact_speeds_flag_a_polygon_leaving_faster_than_the_bound():
 def test_physics_check_script_takes_the_physics_and_names_bad_values(tmp_path, capsys):
     out = tmp_path / "check.json"
     assert physics_check.main(["--agents", "2", "--episodes", "1", "--steps", "120",
-                               "--ls-iterations", "6", "--joint-gain", "0.5",
+                               "--ls-iterations", "4", "--joint-gain", "1.0", "--substeps", "2",
                                "--json", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert (report["ls_iterations"], report["joint_gain"], report["substeps"]) == (6, 0.5, 2)
+    assert (report["ls_iterations"], report["joint_gain"], report["substeps"]) == (4, 1.0, 2)
+    assert report["solver_iterations"] == scene.Physics().solver_iterations
     assert report["escapes"] == 0 and report["contacts"] >= 0
     with pytest.raises(SystemExit):
         physics_check.main(["--joint-gain", "0", "--json", str(tmp_path / "bad.json")])

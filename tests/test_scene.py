@@ -142,7 +142,7 @@ def test_physics_options():
     assert one.model.nsensor == len(scene.OBJECTS) and one.shapes == ("square",)
     assert one.model.geom_dataid[one.ids.polygon_geom] == one.model.mesh("square").id
     assert np.all(scene.load(scene.Physics(max_joint_rate=1.2)).model.actuator_ctrlrange == [-1.2, 1.2])
-    tuned = scene.load(scene.Physics(solver_iterations=8, ls_iterations=6, joint_gain=0.5)).model
+    tuned = scene.load(scene.Physics(solver_iterations=8, ls_iterations=6, joint_gain=0.25)).model
     assert (tuned.opt.iterations, tuned.opt.ls_iterations) == (8, 6)
     np.testing.assert_allclose(tuned.actuator_gainprm[:, 0], 0.5 * scene.load().model.actuator_gainprm[:, 0])
 
