@@ -4,6 +4,7 @@
     python scripts/evaluate.py --checkpoint runs/x                   # ~5,000 flights each
     python scripts/evaluate.py --checkpoint runs/x --substeps 8 --json eval.json   # finer physics
     python scripts/evaluate.py --checkpoint runs/x --episode-steps paper   # 60 s episodes
+    python scripts/evaluate.py --checkpoint docs/champion --physics today  # an old champion, today's physics
     python scripts/evaluate.py --flights 200 --markdown eval.md      # the baselines alone
     python scripts/evaluate.py --checkpoint runs/x --against docs/champion   # two champions, paired
 
@@ -58,8 +59,12 @@ def parse_args(argv=None):
     p.add_argument("--random-genomes", type=int, default=d.random_genomes,
                    help="random-weight agents averaged into the random baseline")
     p.add_argument("--seed", type=int, default=d.seed, help="picks the held-out flights")
+    p.add_argument("--physics", choices=("own", "today"), default="own",
+                   help="own: the checkpoint's physics; today: the step, solver and servo "
+                        "settings of today's default physics in place of its own (a champion "
+                        "trained before 2026-12-21 on the scene as it is now)")
     p.add_argument("--substeps", type=int, help="physics steps per control step "
-                   "(default: the checkpoint's)")
+                   "(default: the checkpoint's, or today's with --physics today)")
     p.add_argument("--backend", choices=BACKENDS, default=d.backend)
     p.add_argument("--episodes-per-run", type=int, default=d.episodes_per_run,
                    help="episodes per backend call (bounds the per-step trace's memory)")
@@ -86,7 +91,8 @@ def against(args, config, log):
     report.check_one_batch(champions)
     steps = champions["champion"].config.episode_steps
     config = dataclasses.replace(config, episode_steps=config.steps(steps))
-    result = report.evaluate_runs(champions, config, args.substeps, log=log)
+    result = report.evaluate_runs(champions, config, args.substeps, log=log,
+                                  today=args.physics == "today")
     return dataclasses.replace(result, checkpoint=str(args.checkpoint))
 
 
@@ -109,7 +115,8 @@ def main(argv=None) -> int:
             result = against(args, config, log)
         else:
             result = evaluate.evaluate_checkpoint(args.checkpoint, config, args.substeps,
-                                                  log=log, genome=args.genome)
+                                                  log=log, genome=args.genome,
+                                                  today=args.physics == "today")
     except (UsageError, ValueError) as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2

@@ -522,6 +522,11 @@ def _check_launches(trace, n: int, flights: dict, fires_right, height, launch):
         raise RuntimeError("a flight's launch differs from the rules' pool for its episode key")
 
 
+def _number(value, spec: str) -> str:
+    """A per-flight figure, or '-' where no flight ended (None)."""
+    return "-" if value is None else format(value, spec)
+
+
 def format_table(report: dict) -> str:
     """The JSON report as a terminal table: outcome shares, the target wall's 95 % interval,
     contacts and scores per flight."""
@@ -534,8 +539,8 @@ def format_table(report: dict) -> str:
         label = name if p["agents"] == 1 else f"{name} (x{p['agents']})"
         rows.append([label, str(p["flights"])] + [_percent(p["outcomes"][e]) for e in ENDS]
                     + [_interval(p["intervals"][COMPARED])]
-                    + [f"{p['arm_contacts_per_flight']:.2f}"]
-                    + [f"{p['mean_score'][t]:.1f}" for t in tables])
+                    + [_number(p["arm_contacts_per_flight"], ".2f")]
+                    + [_number(p["mean_score"][t], ".1f") for t in tables])
     l = report["launches"]
     shapes = ", ".join(f"{k} {v}" for k, v in l["shapes"].items())
     ph = report["physics"]
@@ -674,19 +679,31 @@ def _columns(head, rows) -> list:
     return [line(head)] + [line(r) for r in rows]
 
 
+def flown_physics(physics: scene_lib.Physics, substeps: int | None = None,
+                  today: bool = False) -> scene_lib.Physics:
+    """The physics a champion trained under `physics` is flown with: with `today`, the step,
+    solver and servo settings of today's default (scene.PHYSICS_BEFORE names them) in place of
+    its own; `substeps` then overrides the step (a finer re-check)."""
+    if today:
+        default = scene_lib.Physics()
+        physics = dataclasses.replace(physics, **{f: getattr(default, f)
+                                                  for f in scene_lib.PHYSICS_BEFORE})
+    if substeps is not None:
+        physics = dataclasses.replace(physics, substeps=int(substeps))
+    return physics
+
+
 def evaluate_checkpoint(checkpoint, config: EvalConfig = EvalConfig(), substeps: int | None = None,
-                        log=None, genome: str = "best") -> Evaluation:
+                        log=None, genome: str = "best", today: bool = False) -> Evaluation:
     """Evaluate a checkpoint's champion (None: only the baselines) under its own RunConfig's
-    physics, rules, network and episode length; `substeps` overrides the physics step (a
-    finer re-check), config.episode_steps the episode length. genome: "best" (the champion)
+    physics, rules, network and episode length; `substeps` and `today` change the physics
+    (flown_physics), config.episode_steps the episode length. genome: "best" (the champion)
     or "mean" (an evolution strategy's distribution mean; rundir.load_champion)."""
     champion, run_config = None, RunConfig()
     if checkpoint is not None:
         loaded = load_champion(checkpoint, genome)
         champion, run_config = loaded.genome, loaded.config
-    physics = run_config.physics
-    if substeps is not None:
-        physics = dataclasses.replace(physics, substeps=int(substeps))
+    physics = flown_physics(run_config.physics, substeps, today)
     config = dataclasses.replace(config, episode_steps=config.steps(run_config.episode_steps))
     return evaluate(config, champion, physics=physics, rules_config=run_config.rules,
                     policy_config=run_config.policy_config(),

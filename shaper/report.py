@@ -77,10 +77,10 @@ def check_one_batch(champions: dict, what: str = "champions") -> None:
 
 
 def evaluate_runs(champions: dict, config: evaluate_lib.EvalConfig, substeps: int | None = None,
-                  log=None) -> evaluate_lib.Evaluation:
+                  log=None, today: bool = False) -> evaluate_lib.Evaluation:
     """Every champion ({run name: Champion}, from load_champions), the random genomes and a
-    still arm on the same held-out episodes, in one batch; `substeps` overrides the physics
-    step, config.episode_steps the episodes' length (None: the runs' training length, which
+    still arm on the same held-out episodes, in one batch; `substeps` and `today` change the
+    physics (evaluate.flown_physics), config.episode_steps the episodes' length (None: the runs' training length, which
     they must then share). Returns the Evaluation, with a policy per run name."""
     configs = [c.config for c in champions.values()]
     first = configs[0]
@@ -91,9 +91,7 @@ def evaluate_runs(champions: dict, config: evaluate_lib.EvalConfig, substeps: in
                                      f"{differ[2]!r} steps: give the held-out length "
                                      "(--episode-steps)")
     config = dataclasses.replace(config, episode_steps=config.steps(first.episode_steps))
-    physics = first.physics
-    if substeps is not None:
-        physics = dataclasses.replace(physics, substeps=int(substeps))
+    physics = evaluate_lib.flown_physics(first.physics, substeps, today)
     return evaluate_lib.evaluate(config, physics=physics, rules_config=first.rules,
                                  policy_config=first.policy_config(), log=log,
                                  champions={n: c.genome for n, c in champions.items()})

@@ -1,5 +1,6 @@
 """shaper.evaluate and scripts/evaluate.py: held-out flights, the same for every policy."""
 
+import dataclasses
 import json
 import pathlib
 import sys
@@ -8,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from shaper import evaluate, rules
+from shaper import evaluate, rules, scene
 from shaper import policy as policy_lib
 from shaper.settings import RunConfig
 from shaper.training import Trainer
@@ -174,3 +175,22 @@ def test_bad_settings_exit_2(tmp_path, capsys):
     assert evaluate_script.parse_args(["--episode-steps", "paper"]).episode_steps == 7200
     assert evaluate_script.main(["--checkpoint", str(tmp_path / "none")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_an_old_champion_flies_its_own_physics_or_todays(tmp_path):
+    # docs/champion trained before the physics defaults changed: it replays with its own
+    # (scene.PHYSICS_BEFORE), and --physics today puts today's step, solver and servos in.
+    before = scene.Physics(**scene.PHYSICS_BEFORE)
+    kept = dataclasses.replace(before, gravity=7.0, shapes=("arrow",))
+    today = evaluate.flown_physics(kept, today=True)
+    assert today == dataclasses.replace(scene.Physics(), gravity=7.0, shapes=("arrow",))
+    assert evaluate.flown_physics(kept, substeps=8, today=True).substeps == 8
+    assert evaluate.flown_physics(kept) == kept
+    for physics, want in (("own", before), ("today", scene.Physics())):
+        out = tmp_path / f"{physics}.json"
+        assert evaluate_script.main(["--checkpoint", "docs/champion", "--physics", physics,
+                                     "--flights", "2", "--episode-steps", "120",
+                                     "--random-genomes", "0", "--quiet", "--json", str(out)]) == 0
+        flown = json.loads(out.read_text())["physics"]
+        assert {f: flown[f] for f in scene.PHYSICS_BEFORE} == \
+            {f: getattr(want, f) for f in scene.PHYSICS_BEFORE}
