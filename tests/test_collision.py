@@ -1,8 +1,8 @@
-"""The mended capsule-mesh contact (shaper.sim.collision) against C MuJoCo's, link by link.
+"""The mended capsule-mesh contact (shaper.sim.collision) against C MuJoCo's, capsule by capsule.
 
-Random placements of each shape near a random point of a random link, the arm in a random
-pose: C MuJoCo's contacts of every link with the polygon (mj_forward) against the mend's on the
-same geom poses. The mend must find every contact C MuJoCo finds, at C MuJoCo's depth, with its
+Random placements of each shape near a random point of a random capsule it can touch (the
+arm's links, the goal box's sides), the arm in a random pose: C MuJoCo's contacts of every such
+capsule with the polygon (mj_forward) against the mend's on the same geom poses. The mend must find every contact C MuJoCo finds, at C MuJoCo's depth, with its
 normal. MJX's own function misses some and points others along y (README, "Physics you can
 trust")."""
 
@@ -19,13 +19,15 @@ from shaper.sim import mjx as sim_mjx
 
 SCENE = scene_lib.load()
 PLACEMENTS = 150          # per shape
+# The capsules the polygon collides with: the links (radius 0.05 m) and the goal box's sides.
+CAPSULES = ("link1", "link2", "link3", "goal_top", "goal_bottom", "goal_back")
 # C MuJoCo's contacts this deep or deeper must be found; the mend's this deep must be C's too.
 CLEAR = 2e-3
 
 
-def placements(model, ids, rng, n):
+def placements(model, ids, capsules, rng, n):
     """(n, nq) qpos: the arm in a random pose, the polygon within 0.25 m (x and z) of a random
-    point of a random link, at a random angle."""
+    point of a random capsule, at a random angle."""
     data = mujoco.MjData(model)
     origin = SCENE.geometry.polygon_origin
     out = []
@@ -33,9 +35,9 @@ def placements(model, ids, rng, n):
         data.qpos[:] = model.qpos0
         data.qpos[ids.arm_qpos] = rng.uniform(-np.pi, np.pi, 3)
         mujoco.mj_kinematics(model, data)
-        link = rng.integers(3)
-        a, b = data.site_xpos[ids.link_start_sites[link]], data.site_xpos[ids.link_end_sites[link]]
-        point = a + rng.uniform() * (b - a)
+        g = capsules[rng.integers(len(capsules))]
+        axis = data.geom_xmat[g].reshape(3, 3)[:, 2] * model.geom_size[g, 1]
+        point = data.geom_xpos[g] + rng.uniform(-1, 1) * axis
         xz = point[[0, 2]] + rng.uniform(-0.25, 0.25, 2)
         data.qpos[ids.polygon_qpos] = (*(xz - origin), rng.uniform(-np.pi, np.pi))
         out.append(data.qpos.copy())
@@ -43,13 +45,13 @@ def placements(model, ids, rng, n):
 
 
 def c_contacts(model, qpos, links, polygon):
-    """Per placement and link: C MuJoCo's deepest contact (dist, normal from link to polygon),
-    dist +inf where there is none; and every link's geom pose."""
+    """Per placement and capsule: C MuJoCo's deepest contact (dist, normal from capsule to
+    polygon), dist +inf where there is none; and every capsule's geom pose."""
     data = mujoco.MjData(model)
-    n = len(qpos)
-    dist = np.full((n, 3), np.inf)
-    normal = np.zeros((n, 3, 3))
-    pose = np.zeros((n, 4, 12))     # links then the polygon: xpos (3) and xmat (9)
+    n, k = len(qpos), len(links)
+    dist = np.full((n, k), np.inf)
+    normal = np.zeros((n, k, 3))
+    pose = np.zeros((n, k + 1, 12))     # capsules then the polygon: xpos (3) and xmat (9)
     for i, q in enumerate(qpos):
         data.qpos[:] = q
         mujoco.mj_forward(model, data)
@@ -66,32 +68,31 @@ def c_contacts(model, qpos, links, polygon):
 
 @pytest.fixture(scope="module")
 def compared():
-    """{shape: (C's dist, C's normal, the mend's dist, the mend's normal)}, each (n, 3 links)."""
+    """{shape: (C's dist, C's normal, the mend's dist, the mend's normal)}, each (n, capsules)."""
     rng = np.random.default_rng(0)
     ids = SCENE.ids
-    links = [SCENE.model.geom(f"link{i}").id for i in (1, 2, 3)]
-    radius = float(SCENE.model.geom_size[links[0], 0])
-    half = jnp.asarray(SCENE.model.geom_size[links, 1])
+    links = [SCENE.model.geom(name).id for name in CAPSULES]
+    size = jnp.asarray(SCENE.model.geom_size[links])
     convex = sim_mjx.shape_convex(SCENE)
 
     @jax.jit
     def mend(shape, pose):
-        """The mend's deepest contact of each link with the polygon: (3,) dist, (3, 3) normal."""
+        """The mend's deepest contact of each capsule with the polygon: (K,) dist, (K, 3) normal."""
         mesh = jax.tree.map(lambda x: x[shape], convex)
-        info = ConvexInfo(pos=pose[3, :3], mat=pose[3, 3:].reshape(3, 3), size=jnp.zeros(3),
+        info = ConvexInfo(pos=pose[-1, :3], mat=pose[-1, 3:].reshape(3, 3), size=jnp.zeros(3),
                           vert=mesh.vert, face=mesh.face, face_normal=mesh.face_normal,
                           edge=mesh.edge, edge_face_normal=mesh.edge_face_normal)
 
-        def one(p, h):
-            cap = GeomInfo(pos=p[:3], mat=p[3:].reshape(3, 3), size=jnp.array([radius, h, 0.0]))
+        def one(p, size):
+            cap = GeomInfo(pos=p[:3], mat=p[3:].reshape(3, 3), size=size)
             dist, _, n = collision._capsule_convex(cap, info)
             k = jnp.argmin(dist)
             return dist[k], n[k]
-        return jax.vmap(one)(pose[:3], half)
+        return jax.vmap(one)(pose[:-1], size)
 
     out = {}
     for s, (name, model) in enumerate(zip(SCENE.shapes, SCENE.shape_models)):
-        qpos = placements(model, ids, rng, PLACEMENTS)
+        qpos = placements(model, ids, links, rng, PLACEMENTS)
         c_dist, c_normal, pose = c_contacts(model, qpos, links, ids.polygon_geom)
         m_dist, m_normal = jax.vmap(mend, in_axes=(None, 0))(s, jnp.asarray(pose))
         out[name] = (c_dist, c_normal, np.asarray(m_dist), np.asarray(m_normal))
