@@ -60,8 +60,8 @@ SCORE_TABLE = "all"
 # episodes are no measure of the physics: what no agent changes, vmap computes once.)
 MJX_KINDS = ("bare", "bare_picked", "episode", "episode_one_shape", "episode_no_physics")
 # Variants of the physics settings alone (physics_variant): Newton 8/8, and the physics before
-# 2026-12-21 (scene.PHYSICS_BEFORE: Newton 4/4, the servos' full gains; the step of a physics
-# step of that timestep, so rates per physics step compare).
+# 2026-12-21 (scene.PHYSICS_BEFORE: Newton 4/4, the servos' full gains, a 1/240 s physics
+# step; timed over as many physics steps as the scene's, so rates per physics step compare).
 PHYSICS_VARIANTS = ("newton8", "before")
 # mjx_capsule_mesh: MJX's own capsule-mesh contact in place of the mend (shaper.sim.collision),
 # what the mend costs.

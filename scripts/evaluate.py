@@ -88,7 +88,7 @@ def against(args, config, log):
                                   "checkpoint once, none named 'champion'")
     champions = {n: rundir.load_champion(p, args.genome)
                  for n, p in zip(names, [args.checkpoint, *args.against])}
-    report.check_one_batch(champions)
+    report.check_one_batch(champions, today=args.physics == "today")
     steps = champions["champion"].config.episode_steps
     config = dataclasses.replace(config, episode_steps=config.steps(steps))
     result = report.evaluate_runs(champions, config, args.substeps, log=log,

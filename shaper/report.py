@@ -17,6 +17,7 @@ import numpy as np
 
 from shaper import evaluate as evaluate_lib
 from shaper import rundir, settings, sweeps
+from shaper import scene as scene_lib
 from shaper import stats
 
 # The outcome shares a results table shows, and what they sum.
@@ -66,11 +67,14 @@ def load_champions(runs: dict, which: str = "champion") -> dict:
     return champions
 
 
-def check_one_batch(champions: dict, what: str = "champions") -> None:
+def check_one_batch(champions: dict, what: str = "champions", today: bool = False) -> None:
     """UsageError unless the champions ({name: Champion}) share the settings that fix the
     model, the rules and the network (settings.MODEL_SETTINGS): else they cannot fly in one
-    batch."""
-    differ = settings.first_difference([c.config for c in champions.values()], settings.MODEL_SETTINGS)
+    batch. With `today` the physics settings that evaluate.flown_physics replaces by today's
+    may differ: every champion flies today's."""
+    replaced = {f"physics.{f}" for f in scene_lib.PHYSICS_BEFORE} if today else set()
+    differ = settings.first_difference([c.config for c in champions.values()],
+                                       [n for n in settings.MODEL_SETTINGS if n not in replaced])
     if differ:
         name, a, b = differ
         raise settings.UsageError(f"the {what} differ in {name} ({a!r} and {b!r}): evaluate them apart")
@@ -80,8 +84,9 @@ def evaluate_runs(champions: dict, config: evaluate_lib.EvalConfig, substeps: in
                   log=None, today: bool = False) -> evaluate_lib.Evaluation:
     """Every champion ({run name: Champion}, from load_champions), the random genomes and a
     still arm on the same held-out episodes, in one batch; `substeps` and `today` change the
-    physics (evaluate.flown_physics), config.episode_steps the episodes' length (None: the runs' training length, which
-    they must then share). Returns the Evaluation, with a policy per run name."""
+    physics (evaluate.flown_physics), config.episode_steps the episodes' length (None: the
+    runs' training length, which they must then share). Returns the Evaluation, with a policy
+    per run name."""
     configs = [c.config for c in champions.values()]
     first = configs[0]
     if config.episode_steps is None:

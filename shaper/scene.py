@@ -59,9 +59,9 @@ class Physics:
 
     # 3 physics steps per control step, Newton 6/6 and the velocity servos at half the XML's
     # gains (since 2026-12-21; PHYSICS_BEFORE for what ran before): the physics under which no
-    # arm contact gains energy, pinches included, on C MuJoCo and on MJX, nothing escapes, and
-    # every outcome share stays within 1.6 points of a 4x finer step (README, "Physics you can
-    # trust").
+    # contact with one link gains energy on C MuJoCo or on MJX (of 512 random networks' pinches
+    # between links, one on C MuJoCo), nothing escapes, and every outcome share stays within
+    # 1.6 points of a 4x finer step (README, "Physics you can trust").
     substeps: int = 3
     gravity: float = 5.0          # m/s^2 downwards; the original's 500 px/s^2. The paper: 10.
     max_joint_rate: float = 4.0   # rad/s, the velocity actuators' control range

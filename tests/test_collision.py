@@ -2,8 +2,8 @@
 
 Random placements of each shape near a random point of a random capsule it can touch (the
 arm's links, the goal box's sides), the arm in a random pose: C MuJoCo's contacts of every such
-capsule with the polygon (mj_forward) against the mend's on the same geom poses. The mend must find every contact C MuJoCo finds, at C MuJoCo's depth, with its
-normal. MJX's own function misses some and points others along y (README, "Physics you can
+capsule with the polygon (mj_forward) against the mend's on the same geom poses. The mend
+must find every contact C MuJoCo finds, at C MuJoCo's depth, with its normal. MJX's own function misses some and points others along y (README, "Physics you can
 trust")."""
 
 import jax
@@ -44,11 +44,11 @@ def placements(model, ids, capsules, rng, n):
     return np.array(out)
 
 
-def c_contacts(model, qpos, links, polygon):
+def c_contacts(model, qpos, capsules, polygon):
     """Per placement and capsule: C MuJoCo's deepest contact (dist, normal from capsule to
     polygon), dist +inf where there is none; and every capsule's geom pose."""
     data = mujoco.MjData(model)
-    n, k = len(qpos), len(links)
+    n, k = len(qpos), len(capsules)
     dist = np.full((n, k), np.inf)
     normal = np.zeros((n, k, 3))
     pose = np.zeros((n, k + 1, 12))     # capsules then the polygon: xpos (3) and xmat (9)
@@ -57,11 +57,11 @@ def c_contacts(model, qpos, links, polygon):
         mujoco.mj_forward(model, data)
         for c in data.contact[:data.ncon]:
             pair = {int(c.geom1), int(c.geom2)}
-            for k, g in enumerate(links):
+            for k, g in enumerate(capsules):
                 if pair == {g, polygon} and c.dist < dist[i, k]:
                     sign = 1.0 if c.geom1 == g else -1.0   # frame[:3]: geom1 to geom2
                     dist[i, k], normal[i, k] = c.dist, sign * np.array(c.frame[:3])
-        for k, g in enumerate((*links, polygon)):
+        for k, g in enumerate((*capsules, polygon)):
             pose[i, k] = np.concatenate([data.geom_xpos[g], data.geom_xmat[g]])
     return dist, normal, pose
 
@@ -71,8 +71,8 @@ def compared():
     """{shape: (C's dist, C's normal, the mend's dist, the mend's normal)}, each (n, capsules)."""
     rng = np.random.default_rng(0)
     ids = SCENE.ids
-    links = [SCENE.model.geom(name).id for name in CAPSULES]
-    size = jnp.asarray(SCENE.model.geom_size[links])
+    capsules = [SCENE.model.geom(name).id for name in CAPSULES]
+    size = jnp.asarray(SCENE.model.geom_size[capsules])
     convex = sim_mjx.shape_convex(SCENE)
 
     @jax.jit
@@ -92,8 +92,8 @@ def compared():
 
     out = {}
     for s, (name, model) in enumerate(zip(SCENE.shapes, SCENE.shape_models)):
-        qpos = placements(model, ids, links, rng, PLACEMENTS)
-        c_dist, c_normal, pose = c_contacts(model, qpos, links, ids.polygon_geom)
+        qpos = placements(model, ids, capsules, rng, PLACEMENTS)
+        c_dist, c_normal, pose = c_contacts(model, qpos, capsules, ids.polygon_geom)
         m_dist, m_normal = jax.vmap(mend, in_axes=(None, 0))(s, jnp.asarray(pose))
         out[name] = (c_dist, c_normal, np.asarray(m_dist), np.asarray(m_normal))
     return out
@@ -132,11 +132,11 @@ def test_backend_steps_use_the_mend(monkeypatch):
     key = (GeomType.CAPSULE, GeomType.MESH)
     own = collision_driver._COLLISION_FUNC[key]
     seen = []
+    real = collision.capsule_convex
 
     def spy(*args):
         seen.append(True)
         return real(*args)
-    real = collision.capsule_convex
     spy.ncon = real.ncon
     monkeypatch.setattr(collision, "capsule_convex", spy)
     model = SCENE.shape_models[0]

@@ -11,6 +11,7 @@ import pytest
 
 from shaper import evaluate, rules, scene
 from shaper import policy as policy_lib
+from shaper import settings
 from shaper.settings import RunConfig
 from shaper.training import Trainer
 
@@ -194,3 +195,15 @@ def test_an_old_champion_flies_its_own_physics_or_todays(tmp_path):
         flown = json.loads(out.read_text())["physics"]
         assert {f: flown[f] for f in scene.PHYSICS_BEFORE} == \
             {f: getattr(want, f) for f in scene.PHYSICS_BEFORE}
+    # A champion of today's physics and one of the former fly together only under today's.
+    today_run = tmp_path / "today"
+    today_run.mkdir()
+    old = json.loads(open("docs/champion/champion.json").read())
+    old["run"] = settings.RunConfig.from_json(old["run"]).replace(
+        **{f"physics.{f}": getattr(scene.Physics(), f) for f in scene.PHYSICS_BEFORE}).to_json()
+    (today_run / "champion.json").write_text(json.dumps(old))
+    (today_run / "champion.npz").write_bytes(open("docs/champion/champion.npz", "rb").read())
+    pair = ["--checkpoint", "docs/champion", "--against", str(today_run), "--flights", "2",
+            "--episode-steps", "120", "--random-genomes", "0", "--quiet"]
+    assert evaluate_script.main(pair) == 2
+    assert evaluate_script.main([*pair, "--physics", "today"]) == 0

@@ -30,13 +30,12 @@ from mujoco.mjx._src import collision_convex, collision_driver, math
 from mujoco.mjx._src.types import GeomType
 
 
-def _segment_sat(cap_pts, convex):
+def _segment_sat(cap_pts, convex, edges):
     """The separating axis of least overlap of a segment (2, 3) and a convex mesh, in the mesh's
     frame: (overlap, unit axis pointing from the mesh to the segment, index of the axis: a face's
     below the number of faces, else that number plus an edge's). Overlap > 0 on every axis
-    means the segment is inside the mesh."""
+    means the segment is inside the mesh. edges: (E, 2, 3) the mesh's edges' end points."""
     u = cap_pts[1] - cap_pts[0]
-    edges = jnp.take(convex.vert, convex.edge, axis=0)            # (E, 2, 3)
     cross = jnp.cross(u, edges[:, 1] - edges[:, 0])               # (E, 3)
     size = jnp.linalg.norm(cross, axis=-1)
     # An edge parallel to the segment gives no axis: the face normals cover that direction.
@@ -54,17 +53,16 @@ def _segment_sat(cap_pts, convex):
     return overlap[best], axis, best
 
 
-def _inside_contact(cap, convex, cap_pts, overlap, axis, best):
+def _inside_contact(convex, edges, offsets, cap_pts, radius, overlap, axis, best):
     """Contacts (2 dist, 2 pos, 2 normal; mesh frame, normal from capsule to mesh) of a
-    capsule whose segment is inside the mesh, pushed out along `axis` by `overlap` + radius."""
-    radius = cap.size[0]
+    capsule whose segment is inside the mesh, pushed out along `axis` by `overlap` + radius.
+    offsets: (F,) each face plane's distance from the mesh's origin along its normal."""
     top = (convex.vert @ axis).max()      # the mesh's extent along the way out
     # Along a face normal: the part of the segment inside the mesh, each end its own contact
     # (a link lying in a face keeps two points, as MJX's face contacts do).
-    normals, offsets = convex.face_normal, jnp.einsum("fd,fd->f", convex.face_normal,
-                                                      convex.face[:, 0])
     a, b = cap_pts[0], cap_pts[1]
-    da, db = normals @ a - offsets, normals @ b - offsets          # > 0: outside that face
+    da = convex.face_normal @ a - offsets                          # > 0: outside that face
+    db = convex.face_normal @ b - offsets
     # Where the segment a + t (b - a) crosses each face plane; it is inside for t in [lo, hi].
     t = da / jnp.where(jnp.abs(da - db) > 1e-12, da - db, 1e-12)
     lo = jnp.max(jnp.where((da > 0) & (db <= 0), t, 0.0), initial=0.0)
@@ -75,7 +73,7 @@ def _inside_contact(cap, convex, cap_pts, overlap, axis, best):
     # edge that gives the axis comes nearest the segment.
     faces = convex.face_normal.shape[0]
     is_face = best < faces
-    edge = jnp.take(convex.vert, convex.edge[jnp.maximum(best - faces, 0)], axis=0)
+    edge = edges[jnp.maximum(best - faces, 0)]
     _, on_seg = math.closest_segment_to_segment_points(edge[0], edge[1], a, b)
     deepest = jnp.where(is_face, inside, jnp.stack([on_seg, on_seg]))
     depth = jnp.where(is_face, face_depth, jnp.array([overlap + radius, -1.0]))
@@ -94,18 +92,17 @@ def _in_face(points, convex):
     return (turn >= -1e-9).all(-1) | (turn <= 1e-9).all(-1)
 
 
-def _outside_contacts(convex, a, b, radius):
+def _outside_contacts(convex, edges, offsets, cap_pts, radius):
     """Contacts (2 dist, 2 pos, 2 normal from capsule to mesh; mesh frame) of a capsule whose
-    segment a-b is outside the mesh: the nearest pair of points of the segment and the mesh,
+    segment is outside the mesh: the nearest pair of points of the segment and the mesh,
     and a second pair elsewhere on the mesh where one is within the radius too (a link lying
     along a face keeps two points). Of two disjoint convex sets' nearest points one is an end
     of the segment on a face, or the two lie on the segment and on an edge of the mesh."""
-    edges = jnp.take(convex.vert, convex.edge, axis=0)             # (E, 2, 3)
+    a, b = cap_pts[0], cap_pts[1]
     on_mesh, on_seg = jax.vmap(math.closest_segment_to_segment_points,
                                in_axes=(0, 0, None, None))(edges[:, 0], edges[:, 1], a, b)
     ends = jnp.stack([a, b])                                      # (2, 3)
-    height = (jnp.einsum("fd,nd->nf", convex.face_normal, ends)
-              - jnp.einsum("fd,fd->f", convex.face_normal, convex.face[:, 0]))   # (2, F)
+    height = ends @ convex.face_normal.T - offsets                # (2, F)
     foot = ends[:, None] - height[..., None] * convex.face_normal  # (2, F, 3)
     on_face = (height > 0) & _in_face(ends, convex)
     mesh_pts = jnp.concatenate([on_mesh, foot.reshape(-1, 3)])
@@ -134,9 +131,14 @@ def _capsule_convex(cap, convex):
     centre = convex.mat.T @ (cap.pos - convex.pos)                  # the mesh's frame
     seg = (convex.mat.T @ cap.mat[:, 2]) * cap.size[1]
     cap_pts = jnp.stack([centre - seg, centre + seg])
-    overlap, axis, best = _segment_sat(cap_pts, convex)
-    in_dist, in_pos, in_normal = _inside_contact(cap, convex, cap_pts, overlap, axis, best)
-    out_dist, out_pos, out_normal = _outside_contacts(convex, cap_pts[0], cap_pts[1], cap.size[0])
+    radius = cap.size[0]
+    # What both cases read of the mesh, once: its edges' end points and its face planes.
+    edges = jnp.take(convex.vert, convex.edge, axis=0)             # (E, 2, 3)
+    offsets = jnp.einsum("fd,fd->f", convex.face_normal, convex.face[:, 0])
+    overlap, axis, best = _segment_sat(cap_pts, convex, edges)
+    in_dist, in_pos, in_normal = _inside_contact(convex, edges, offsets, cap_pts, radius,
+                                                 overlap, axis, best)
+    out_dist, out_pos, out_normal = _outside_contacts(convex, edges, offsets, cap_pts, radius)
     inside = overlap > 0
     dist = jnp.where(inside, in_dist, out_dist)
     pos = jnp.where(inside, in_pos, out_pos)
