@@ -82,14 +82,13 @@ def _inside_contact(convex, edges, offsets, cap_pts, radius, overlap, axis, best
     return -depth, pos, -jnp.stack([axis, axis])
 
 
-def _in_face(points, convex):
-    """(..., F) whether each of `points` (..., 3), projected on each face's plane, lies inside
-    that face (either winding; repeated padding vertices give empty edges that pass)."""
-    corner = convex.face                                           # (F, K, 3)
-    side = jnp.roll(corner, -1, axis=1) - corner
-    rel = points[..., None, None, :] - corner                      # (..., F, K, 3)
-    turn = jnp.einsum("...fkd,fd->...fk", jnp.cross(side, rel), convex.face_normal)
-    return (turn >= -1e-9).all(-1) | (turn <= 1e-9).all(-1)
+def _in_face(foot, convex, offsets):
+    """(2, F) whether each foot point (2, F, 3), the segment's ends dropped onto each face's
+    plane, lies in that face: within every face plane's half-space (a convex mesh's face is
+    its plane's part within all the others; padding repeats a face, which changes nothing).
+    Reads the face normals and offsets only, not the faces' corners."""
+    beyond = jnp.einsum("efd,gd->efg", foot, convex.face_normal) - offsets   # (2, F, F)
+    return (beyond <= 1e-6).all(-1)
 
 
 def _outside_contacts(convex, edges, offsets, cap_pts, radius):
@@ -104,7 +103,7 @@ def _outside_contacts(convex, edges, offsets, cap_pts, radius):
     ends = jnp.stack([a, b])                                      # (2, 3)
     height = ends @ convex.face_normal.T - offsets                # (2, F)
     foot = ends[:, None] - height[..., None] * convex.face_normal  # (2, F, 3)
-    on_face = (height > 0) & _in_face(ends, convex)
+    on_face = (height > 0) & _in_face(foot, convex, offsets)
     mesh_pts = jnp.concatenate([on_mesh, foot.reshape(-1, 3)])
     seg_pts = jnp.concatenate([on_seg, jnp.repeat(ends, height.shape[1], axis=0)])
     gap = jnp.concatenate([jnp.linalg.norm(on_mesh - on_seg, axis=-1),
@@ -132,9 +131,12 @@ def _capsule_convex(cap, convex):
     seg = (convex.mat.T @ cap.mat[:, 2]) * cap.size[1]
     cap_pts = jnp.stack([centre - seg, centre + seg])
     radius = cap.size[0]
-    # What both cases read of the mesh, once: its edges' end points and its face planes.
+    # What both cases read of the mesh, once: its edges' end points and its face planes, each
+    # plane's offset the mesh's extent along its normal (a convex mesh's faces support it).
+    # Neither reads the faces' corners: where each simulation has its own mesh data
+    # (shaper.sim.mjx), those are the largest of it to read at every step.
     edges = jnp.take(convex.vert, convex.edge, axis=0)             # (E, 2, 3)
-    offsets = jnp.einsum("fd,fd->f", convex.face_normal, convex.face[:, 0])
+    offsets = (convex.vert @ convex.face_normal.T).max(0)          # (F,)
     overlap, axis, best = _segment_sat(cap_pts, convex, edges)
     in_dist, in_pos, in_normal = _inside_contact(convex, edges, offsets, cap_pts, radius,
                                                  overlap, axis, best)
