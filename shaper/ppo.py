@@ -149,14 +149,23 @@ PRESETS = {
 }
 
 
+# brax.training.agents.ppo.train's _PMAP_AXIS_NAME (0.14.2).
+_BRAX_PMAP_AXIS = "i"
+
+
 def _device_put_replicated(x, devices):
     """`jax.device_put_replicated`, removed from JAX's API in 0.10 and still called by Brax
     0.14.2's PPO trainer: the drop-in of JAX's pmap migration guide (a leading axis of
-    len(devices), one slice per device)."""
+    len(devices), one slice per device). The mesh's axis is named as Brax's pmap axis ('i'),
+    so that the parameters Brax hands its evaluator before training are placed as those after
+    a training epoch: with another name each evaluation's placement differed from the last
+    and Brax's jitted evaluation compiled again at each of the first four (about 35 s each on
+    an H100); now twice (its first two calls, as Brax's donated state settles)."""
     import jax
     import jax.numpy as jnp
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
-    sharding = NamedSharding(Mesh(np.array(devices), ("replicas",)), PartitionSpec("replicas"))
+    sharding = NamedSharding(Mesh(np.array(devices), (_BRAX_PMAP_AXIS,)),
+                             PartitionSpec(_BRAX_PMAP_AXIS))
     return jax.tree.map(lambda v: jax.device_put(jnp.stack([jnp.asarray(v)] * len(devices)),
                                                  sharding), x)
 

@@ -52,6 +52,23 @@ def test_policy_kind_is_brax_deterministic_policy():
     assert float(jnp.abs(ours).max()) > 0.1        # not a trivially zero policy
 
 
+def test_replicated_state_is_placed_as_after_a_training_epoch():
+    """The stand-in for jax.device_put_replicated places what Brax hands its evaluator before
+    training as Brax's pmapped epoch places it after: else Brax's jitted evaluation compiles
+    anew at each of the first evaluations (35 s each on an H100)."""
+    from brax.training.agents.ppo import train as ppo_train
+    assert ppo._BRAX_PMAP_AXIS == ppo_train._PMAP_AXIS_NAME
+    devices = jax.local_devices()[:1]
+    tree = {"w": jnp.ones((3, 2)), "n": jnp.zeros(())}
+    before = ppo._device_put_replicated(tree, devices)
+    after = jax.pmap(lambda t: jax.tree.map(lambda x: x + 1, t),
+                     axis_name=ppo_train._PMAP_AXIS_NAME)(before)
+    unpmap = lambda t: jax.tree.map(lambda x: x.addressable_shards[0].data.squeeze(0), t)
+    for b, a in zip(jax.tree.leaves(unpmap(before)), jax.tree.leaves(unpmap(after))):
+        assert b.sharding == a.sharding
+        assert b.shape == a.shape
+
+
 def test_bad_settings_exit_2(tmp_path, capsys):
     assert ppo_script.main(SMOKE + ["--num-envs", "3", "--out", str(tmp_path / "a")]) == 2
     assert "num-envs" in capsys.readouterr().err
