@@ -54,11 +54,13 @@ SCORE_TABLE = "all"
 # instead of 4/4, MJX's max_geom_pairs 2, and no contacts at all (the ceiling of everything but
 # contacts).
 # Kinds of MJX run. bare: mjx.step alone (one shape's model); bare_picked: the same with every
-# simulation picking its shape's mesh each control step, as episodes do; episode: MjxBackend.run;
+# simulation picking its shape's mesh each control step, as episodes do; bare_picked_own: that with
+# MJX's own capsule-mesh contact in place of the mend (what picking costs each); episode: MjxBackend.run;
 # episode_one_shape: episodes of a one-shape scene (no pick); episode_no_physics: episodes with
 # mjx.step left out (what the rules, the policy and relaunches cost alone). (A still arm's
 # episodes are no measure of the physics: what no agent changes, vmap computes once.)
-MJX_KINDS = ("bare", "bare_picked", "episode", "episode_one_shape", "episode_no_physics")
+MJX_KINDS = ("bare", "bare_picked", "bare_picked_own", "episode", "episode_one_shape",
+             "episode_no_physics")
 # Variants of the physics settings alone (physics_variant): Newton 8/8, and the physics before
 # 2026-12-21 (scene.PHYSICS_BEFORE: Newton 4/4, the servos' full gains, a 1/240 s physics
 # step; timed over as many physics steps as the scene's, so rates per physics step compare).
@@ -671,8 +673,10 @@ def run_mjx(args, cache_dir, report) -> None:
                       "substeps": scene.physics.substeps, "steps": args.mjx_steps,
                       "shapes": list(scene.shapes), "compilation_cache": cache_dir is not None}
             try:
-                if kind in ("bare", "bare_picked"):
-                    record.update(mjx_bare(scene, sims, args, picked=kind == "bare_picked"))
+                if kind in ("bare", "bare_picked", "bare_picked_own"):
+                    variant = "mjx_capsule_mesh" if kind == "bare_picked_own" else "as_is"
+                    record.update(mjx_bare(scene, sims, args, variant,
+                                           picked=kind.startswith("bare_picked")))
                 elif kind in ("episode", "episode_no_physics"):
                     record.update(mjx_episode(scene, sims, args, physics=kind == "episode"))
                 else:
