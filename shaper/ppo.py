@@ -149,23 +149,19 @@ PRESETS = {
 }
 
 
-# brax.training.agents.ppo.train's _PMAP_AXIS_NAME (0.14.2).
-_BRAX_PMAP_AXIS = "i"
-
-
 def _device_put_replicated(x, devices):
     """`jax.device_put_replicated`, removed from JAX's API in 0.10 and still called by Brax
     0.14.2's PPO trainer: the drop-in of JAX's pmap migration guide (a leading axis of
-    len(devices), one slice per device). The mesh's axis is named as Brax's pmap axis ('i'),
-    so that the parameters Brax hands its evaluator before training are placed as those after
-    a training epoch: with another name each evaluation's placement differed from the last
-    and Brax's jitted evaluation compiled again at each of the first four (about 35 s each on
-    an H100); now twice (its first two calls, as Brax's donated state settles)."""
+    len(devices), one slice per device). The mesh's axis is Brax's pmap axis, so that the
+    parameters Brax hands its evaluator before training are placed as those after a training
+    epoch: under another name each evaluation's placement differed from the last and Brax's
+    jitted evaluation compiled again at each of the first four (its evaluations took 34-38 s
+    each on an H100); now twice (its first two calls, as Brax's donated state settles)."""
     import jax
     import jax.numpy as jnp
+    from brax.training.agents.ppo.train import _PMAP_AXIS_NAME as axis
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
-    sharding = NamedSharding(Mesh(np.array(devices), (_BRAX_PMAP_AXIS,)),
-                             PartitionSpec(_BRAX_PMAP_AXIS))
+    sharding = NamedSharding(Mesh(np.array(devices), (axis,)), PartitionSpec(axis))
     return jax.tree.map(lambda v: jax.device_put(jnp.stack([jnp.asarray(v)] * len(devices)),
                                                  sharding), x)
 

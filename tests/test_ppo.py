@@ -57,13 +57,13 @@ def test_replicated_state_is_placed_as_after_a_training_epoch():
     training as Brax's pmapped epoch places it after: else Brax's jitted evaluation compiles
     anew at each of the first evaluations (35 s each on an H100)."""
     from brax.training.agents.ppo import train as ppo_train
-    assert ppo._BRAX_PMAP_AXIS == ppo_train._PMAP_AXIS_NAME
     devices = jax.local_devices()[:1]
     tree = {"w": jnp.ones((3, 2)), "n": jnp.zeros(())}
     before = ppo._device_put_replicated(tree, devices)
     after = jax.pmap(lambda t: jax.tree.map(lambda x: x + 1, t),
                      axis_name=ppo_train._PMAP_AXIS_NAME)(before)
     unpmap = lambda t: jax.tree.map(lambda x: x.addressable_shards[0].data.squeeze(0), t)
+    assert before["w"].sharding.mesh.axis_names == (ppo_train._PMAP_AXIS_NAME,)
     for b, a in zip(jax.tree.leaves(unpmap(before)), jax.tree.leaves(unpmap(after))):
         assert b.sharding == a.sharding
         assert b.shape == a.shape
