@@ -539,6 +539,7 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
     import jax
     import numpy as np
     from mujoco import mjx
+    from shaper.sim import collision
     from shaper.sim import mjx as mjx_backend
     from shaper.sim.mjx import MjxBackend
     substeps = scene.physics.substeps
@@ -546,6 +547,7 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
     # The backend's step (the arm's contacts mended), or MJX's own for that variant.
     mjx_step = mjx.step if variant == "mjx_capsule_mesh" else mjx_backend.step
     mj_model = variant_model(scene, variant)
+    collision.check_planar(mj_model)
     model = mjx.put_model(mj_model)
     data0 = mjx.make_data(mj_model)
     k_rates, k_shapes = jax.random.split(jax.random.key(args.seed))

@@ -113,15 +113,69 @@ def test_finds_what_c_mujoco_finds(compared, shape):
 def test_depth_and_normal_as_c_mujoco(compared, shape):
     c_dist, c_normal, m_dist, m_normal = compared[shape]
     both = (c_dist < 0) & (m_dist < 0)
-    err = np.abs(c_dist - m_dist)[both]
-    assert np.median(err) < 1e-3 and np.quantile(err, 0.9) < 5e-3, (np.median(err), err.max())
-    # A polygon cut deeper than its half-depth (0.1 m) ties with the end caps: both engines may
-    # then push along y, either way. Elsewhere the normals must lie in the plane, as C's do.
+    # A polygon cut deeper than its half-depth (0.1 m) ties with the end caps, and C MuJoCo
+    # then pushes along y, which the planar joints cannot follow; the mend stays in the plane
+    # at any depth. Elsewhere its depth and normal must be C's.
     planar = both & (np.abs(c_normal[..., 1]) < 0.5)
     assert planar.sum() >= 10
-    assert (np.abs(m_normal[..., 1])[planar] < 0.5).all(), "a normal along y"
+    err = np.abs(c_dist - m_dist)[planar]
+    assert np.median(err) < 1e-3 and np.quantile(err, 0.9) < 5e-3, (np.median(err), err.max())
     cos = np.einsum("...d,...d", c_normal, m_normal)[planar]
     assert np.quantile(cos, 0.1) > np.cos(np.radians(10)), np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    # Where C goes along y, the mend's normals stay in the plane (next test).
+
+
+@pytest.mark.parametrize("shape", scene_lib.SHAPES)
+def test_normals_stay_in_the_plane(compared, shape):
+    _, _, m_dist, m_normal = compared[shape]
+    assert (np.abs(m_normal[..., 1])[m_dist < 0] < 1e-6).all()
+
+
+def _square_prism(angle, centre):
+    """ConvexInfo of a 0.2 m square prism along y, turned `angle` about y, at `centre`: the
+    fields the mend reads (corners and face normals; faces and edges are not read)."""
+    corners = np.array([(x, y, z) for x in (-0.1, 0.1) for y in (-0.1, 0.1) for z in (-0.1, 0.1)])
+    normals = np.array([(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)], float)
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    return ConvexInfo(pos=f32(centre), mat=f32(rot), size=f32(np.zeros(3)), vert=f32(corners),
+                      face=f32(np.zeros((6, 4, 3))), face_normal=f32(normals),
+                      edge=jnp.zeros((12, 2), int), edge_face_normal=f32(np.zeros((12, 2, 3))))
+
+
+@pytest.mark.parametrize("depth", [0.03, 0.08, 0.14])
+def test_a_corner_through_a_link_is_pushed_back_where_it_is(depth):
+    """A square's corner driven `depth` down through a link (a capsule along x, z = 0,
+    x from 0 to 1) at x = 0.3: one contact, at the corner, pushing the square up by the depth
+    plus the radius, and none at another corner."""
+    corner_x = 0.3
+    square = _square_prism(np.radians(45), (corner_x, 0.0, 0.1 * np.sqrt(2) - depth))
+    link = GeomInfo(pos=jnp.array([0.5, 0.0, 0.0]), size=jnp.array([0.05, 0.5, 0.0]),
+                    mat=jnp.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]))
+    dist, pos, normal = map(np.asarray, collision._capsule_convex(link, square))
+    active = dist < 0
+    assert active.sum() == 1
+    k = int(np.argmax(active))
+    assert dist[k] == pytest.approx(-(depth + 0.05), abs=1e-5)
+    np.testing.assert_allclose(normal[k], [0, 0, 1], atol=1e-5)   # from the link to the square
+    assert pos[k][0] == pytest.approx(corner_x, abs=1e-5)
+    assert pos[k][1] == 0
+
+
+def test_check_planar_names_what_is_not_planar():
+    collision.check_planar(SCENE.model)
+    spec = mujoco.MjSpec.from_string("""<mujoco><worldbody>
+        <body><joint name="tilt" type="hinge" axis="1 0 0"/>
+          <geom type="capsule" fromto="0 0 0 1 0 0" size="0.05"/></body>
+        </worldbody></mujoco>""")
+    with pytest.raises(ValueError, match="'tilt'"):
+        collision.check_planar(spec.compile())
+    spec = mujoco.MjSpec.from_string("""<mujoco><worldbody>
+        <geom name="off" type="capsule" fromto="0 0.2 0 1 0.2 0" size="0.05"/>
+        </worldbody></mujoco>""")
+    with pytest.raises(ValueError, match="'off'"):
+        collision.check_planar(spec.compile())
 
 
 def test_backend_steps_use_the_mend(monkeypatch):

@@ -1,4 +1,4 @@
-"""MJX's capsule-mesh contact, mended: the arm's links against the polygon.
+"""MJX's capsule-mesh contact, mended and made planar: the arm's links against the polygon.
 
 MJX (mujoco-mjx 4.1.0, `collision_convex._capsule_convex`) finds the deepest contact of a
 capsule and a convex mesh from the mesh's face normals alone. Its own TODO says what that
@@ -8,16 +8,22 @@ a long segment. In this scene an arm link (a capsule up to 1.75 m long) that cut
 polygon (a prism 0.2 m deep) then gets the prism's end cap as its contact: normal along y,
 which no planar joint can follow, 0.15 m deep. The polygon passes on into the link and is
 thrown out when the segment leaves it (README, "Physics you can trust": MJX's arm contacts over
-the energy bound). In shallow cases the same test reports no contact at all. C MuJoCo finds
-the right contact in both.
+the energy bound). In shallow cases the same test reports no contact at all.
 
-`capsule_convex` takes, where the segment is inside the mesh, the separating axis of least
-overlap among the mesh's face normals and the cross products of the segment with the mesh's
-edges (the complete set of axes for a segment and a convex polytope), as deep as that overlap
-plus the capsule's radius; where it is outside, the nearest points of the segment and the mesh
-(an end of the segment over a face, or the segment and an edge). `mended()` puts it in MJX's
-table of collision functions for (capsule, mesh) pairs while a step is traced: shaper.sim.mjx
-traces every step under it. tests/test_collision.py compares it with C MuJoCo's contacts.
+The scene is planar (`check_planar`): every joint turns about y or slides in the x-z plane,
+every capsule's segment lies in the plane y = 0, and every mesh is a prism along y that the
+plane cuts in its middle. A capsule and a mesh then meet as a segment and a convex polygon, the
+prism's cross-section, in the world's x-z plane, and `capsule_convex` solves that 2-D problem:
+where the segment crosses the polygon, the separating axis of least overlap among the polygon's
+sides' normals and the segment's normal (the complete set for a segment and a convex polygon),
+as deep as that overlap plus the capsule's radius, at the part of the segment inside the polygon
+(a side's axis) or at the polygon's corner deepest through the segment (the segment's normal);
+where it does not, the nearest points of the segment and the polygon (an end of the segment over
+a side, or a corner and its nearest point of the segment). No normal leaves the plane, however
+deep the cut, and the work is a 3-D test's fraction (2-D dots over a polygon's corners and
+sides, no edge-by-edge segment tests). `mended()` puts it in MJX's table of collision
+functions for (capsule, mesh) pairs while a step is traced: shaper.sim.mjx traces every step
+under it. tests/test_collision.py compares it with C MuJoCo's contacts.
 """
 
 from __future__ import annotations
@@ -26,126 +32,116 @@ import contextlib
 
 import jax
 import jax.numpy as jnp
+import mujoco
+import numpy as np
 from mujoco.mjx._src import collision_convex, collision_driver, math
 from mujoco.mjx._src.types import GeomType
 
+# The scene's plane: 3-D world vectors to their (x, z).
+_PLANE = jnp.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+# A mesh face whose normal is this far from the plane is a prism's end cap, not a side.
+_SIDE = 0.5
 
-def _segment_sat(cap_pts, convex, edges):
-    """The separating axis of least overlap of a segment (2, 3) and a convex mesh, in the mesh's
-    frame: (overlap, unit axis pointing from the mesh to the segment, index of the axis: a face's
-    below the number of faces, else that number plus an edge's). Overlap > 0 on every axis
-    means the segment is inside the mesh. edges: (E, 2, 3) the mesh's edges' end points."""
-    u = cap_pts[1] - cap_pts[0]
-    cross = jnp.cross(u, edges[:, 1] - edges[:, 0])               # (E, 3)
-    size = jnp.linalg.norm(cross, axis=-1)
-    # An edge parallel to the segment gives no axis: the face normals cover that direction.
-    valid = jnp.concatenate([jnp.ones(convex.face_normal.shape[0], bool),
-                             size > 1e-9 * jnp.maximum(jnp.linalg.norm(u), 1e-9)])
-    axes = jnp.concatenate([convex.face_normal, cross / jnp.maximum(size, 1e-12)[:, None]])
-    on_mesh = convex.vert @ axes.T                                # (V, A)
-    on_seg = cap_pts @ axes.T                                     # (2, A)
-    # Overlap moving the segment along +axis (out past the mesh's far side) and along -axis.
-    plus = on_mesh.max(0) - on_seg.min(0)
-    minus = on_seg.max(0) - on_mesh.min(0)
+
+def _separating_axis(vert, side, normal, a, b):
+    """The separating axis of least overlap of segment [a, b] and a convex polygon (its
+    corners `vert` (V, 2), its sides' unit normals `normal` (F, 2) where `side`): (overlap,
+    unit axis pointing from the polygon to the segment, whether it is a side's normal). Overlap
+    > 0 means the segment crosses the polygon."""
+    u = b - a
+    length = jnp.sqrt(u @ u)
+    across = jnp.array([-u[1], u[0]]) / jnp.maximum(length, 1e-12)
+    axes = jnp.concatenate([normal, across[None]])                 # (F + 1, 2)
+    valid = jnp.concatenate([side, (length > 1e-9)[None]])
+    on_poly = vert @ axes.T                                        # (V, F + 1)
+    on_seg = jnp.stack([a, b]) @ axes.T                            # (2, F + 1)
+    plus = on_poly.max(0) - on_seg.min(0)      # overlap moving the segment along +axis
+    minus = on_seg.max(0) - on_poly.min(0)     # ... and along -axis
     overlap = jnp.where(valid, jnp.minimum(plus, minus), jnp.inf)
     best = jnp.argmin(overlap)
     axis = jnp.where(plus[best] <= minus[best], 1.0, -1.0) * axes[best]
-    return overlap[best], axis, best
+    return overlap[best], axis, best < normal.shape[0]
 
 
-def _inside_contact(convex, edges, offsets, cap_pts, radius, overlap, axis, best):
-    """Contacts (2 dist, 2 pos, 2 normal; mesh frame, normal from capsule to mesh) of a
-    capsule whose segment is inside the mesh, pushed out along `axis` by `overlap` + radius.
-    offsets: (F,) each face plane's distance from the mesh's origin along its normal."""
-    top = (convex.vert @ axis).max()      # the mesh's extent along the way out
-    # Along a face normal: the part of the segment inside the mesh, each end its own contact
-    # (a link lying in a face keeps two points, as MJX's face contacts do).
-    a, b = cap_pts[0], cap_pts[1]
-    da = convex.face_normal @ a - offsets                          # > 0: outside that face
-    db = convex.face_normal @ b - offsets
-    # Where the segment a + t (b - a) crosses each face plane; it is inside for t in [lo, hi].
+def _inside_contacts(vert, side, normal, offsets, a, b, radius, overlap, axis, by_side):
+    """Contacts (2 depth, 2 pos, 2 normal from capsule to polygon) of a segment crossing the
+    polygon, pushed out along `axis` by `overlap` + radius. offsets: (F,) each side's
+    distance from the polygon's origin along its normal."""
+    u = b - a
+    # Along a side's normal: the part of the segment inside the polygon, each end its own
+    # contact (a link lying across a side keeps two points, as MJX's face contacts do).
+    da = jnp.where(side, normal @ a - offsets, -1.0)               # > 0: outside that side
+    db = jnp.where(side, normal @ b - offsets, -1.0)
     t = da / jnp.where(jnp.abs(da - db) > 1e-12, da - db, 1e-12)
     lo = jnp.max(jnp.where((da > 0) & (db <= 0), t, 0.0), initial=0.0)
     hi = jnp.min(jnp.where((db > 0) & (da <= 0), t, 1.0), initial=1.0)
-    inside = a + jnp.stack([lo, hi])[:, None] * (b - a)           # (2, 3)
-    face_depth = top - inside @ axis + radius                    # (2,)
-    # Across an edge: the segment's points are level along the axis; the contact is where the
-    # edge that gives the axis comes nearest the segment.
-    faces = convex.face_normal.shape[0]
-    is_face = best < faces
-    edge = edges[jnp.maximum(best - faces, 0)]
-    _, on_seg = math.closest_segment_to_segment_points(edge[0], edge[1], a, b)
-    deepest = jnp.where(is_face, inside, jnp.stack([on_seg, on_seg]))
-    depth = jnp.where(is_face, face_depth, jnp.array([overlap + radius, -1.0]))
-    # Midway between the capsule's surface and the mesh's, as MuJoCo places contacts.
+    inside = a + jnp.stack([lo, hi])[:, None] * u                  # (2, 2)
+    side_depth = (vert @ axis).max() - inside @ axis + radius
+    # Along the segment's normal: the polygon's corner deepest through the segment, where it
+    # comes nearest the segment.
+    corner = vert[jnp.argmax(vert @ axis)]
+    at = a + jnp.clip(((corner - a) @ u) / jnp.maximum(u @ u, 1e-12), 0.0, 1.0) * u
+    deepest = jnp.where(by_side, inside, jnp.stack([at, at]))
+    depth = jnp.where(by_side, side_depth, jnp.array([overlap + radius, -1.0]))
+    # Midway between the capsule's surface and the polygon's, as MuJoCo places contacts.
     pos = deepest - axis * radius + axis * (depth[:, None] / 2)
-    return -depth, pos, -jnp.stack([axis, axis])
+    return depth, pos, -jnp.stack([axis, axis])
 
 
-def _in_face(foot, convex, offsets):
-    """(2, F) whether each foot point (2, F, 3), the segment's ends dropped onto each face's
-    plane, lies in that face: within every face plane's half-space (a convex mesh's face is
-    its plane's part within all the others; padding repeats a face, which changes nothing).
-    Reads the face normals and offsets only, not the faces' corners."""
-    beyond = jnp.einsum("efd,gd->efg", foot, convex.face_normal) - offsets   # (2, F, F)
-    return (beyond <= 1e-6).all(-1)
-
-
-def _outside_contacts(convex, edges, offsets, cap_pts, radius):
-    """Contacts (2 dist, 2 pos, 2 normal from capsule to mesh; mesh frame) of a capsule whose
-    segment is outside the mesh: the nearest pair of points of the segment and the mesh,
-    and a second pair elsewhere on the mesh where one is within the radius too (a link lying
-    along a face keeps two points). Of two disjoint convex sets' nearest points one is an end
-    of the segment on a face, or the two lie on the segment and on an edge of the mesh."""
-    a, b = cap_pts[0], cap_pts[1]
-    on_mesh, on_seg = jax.vmap(math.closest_segment_to_segment_points,
-                               in_axes=(0, 0, None, None))(edges[:, 0], edges[:, 1], a, b)
-    ends = jnp.stack([a, b])                                      # (2, 3)
-    height = ends @ convex.face_normal.T - offsets                # (2, F)
-    foot = ends[:, None] - height[..., None] * convex.face_normal  # (2, F, 3)
-    on_face = (height > 0) & _in_face(foot, convex, offsets)
-    mesh_pts = jnp.concatenate([on_mesh, foot.reshape(-1, 3)])
-    seg_pts = jnp.concatenate([on_seg, jnp.repeat(ends, height.shape[1], axis=0)])
-    gap = jnp.concatenate([jnp.linalg.norm(on_mesh - on_seg, axis=-1),
-                           jnp.where(on_face, height, jnp.inf).reshape(-1)])
-    # From the capsule to the mesh: a face's inward normal, else along the gap.
-    face_dir = -jnp.broadcast_to(convex.face_normal, height.shape + (3,)).reshape(-1, 3)
-    edge_dir = (on_mesh - on_seg) / jnp.maximum(gap[:edges.shape[0], None], 1e-12)
-    direction = jnp.concatenate([edge_dir, face_dir])
+def _outside_contacts(vert, side, normal, offsets, a, b, radius):
+    """Contacts (2 dist, 2 pos, 2 normal from capsule to polygon) of a segment clear of the
+    polygon: the nearest pair of points of the two, and a second pair elsewhere on the polygon
+    where one is within the radius too (a link lying along a side keeps two points). Of a
+    segment's and a disjoint convex polygon's nearest points, one is an end of the segment over
+    a side, or one is a corner of the polygon."""
+    ends = jnp.stack([a, b])
+    height = ends @ normal.T - offsets                             # (2, F)
+    foot = ends[:, None] - height[..., None] * normal              # (2, F, 2)
+    # A foot is on its side where it is within every other side's half-plane.
+    within = (jnp.einsum("efd,gd->efg", foot, normal) - offsets <= 1e-6) | ~side
+    on_side = side & (height > 0) & within.all(-1)
+    u = b - a
+    s = jnp.clip(((vert - a) @ u) / jnp.maximum(u @ u, 1e-12), 0.0, 1.0)
+    near = a + s[:, None] * u                                      # (V, 2)
+    corner_gap = jnp.sqrt(((vert - near) ** 2).sum(-1))
+    poly_pts = jnp.concatenate([foot.reshape(-1, 2), vert])
+    seg_pts = jnp.concatenate([jnp.repeat(ends, normal.shape[0], axis=0), near])
+    gap = jnp.concatenate([jnp.where(on_side, height, jnp.inf).reshape(-1), corner_gap])
+    # From the capsule to the polygon: a side's inward normal, else along the gap.
+    direction = jnp.concatenate([
+        -jnp.broadcast_to(normal, height.shape + (2,)).reshape(-1, 2),
+        (vert - near) / jnp.maximum(corner_gap, 1e-12)[:, None]])
     first = jnp.argmin(gap)
-    apart = jnp.linalg.norm(mesh_pts - mesh_pts[first], axis=-1) > 0.1 * radius
+    apart = jnp.sqrt(((poly_pts - poly_pts[first]) ** 2).sum(-1)) > 0.1 * radius
     second = jnp.argmin(jnp.where(apart, gap, jnp.inf))
     pick = jnp.stack([first, second])
-    gap = gap[pick]
-    normal = direction[pick]
-    # Midway between the capsule's surface and the mesh's, as MuJoCo places contacts.
-    pos = (seg_pts[pick] + normal * radius + mesh_pts[pick]) / 2
-    dist = jnp.where(jnp.isfinite(gap), gap - radius, 1.0)
-    return dist, pos, normal
+    gap = jnp.where(jnp.stack([True, apart[second]]), gap[pick], jnp.inf)
+    normal_out = direction[pick]
+    pos = (seg_pts[pick] + normal_out * radius + poly_pts[pick]) / 2
+    return jnp.where(jnp.isfinite(gap), gap - radius, 1.0), pos, normal_out
 
 
 def _capsule_convex(cap, convex):
-    """Contacts of a capsule and a convex mesh: (2,) dist, (2, 3) pos, (2, 3) normals from the
-    capsule to the mesh, world frame."""
-    centre = convex.mat.T @ (cap.pos - convex.pos)                  # the mesh's frame
-    seg = (convex.mat.T @ cap.mat[:, 2]) * cap.size[1]
-    cap_pts = jnp.stack([centre - seg, centre + seg])
+    """Contacts of a capsule and a convex prism along y, both cut by the plane y = 0: (2,)
+    dist, (2, 3) pos, (2, 3) normals from the capsule to the mesh, world frame."""
+    # The plane's coordinates, centred on the mesh (small numbers, as a mesh frame's).
+    seg = cap.mat[:, 2] * cap.size[1]
+    a = _PLANE @ (cap.pos - seg - convex.pos)
+    b = _PLANE @ (cap.pos + seg - convex.pos)
     radius = cap.size[0]
-    # What both cases read of the mesh, once: its edges' end points and its face planes, each
-    # plane's offset the mesh's extent along its normal (a convex mesh's faces support it).
-    # Neither reads the faces' corners: where each simulation has its own mesh data
-    # (shaper.sim.mjx), those are the largest of it to read at every step.
-    edges = jnp.take(convex.vert, convex.edge, axis=0)             # (E, 2, 3)
-    offsets = (convex.vert @ convex.face_normal.T).max(0)          # (F,)
-    overlap, axis, best = _segment_sat(cap_pts, convex, edges)
-    in_dist, in_pos, in_normal = _inside_contact(convex, edges, offsets, cap_pts, radius,
-                                                 overlap, axis, best)
-    out_dist, out_pos, out_normal = _outside_contacts(convex, edges, offsets, cap_pts, radius)
+    rot = _PLANE @ convex.mat                                      # (2, 3): mesh frame to plane
+    vert = convex.vert @ rot.T                                     # (V, 2): each corner twice
+    normal = convex.face_normal @ rot.T                            # (F, 2)
+    side = jnp.abs(convex.face_normal @ convex.mat[1]) < _SIDE     # (F,) not an end cap
+    offsets = (vert @ normal.T).max(0)                             # (F,) a convex mesh's sides support it
+    overlap, axis, by_side = _separating_axis(vert, side, normal, a, b)
+    in_depth, in_pos, in_normal = _inside_contacts(vert, side, normal, offsets, a, b, radius,
+                                                   overlap, axis, by_side)
+    out_dist, out_pos, out_normal = _outside_contacts(vert, side, normal, offsets, a, b, radius)
     inside = overlap > 0
-    dist = jnp.where(inside, in_dist, out_dist)
-    pos = jnp.where(inside, in_pos, out_pos)
-    normal = jnp.where(inside, in_normal, out_normal)
-    return dist, convex.pos + pos @ convex.mat.T, normal @ convex.mat.T
+    dist = jnp.where(inside, -in_depth, out_dist)
+    pos = jnp.where(inside, in_pos, out_pos) @ _PLANE + convex.pos
+    return dist, pos, jnp.where(inside, in_normal, out_normal) @ _PLANE
 
 
 @collision_convex.collider(ncon=2)
@@ -153,6 +149,41 @@ def capsule_convex(cap, convex):
     """The contacts of a capsule and a convex mesh, for MJX's collision driver."""
     dist, pos, n = _capsule_convex(cap, convex)
     return dist, pos, jax.vmap(math.make_frame)(n)
+
+
+def check_planar(model: mujoco.MjModel, tol: float = 1e-6) -> None:
+    """Raise ValueError, naming the part, unless `model` is as planar as `capsule_convex`
+    needs: every joint a hinge about y or a slide in the x-z plane; in the model's reference
+    pose every capsule's segment in the plane y = 0 and every mesh a prism along y whose
+    corners lie at y = +-h, halved by that plane (so they stay so in every pose)."""
+    for j in range(model.njnt):
+        kind, axis = model.jnt_type[j], model.jnt_axis[j]
+        name = model.joint(j).name or f"joint {j}"
+        if kind == mujoco.mjtJoint.mjJNT_HINGE and np.abs(axis[[0, 2]]).max() <= tol:
+            continue
+        if kind == mujoco.mjtJoint.mjJNT_SLIDE and abs(axis[1]) <= tol:
+            continue
+        raise ValueError(f"joint {name!r} (type {int(kind)}, axis {axis.tolist()}): the MJX "
+                         "capsule-mesh contact needs hinges about y and slides in the x-z plane")
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    for g in range(model.ngeom):
+        name = model.geom(g).name or f"geom {g}"
+        mat = data.geom_xmat[g].reshape(3, 3)
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            y = data.geom_xpos[g, 1], mat[1, 2] * model.geom_size[g, 1]
+            if abs(y[0]) > tol or abs(y[1]) > tol:
+                raise ValueError(f"capsule {name!r} at y = {y[0]:.3g}, axis y {y[1]:.3g}: the MJX "
+                                 "capsule-mesh contact needs every capsule in the plane y = 0")
+        elif model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            mesh = model.geom_dataid[g]
+            start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+            y = (model.mesh_vert[start:start + count] @ mat.T)[:, 1] + data.geom_xpos[g, 1]
+            h = np.abs(y).max()
+            if np.abs(np.abs(y) - h).max() > tol * max(h, 1.0):
+                raise ValueError(f"mesh geom {name!r}: corners at y from {y.min():.3g} to "
+                                 f"{y.max():.3g}; the MJX capsule-mesh contact needs a prism "
+                                 "along y halved by the plane y = 0 (corners at y = +-h)")
 
 
 @contextlib.contextmanager

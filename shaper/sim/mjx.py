@@ -78,6 +78,8 @@ class MjxBackend:
     def __init__(self, scene: scene_lib.Scene, config: rules.RulesConfig = rules.RulesConfig(),
                  mesh: Mesh | None = None):
         self.scene, self.config = scene, config
+        for model in scene.shape_models:     # what the mended contacts need (ValueError if not)
+            collision.check_planar(model)
         self.mesh = population_mesh() if mesh is None else mesh
         self.consts = rules.make_consts(scene)
         self.model = mjx.put_model(scene.model)
