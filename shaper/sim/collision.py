@@ -39,7 +39,7 @@ from mujoco.mjx._src.types import GeomType
 
 # The scene's plane: 3-D world vectors to their (x, z).
 _PLANE = jnp.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-# A mesh face whose normal is this far from the plane is a prism's end cap, not a side.
+# A mesh face whose unit normal has a y component this large is a prism's end cap, not a side.
 _SIDE = 0.5
 
 
