@@ -57,7 +57,8 @@ SCORE_TABLE = "all"
 # simulation picking its shape's mesh each control step, as episodes do; bare_picked_own: that with
 # MJX's own capsule-mesh contact in place of the mend (what picking costs each); episode: MjxBackend.run;
 # episode_one_shape: episodes of a one-shape scene (no pick); episode_no_physics: episodes with
-# mjx.step left out (what the rules, the policy and relaunches cost alone). (A still arm's
+# mjx.step left out (what the policy and the rules' per-step checks cost alone: with no physics
+# the polygon never lands, so nothing is launched after each simulation's first). (A still arm's
 # episodes are no measure of the physics: what no agent changes, vmap computes once.)
 MJX_KINDS = ("bare", "bare_picked", "bare_picked_own", "episode", "episode_one_shape",
              "episode_no_physics")
