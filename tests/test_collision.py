@@ -171,6 +171,13 @@ def test_check_planar_names_what_is_not_planar():
         </worldbody></mujoco>""")
     with pytest.raises(ValueError, match="'tilt'"):
         collision.check_planar(spec.compile())
+    # A hinge written about y in a body turned about x turns about the world's z.
+    spec = mujoco.MjSpec.from_string("""<mujoco><worldbody>
+        <body euler="90 0 0"><joint name="turned" type="hinge" axis="0 1 0"/>
+          <geom type="sphere" size="0.05"/></body>
+        </worldbody></mujoco>""")
+    with pytest.raises(ValueError, match="'turned'"):
+        collision.check_planar(spec.compile())
     spec = mujoco.MjSpec.from_string("""<mujoco><worldbody>
         <geom name="off" type="capsule" fromto="0 0.2 0 1 0.2 0" size="0.05"/>
         </worldbody></mujoco>""")

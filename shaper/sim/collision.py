@@ -63,11 +63,12 @@ def _separating_axis(vert, side, normal, a, b):
     return overlap[best], axis, best < normal.shape[0]
 
 
-def _inside_contacts(vert, side, normal, offsets, a, b, radius, overlap, axis, by_side):
+def _inside_contacts(vert, near, side, normal, offsets, a, b, radius, overlap, axis, by_side):
     """Contacts (2 depth, 2 pos, 2 normal from capsule to polygon) of a segment crossing the
-    polygon, pushed out along `axis` by `overlap` + radius. offsets: (F,) each side's
-    distance from the polygon's origin along its normal."""
-    u = b - a
+    polygon, pushed out along `axis` by `overlap` + radius. near: (V, 2) each corner's nearest
+    point of the segment; offsets: (F,) each side's distance from the polygon's origin along
+    its normal."""
+    lift = vert @ axis                                             # (V,) along the way out
     # Along a side's normal: the part of the segment inside the polygon, each end its own
     # contact (a link lying across a side keeps two points, as MJX's face contacts do).
     da = jnp.where(side, normal @ a - offsets, -1.0)               # > 0: outside that side
@@ -75,12 +76,11 @@ def _inside_contacts(vert, side, normal, offsets, a, b, radius, overlap, axis, b
     t = da / jnp.where(jnp.abs(da - db) > 1e-12, da - db, 1e-12)
     lo = jnp.max(jnp.where((da > 0) & (db <= 0), t, 0.0), initial=0.0)
     hi = jnp.min(jnp.where((db > 0) & (da <= 0), t, 1.0), initial=1.0)
-    inside = a + jnp.stack([lo, hi])[:, None] * u                  # (2, 2)
-    side_depth = (vert @ axis).max() - inside @ axis + radius
-    # Along the segment's normal: the polygon's corner deepest through the segment, where it
-    # comes nearest the segment.
-    corner = vert[jnp.argmax(vert @ axis)]
-    at = a + jnp.clip(((corner - a) @ u) / jnp.maximum(u @ u, 1e-12), 0.0, 1.0) * u
+    inside = a + jnp.stack([lo, hi])[:, None] * (b - a)            # (2, 2)
+    side_depth = lift.max() - inside @ axis + radius
+    # Along the segment's normal: where the polygon's corner deepest through the segment
+    # comes nearest it.
+    at = near[jnp.argmax(lift)]
     deepest = jnp.where(by_side, inside, jnp.stack([at, at]))
     depth = jnp.where(by_side, side_depth, jnp.array([overlap + radius, -1.0]))
     # Midway between the capsule's surface and the polygon's, as MuJoCo places contacts.
@@ -88,7 +88,7 @@ def _inside_contacts(vert, side, normal, offsets, a, b, radius, overlap, axis, b
     return depth, pos, -jnp.stack([axis, axis])
 
 
-def _outside_contacts(vert, side, normal, offsets, a, b, radius):
+def _outside_contacts(vert, near, side, normal, offsets, a, b, radius):
     """Contacts (2 dist, 2 pos, 2 normal from capsule to polygon) of a segment clear of the
     polygon: the nearest pair of points of the two, and a second pair elsewhere on the polygon
     where one is within the radius too (a link lying along a side keeps two points). Of a
@@ -100,9 +100,6 @@ def _outside_contacts(vert, side, normal, offsets, a, b, radius):
     # A foot is on its side where it is within every other side's half-plane.
     within = (jnp.einsum("efd,gd->efg", foot, normal) - offsets <= 1e-6) | ~side
     on_side = side & (height > 0) & within.all(-1)
-    u = b - a
-    s = jnp.clip(((vert - a) @ u) / jnp.maximum(u @ u, 1e-12), 0.0, 1.0)
-    near = a + s[:, None] * u                                      # (V, 2)
     corner_gap = jnp.sqrt(((vert - near) ** 2).sum(-1))
     poly_pts = jnp.concatenate([foot.reshape(-1, 2), vert])
     seg_pts = jnp.concatenate([jnp.repeat(ends, normal.shape[0], axis=0), near])
@@ -112,7 +109,7 @@ def _outside_contacts(vert, side, normal, offsets, a, b, radius):
         -jnp.broadcast_to(normal, height.shape + (2,)).reshape(-1, 2),
         (vert - near) / jnp.maximum(corner_gap, 1e-12)[:, None]])
     first = jnp.argmin(gap)
-    apart = jnp.sqrt(((poly_pts - poly_pts[first]) ** 2).sum(-1)) > 0.1 * radius
+    apart = ((poly_pts - poly_pts[first]) ** 2).sum(-1) > (0.1 * radius) ** 2
     second = jnp.argmin(jnp.where(apart, gap, jnp.inf))
     pick = jnp.stack([first, second])
     gap = jnp.where(jnp.stack([True, apart[second]]), gap[pick], jnp.inf)
@@ -134,10 +131,15 @@ def _capsule_convex(cap, convex):
     normal = convex.face_normal @ rot.T                            # (F, 2)
     side = jnp.abs(convex.face_normal @ convex.mat[1]) < _SIDE     # (F,) not an end cap
     offsets = (vert @ normal.T).max(0)                             # (F,) a convex mesh's sides support it
+    # Each corner's nearest point of the segment (as math.closest_segment_point, without its
+    # 1e-6 bias in the denominator, which turns some near-touching normals by about a degree).
+    u = b - a
+    near = a + jnp.clip(((vert - a) @ u) / jnp.maximum(u @ u, 1e-12), 0.0, 1.0)[:, None] * u
     overlap, axis, by_side = _separating_axis(vert, side, normal, a, b)
-    in_depth, in_pos, in_normal = _inside_contacts(vert, side, normal, offsets, a, b, radius,
-                                                   overlap, axis, by_side)
-    out_dist, out_pos, out_normal = _outside_contacts(vert, side, normal, offsets, a, b, radius)
+    in_depth, in_pos, in_normal = _inside_contacts(vert, near, side, normal, offsets, a, b,
+                                                   radius, overlap, axis, by_side)
+    out_dist, out_pos, out_normal = _outside_contacts(vert, near, side, normal, offsets, a, b,
+                                                      radius)
     inside = overlap > 0
     dist = jnp.where(inside, -in_depth, out_dist)
     pos = jnp.where(inside, in_pos, out_pos) @ _PLANE + convex.pos
@@ -156,17 +158,18 @@ def check_planar(model: mujoco.MjModel, tol: float = 1e-6) -> None:
     needs: every joint a hinge about y or a slide in the x-z plane; in the model's reference
     pose every capsule's segment in the plane y = 0 and every mesh a prism along y whose
     corners lie at y = +-h, halved by that plane (so they stay so in every pose)."""
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
     for j in range(model.njnt):
-        kind, axis = model.jnt_type[j], model.jnt_axis[j]
+        kind, axis = model.jnt_type[j], data.xaxis[j]               # the world's axis
         name = model.joint(j).name or f"joint {j}"
         if kind == mujoco.mjtJoint.mjJNT_HINGE and np.abs(axis[[0, 2]]).max() <= tol:
             continue
         if kind == mujoco.mjtJoint.mjJNT_SLIDE and abs(axis[1]) <= tol:
             continue
-        raise ValueError(f"joint {name!r} (type {int(kind)}, axis {axis.tolist()}): the MJX "
-                         "capsule-mesh contact needs hinges about y and slides in the x-z plane")
-    data = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, data)
+        raise ValueError(f"joint {name!r} (type {int(kind)}, world axis "
+                         f"{np.round(axis, 6).tolist()}): the MJX capsule-mesh contact needs "
+                         "hinges about y and slides in the x-z plane")
     for g in range(model.ngeom):
         name = model.geom(g).name or f"geom {g}"
         mat = data.geom_xmat[g].reshape(3, 3)
