@@ -140,6 +140,10 @@ def parse_args(argv=None):
                       help="scene variants whose bare step is measured too, at the smallest "
                            "of --sizes (see MJX_VARIANTS; 'no_contacts' is the contact-free "
                            "ceiling)")
+    mjx_.add_argument("--profile", action="store_true",
+                      help="after timing, one more call of each MJX kind under jax.profiler: "
+                           "its kernels' time by source file, the device's idle time per "
+                           "control step (shaper.profiling)")
     cache = p.add_argument_group("compilation cache")
     cache.add_argument("--cache-dir", default=None,
                        help="JAX persistent cache where JAX runs on a GPU (default: "
@@ -591,6 +595,19 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
     qpos = np.asarray(record.pop("last"))
     record["nan_sims"] = int((~np.isfinite(qpos).all(axis=-1)).sum())
     record.update(_executable_memory(compiled["run"], sims))
+    if args.profile:
+        record["profile"] = profiled(call, compiled["run"], args.mjx_steps)
+    return record
+
+
+def profiled(call, compiled, steps: int) -> dict:
+    """One more call under jax.profiler: its kernels' time by source (shaper.profiling)."""
+    from shaper import profiling
+    try:
+        record = profiling.profile_call(call, compiled.as_text(), steps)
+    except Exception as e:  # a profiler that cannot run here leaves the timings standing
+        record = {"error": f"{type(e).__name__}: {str(e)[:500]}"}
+    log("profile: " + profiling.format_profile(record).replace("\n", "\n    "))
     return record
 
 
@@ -623,29 +640,33 @@ def mjx_episode(scene, sims: int, args, physics: bool = True) -> dict:
 
     backend_cls = MjxBackend if physics else NoPhysics
     backend = backend_cls(scene, rules.RulesConfig(observation=BENCH_OBSERVATION))
-    phases = compile_phases(backend, policy, params, keys, args.mjx_steps)
-    record = _time_first_and_steady(
-        lambda: backend.episodes(policy, params, keys, args.mjx_steps),
-        sims * args.mjx_steps, scene.physics.substeps, args.repeats)
+    phases, compiled = compile_phases(backend, policy, params, keys, args.mjx_steps)
+    call = lambda: backend.episodes(policy, params, keys, args.mjx_steps)
+    record = _time_first_and_steady(call, sims * args.mjx_steps, scene.physics.substeps,
+                                    args.repeats)
     # The jitted call reuses the program compile_phases made: its wait is the phases'.
     record["compile_seconds"] += sum(phases.values())
     record.update(population=sims // episodes, episodes=episodes, **phases,
                   **_evidence(record.pop("last")))
+    if args.profile:
+        record["profile"] = profiled(call, compiled, args.mjx_steps)
     return record
 
 
 def compile_phases(backend, policy, params, keys, steps: int) -> dict:
     """Seconds to trace, lower and compile the episodes' program (the compile a cache hit when
-    the persistent cache holds it): where a first call's wait goes."""
+    the persistent cache holds it): where a first call's wait goes. Returns (seconds by phase,
+    the compiled program)."""
     import time as time_lib
     t0 = time_lib.perf_counter()
     traced = type(backend).episodes.trace(backend, policy, params, keys, int(steps))
     t1 = time_lib.perf_counter()
     lowered = traced.lower()
     t2 = time_lib.perf_counter()
-    lowered.compile()
+    compiled = lowered.compile()
     t3 = time_lib.perf_counter()
-    return {"trace_seconds": t1 - t0, "lower_seconds": t2 - t1, "xla_compile_seconds": t3 - t2}
+    return ({"trace_seconds": t1 - t0, "lower_seconds": t2 - t1, "xla_compile_seconds": t3 - t2},
+            compiled)
 
 
 def _time_first_and_steady(call, sim_steps: int, substeps: int, repeats: int) -> dict:
