@@ -157,13 +157,17 @@ def profile_call(call, hlo_text: str, steps: int, top: int = 20) -> dict:
         kernels = copies = 0
         kernel_ns = 0.0
         first, last = None, None
-        for _, _, event in _events(profile):
+        for plane, _, event in _events(profile):
             stats = dict(event.stats)
             name = event.name
             if "memcpy" in name.lower():
                 copies += "dtoh" in name.lower().replace("_", "") or "d2h" in name.lower()
                 continue
+            # Every event of a GPU stream is a kernel; its op is the annotation XLA gave it, or
+            # else its name (XLA names a fusion's kernel after it, '.' as '_').
             op = stats.get("hlo_op")
+            if op is None and plane.startswith("/device:"):
+                op = name if name in names else re.sub(r"_(\d+)$", r".\1", name)
             if op is None or _CONTROL.match(op):
                 continue
             duration = float(event.duration_ns)
