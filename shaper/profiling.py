@@ -3,7 +3,7 @@ by the source line JAX recorded for each (the compiled HLO's metadata).
 
 `profile_call(call, hlo_text, steps)` runs `call()` once under the profiler and returns:
 wall seconds of the call; kernel seconds (the summed duration of every kernel or, on a CPU,
-every XLA op); their count; device-to-host copies (a while loop whose trip count XLA cannot
+every XLA op); their count, in all and by source; device-to-host copies (a while loop whose trip count XLA cannot
 see waits on one per iteration); and the kernel seconds by source: `mjx:<module>` for
 mujoco.mjx's code, `shaper:<module>` for this project's, `other:<file>` for the rest, `(none)`
 where the compiled op kept no source. On a GPU, wall minus kernel seconds is the device's
@@ -152,6 +152,7 @@ def profile_call(call, hlo_text: str, steps: int, top: int = 20) -> dict:
             return {"error": "the profiler wrote no trace"}
         profile = ProfileData.from_file(str(files[-1]))
         by_source = collections.Counter()
+        count_by_source = collections.Counter()
         by_op = collections.Counter()
         op_count = collections.Counter()
         kernels = copies = 0
@@ -175,6 +176,7 @@ def profile_call(call, hlo_text: str, steps: int, top: int = 20) -> dict:
             kernel_ns += duration
             cat, where = names.get(op, ("(none)", op))
             by_source[cat] += duration
+            count_by_source[cat] += 1
             by_op[(cat, where)] += duration
             op_count[(cat, where)] += 1
             start = float(event.start_ns)
@@ -187,6 +189,7 @@ def profile_call(call, hlo_text: str, steps: int, top: int = 20) -> dict:
         "kernels": kernels, "kernels_per_step": kernels / steps, "device_to_host_copies": copies,
         "gap_per_step_us": max(span - kernel_s, 0.0) / steps * 1e6,
         "by_source": {k: v * 1e-9 for k, v in by_source.most_common()},
+        "kernels_by_source": dict(count_by_source.most_common()),
         "top_ops": [{"source": cat, "where": where, "seconds": v * 1e-9,
                      "count": op_count[(cat, where)]}
                     for (cat, where), v in by_op.most_common(top)],
@@ -202,5 +205,8 @@ def format_profile(record: dict, width: int = 8) -> str:
             f"({record['kernels']} = {record['kernels_per_step']:.0f} a control step), idle "
             f"{record['gap_per_step_us']:.0f} us a control step, "
             f"{record['device_to_host_copies']} device-to-host copies")
-    rows = [f"  {v / total:6.1%}  {k}" for k, v in list(record["by_source"].items())[:width]]
+    count = record.get("kernels_by_source", {})
+    steps = record["kernels"] / max(record["kernels_per_step"], 1e-9)
+    rows = [f"  {v / total:6.1%}  {count.get(k, 0) / steps:7.0f} kernels a step  {k}"
+            for k, v in list(record["by_source"].items())[:width]]
     return "\n".join([head, *rows])
