@@ -653,7 +653,7 @@ def mjx_episode(scene, sims: int, args, physics: bool = True) -> dict:
     return record
 
 
-def compile_phases(backend, policy, params, keys, steps: int) -> dict:
+def compile_phases(backend, policy, params, keys, steps: int) -> tuple:
     """Seconds to trace, lower and compile the episodes' program (the compile a cache hit when
     the persistent cache holds it): where a first call's wait goes. Returns (seconds by phase,
     the compiled program)."""

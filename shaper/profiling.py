@@ -3,11 +3,13 @@ by the source line JAX recorded for each (the compiled HLO's metadata).
 
 `profile_call(call, hlo_text, steps)` runs `call()` once under the profiler and returns:
 wall seconds of the call; kernel seconds (the summed duration of every kernel or, on a CPU,
-every XLA op); their count, in all and by source; device-to-host copies (a while loop whose trip count XLA cannot
-see waits on one per iteration); and the kernel seconds by source: `mjx:<module>` for
-mujoco.mjx's code, `shaper:<module>` for this project's, `other:<file>` for the rest, `(none)`
-where the compiled op kept no source. On a GPU, wall minus kernel seconds is the device's
-idle time between kernels: launches and host waits, per control step in `gap_per_step_us`.
+every XLA op) and their count, in all and by source: `mjx:<scope>` for an op inside
+mujoco.mjx's `step` (its named scopes, e.g. `mjx:forward/solve`), `shaper:<module>` for this
+project's code, `other:<file>` for the rest, `(none)` where the compiled op kept no source.
+On a GPU also the device-to-host copies (a while loop whose trip count XLA cannot see waits on
+one per iteration) and the device's idle time between its first and last kernel, per control
+step (`gap_per_step_us`: launches and host waits); on a CPU, where ops run on several threads
+at once, that is None.
 """
 
 from __future__ import annotations
@@ -124,16 +126,17 @@ def category(path: str) -> str:
 
 
 def _events(profile):
-    """(plane name, line name, event) of every event of the device planes (GPU streams), or of
-    the host's XLA threads where there is no device plane (a CPU)."""
+    """(on a GPU?, [event]): the events of the GPU planes' streams, or where there is no GPU
+    plane (a CPU), of the host's threads."""
     planes = list(profile.planes)
     device = [p for p in planes if p.name.startswith("/device:") and "GPU" in p.name]
+    events = []
     for plane in device or [p for p in planes if p.name.startswith("/host:")]:
         lines = list(plane.lines)
         streams = [l for l in lines if l.name.startswith("Stream")]
         for line in (streams if device and streams else lines):
-            for event in line.events:
-                yield plane.name, line.name, event
+            events.extend(line.events)
+    return bool(device), events
 
 
 def profile_call(call, hlo_text: str, steps: int, top: int = 20) -> dict:
@@ -158,7 +161,8 @@ def profile_call(call, hlo_text: str, steps: int, top: int = 20) -> dict:
         kernels = copies = 0
         kernel_ns = 0.0
         first, last = None, None
-        for plane, _, event in _events(profile):
+        on_gpu, events = _events(profile)
+        for event in events:
             stats = dict(event.stats)
             name = event.name
             if "memcpy" in name.lower():
@@ -167,7 +171,7 @@ def profile_call(call, hlo_text: str, steps: int, top: int = 20) -> dict:
             # Every event of a GPU stream is a kernel; its op is the annotation XLA gave it, or
             # else its name (XLA names a fusion's kernel after it, '.' as '_').
             op = stats.get("hlo_op")
-            if op is None and plane.startswith("/device:"):
+            if op is None and on_gpu:
                 op = name if name in names else re.sub(r"_(\d+)$", r".\1", name)
             if op is None or _CONTROL.match(op):
                 continue
@@ -186,8 +190,9 @@ def profile_call(call, hlo_text: str, steps: int, top: int = 20) -> dict:
     span = (last - first) * 1e-9 if first is not None else 0.0
     return {
         "wall_seconds": wall, "kernel_seconds": kernel_s, "kernel_span_seconds": span,
-        "kernels": kernels, "kernels_per_step": kernels / steps, "device_to_host_copies": copies,
-        "gap_per_step_us": max(span - kernel_s, 0.0) / steps * 1e6,
+        "steps": steps, "kernels": kernels, "kernels_per_step": kernels / steps,
+        "device_to_host_copies": copies if on_gpu else None,
+        "gap_per_step_us": max(span - kernel_s, 0.0) / steps * 1e6 if on_gpu else None,
         "by_source": {k: v * 1e-9 for k, v in by_source.most_common()},
         "kernels_by_source": dict(count_by_source.most_common()),
         "top_ops": [{"source": cat, "where": where, "seconds": v * 1e-9,
@@ -202,11 +207,11 @@ def format_profile(record: dict, width: int = 8) -> str:
         return record["error"]
     total = record["kernel_seconds"] or 1.0
     head = (f"wall {record['wall_seconds']:.3f} s, kernels {record['kernel_seconds']:.3f} s "
-            f"({record['kernels']} = {record['kernels_per_step']:.0f} a control step), idle "
-            f"{record['gap_per_step_us']:.0f} us a control step, "
-            f"{record['device_to_host_copies']} device-to-host copies")
-    count = record.get("kernels_by_source", {})
-    steps = record["kernels"] / max(record["kernels_per_step"], 1e-9)
-    rows = [f"  {v / total:6.1%}  {count.get(k, 0) / steps:7.0f} kernels a step  {k}"
+            f"({record['kernels']} = {record['kernels_per_step']:.0f} a control step)")
+    if record["gap_per_step_us"] is not None:
+        head += (f", idle {record['gap_per_step_us']:.0f} us a control step, "
+                 f"{record['device_to_host_copies']} device-to-host copies")
+    count = record["kernels_by_source"]
+    rows = [f"  {v / total:6.1%}  {count[k] / record['steps']:7.0f} kernels a step  {k}"
             for k, v in list(record["by_source"].items())[:width]]
     return "\n".join([head, *rows])

@@ -40,7 +40,10 @@ def test_profile_charges_the_heavy_function_and_sums_to_the_kernels():
     assert abs(sum(record["by_source"].values()) - record["kernel_seconds"]) < 1e-9
     top = record["top_ops"][0]
     assert top["source"] == "other:test_profiling" and ":heavy:" in top["where"], record["top_ops"][:3]
-    assert "wall" in profiling.format_profile(record)
+    assert record["steps"] == 20 and sum(record["kernels_by_source"].values()) == record["kernels"]
+    if jax.devices()[0].platform == "cpu":   # ops overlap on threads: no idle time to speak of
+        assert record["gap_per_step_us"] is None and "idle" not in profiling.format_profile(record)
+    assert "kernels a step" in profiling.format_profile(record)
 
 
 def test_categories_and_mjx_scopes():
