@@ -39,21 +39,23 @@ def placements(scene, n: int, seed: int):
         body = data.xmat[model.geom_bodyid[g]].reshape(3, 3)
         frames.append(body.T @ data.geom_xmat[g].reshape(3, 3))
 
-    def turn(angle):                                  # about y, as the scene's hinges turn
-        c, s = np.cos(angle), np.sin(angle)
-        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    def turn(angle):                                  # (n, 3, 3) about y, as the scene's hinges turn
+        c, s, o, i = np.cos(angle), np.sin(angle), np.zeros_like(angle), np.ones_like(angle)
+        return np.stack([np.stack([c, o, s], -1), np.stack([o, i, o], -1),
+                         np.stack([-s, o, c], -1)], -2)
 
+    frames = np.stack(frames)
     shape = rng.integers(len(frames), size=n)
-    poly, cap = np.zeros((n, 12)), np.zeros((n, 12))
-    size = np.tile([0.05, 0.0, 0.0], (n, 1))
-    for i in range(n):
-        centre = np.array([rng.uniform(-2, 2), 0.0, rng.uniform(-2, 2)])
-        poly[i] = np.concatenate([centre, (turn(rng.uniform(-np.pi, np.pi)) @ frames[shape[i]]).ravel()])
-        size[i, 1] = rng.uniform(0.2, 0.9)
-        through = centre + np.array([rng.uniform(-0.25, 0.25), 0.0, rng.uniform(-0.25, 0.25)])
-        mat = turn(rng.uniform(-np.pi, np.pi)) @ np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float)
-        along = rng.uniform(-1, 1) * size[i, 1]
-        cap[i] = np.concatenate([through - along * mat[:, 2], mat.ravel()])
+    centre = np.stack([rng.uniform(-2, 2, n), np.zeros(n), rng.uniform(-2, 2, n)], -1)
+    poly = np.concatenate([centre, (turn(rng.uniform(-np.pi, np.pi, n)) @ frames[shape])
+                           .reshape(n, 9)], -1)
+    half = rng.uniform(0.2, 0.9, n)
+    size = np.stack([np.full(n, 0.05), half, np.zeros(n)], -1)
+    through = centre + np.stack([rng.uniform(-0.25, 0.25, n), np.zeros(n),
+                                 rng.uniform(-0.25, 0.25, n)], -1)
+    mat = turn(rng.uniform(-np.pi, np.pi, n)) @ np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float)
+    along = rng.uniform(-1, 1, n) * half
+    cap = np.concatenate([through - along[:, None] * mat[:, :, 2], mat.reshape(n, 9)], -1)
     return shape, poly, cap, size
 
 
