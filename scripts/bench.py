@@ -55,13 +55,18 @@ SCORE_TABLE = "all"
 # contacts).
 # Kinds of MJX run. bare: mjx.step alone (one shape's model); bare_picked: the same with every
 # simulation picking its shape's mesh each control step, as episodes do; bare_picked_own: that with
-# MJX's own capsule-mesh contact in place of the mend (what picking costs each); episode: MjxBackend.run;
+# MJX's own capsule-mesh contact in place of the mend (what picking costs each); bare_flight: the
+# picked step from the episodes' own start states (each polygon launched from its cannon, as an
+# episode's first flight) with the touch sensors read every control step: the same physics work
+# as an episode's but no rules, policy or relaunch (the other bare kinds' polygon falls from its
+# XML place, which makes fewer contacts and solver iterations, and they never read the sensors,
+# so XLA drops them); episode: MjxBackend.run;
 # episode_one_shape: episodes of a one-shape scene (no pick); episode_no_physics: episodes with
 # mjx.step left out (what the policy and the rules' per-step checks cost alone: with no physics
 # the polygon never lands, so nothing is launched after each simulation's first). (A still arm's
 # episodes are no measure of the physics: what no agent changes, vmap computes once.)
-MJX_KINDS = ("bare", "bare_picked", "bare_picked_own", "episode", "episode_one_shape",
-             "episode_no_physics")
+MJX_KINDS = ("bare", "bare_picked", "bare_picked_own", "bare_flight", "episode",
+             "episode_one_shape", "episode_no_physics")
 # Variants of the physics settings alone (physics_variant): Newton 8/8, and the physics before
 # 2026-12-21 (scene.PHYSICS_BEFORE: Newton 4/4, the servos' full gains, a 1/240 s physics
 # step; timed over as many physics steps as the scene's, so rates per physics step compare).
@@ -537,11 +542,15 @@ def variant_model(scene, name: str):
     return spec.compile()
 
 
-def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = False) -> dict:
+def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = False,
+             flight: bool = False) -> dict:
     """jit(scan of K = mjx_steps x substeps steps of vmap(mjx.step)) over `sims` datas of the
     scene's model, or of one of its MJX_VARIANTS. `picked`: each simulation a random shape
-    whose mesh it picks every control step (MjxBackend's pick), as episodes do."""
+    whose mesh it picks every control step (MjxBackend's pick), as episodes do. `flight`
+    (picked too): the simulations start from episode starts (MjxBackend.start: the polygon
+    launched, its shape the launch's) and read the touch sensors every control step."""
     import jax
+    import jax.numpy as jnp
     import numpy as np
     from mujoco import mjx
     from shaper.sim import collision
@@ -581,6 +590,23 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
             d, _ = jax.lax.scan(lambda d, _: (jax.vmap(control)(shapes, d), None), d, None,
                                 length=args.mjx_steps)
             return d.qpos
+
+    if flight:
+        keys = jax.random.split(jax.random.fold_in(k_shapes, 1), sims)
+        (_, _, _, starts, shapes), _ = jax.vmap(backend.start)(keys)
+        datas = jax.block_until_ready(starts.replace(ctrl=rates))
+
+        def run(m, d):
+            # The sensors summed each control step, so that XLA keeps them, as an episode's
+            # rules read them; the sum itself is one small reduction.
+            def control_step(carry, _):
+                d, touched = carry
+                d = backend._physics(shapes, d)
+                return (d, touched + d.sensordata.sum(axis=-1)), None
+            del m
+            (d, touched), _ = jax.lax.scan(control_step, (d, jnp.zeros(sims)), None,
+                                           length=args.mjx_steps)
+            return jnp.concatenate([d.qpos, touched[:, None]], axis=-1)
 
     compiled = {}
 
@@ -697,10 +723,10 @@ def run_mjx(args, cache_dir, report) -> None:
                       "substeps": scene.physics.substeps, "steps": args.mjx_steps,
                       "shapes": list(scene.shapes), "compilation_cache": cache_dir is not None}
             try:
-                if kind in ("bare", "bare_picked", "bare_picked_own"):
+                if kind in ("bare", "bare_picked", "bare_picked_own", "bare_flight"):
                     variant = "mjx_capsule_mesh" if kind == "bare_picked_own" else "as_is"
                     record.update(mjx_bare(scene, sims, args, variant,
-                                           picked=kind.startswith("bare_picked")))
+                                           picked=kind != "bare", flight=kind == "bare_flight"))
                 elif kind in ("episode", "episode_no_physics"):
                     record.update(mjx_episode(scene, sims, args, physics=kind == "episode"))
                 else:
