@@ -145,6 +145,12 @@ def parse_args(argv=None):
                       help="scene variants whose bare step is measured too, at the smallest "
                            "of --sizes (see MJX_VARIANTS; 'no_contacts' is the contact-free "
                            "ceiling)")
+    mjx_.add_argument("--training", default=None, metavar="PRESET",
+                      help="also time, at that evolve.py preset's own size, its episodes (its "
+                           "policy, inputs, agents x shared episodes and episode length, random "
+                           "genomes of its strategy's first ask) and its whole training "
+                           "generation (ask, the same episodes, score and tell): what training "
+                           "adds to the episodes, side by side (e.g. gpu)")
     mjx_.add_argument("--profile", action="store_true",
                       help="after timing, one more call of each MJX kind under jax.profiler: "
                            "its kernels' time by source file, the device's idle time per "
@@ -163,6 +169,10 @@ def parse_args(argv=None):
         p.error("--ceiling-paths: give at least one path")
     if args.loops is not None and not args.loops:
         p.error("--loops: give at least one loop")
+    if args.training is not None:
+        from shaper import settings
+        if args.training not in settings.PRESETS:
+            p.error(f"--training={args.training!r}: choose one of {', '.join(settings.PRESETS)}")
     return args
 
 
@@ -766,6 +776,62 @@ def run_mjx(args, cache_dir, report) -> None:
             report["results"].append(record)
             write_report(report, args)
             jax.clear_caches()
+    if args.training is not None:
+        log(f"mjx training: the {args.training} preset's episodes and generation ...")
+        try:
+            records = mjx_training(args.training, args)
+        except Exception as e:
+            records = [{"backend": "mjx", "kind": f"training:{args.training}", "sims": 0,
+                        "error": f"{type(e).__name__}: {str(e)[:2000]}"}]
+            log(f"mjx training: failed: {records[0]['error'][:300]}")
+        report["results"].extend(records)
+        write_report(report, args)
+
+
+def mjx_training(preset: str, args) -> list:
+    """Two records at an evolve.py preset's own size, side by side: its episodes alone
+    (MjxBackend.episodes with its policy, rules, P agents x E shared episodes of its length, the
+    genomes of its strategy's first ask) and its whole generation (training.make_generation:
+    ask, those episodes, score, tell), each timed as the bench's other kinds are (first call,
+    then the median of --repeats). Rates in control steps of the episodes."""
+    import jax
+    from shaper import settings, training
+    config = settings.preset_config(preset).replace(backend="mjx")
+    trainer = training.Trainer(config)
+    backend, policy = trainer.backend, trainer.policy
+    agents, episodes, steps = (config.strategy.population, config.episodes_per_agent,
+                               config.episode_steps)
+    sims, substeps = agents * episodes, trainer.scene.physics.substeps
+    state = trainer.init()
+    k_ask, keys = trainer.generation_keys(0)
+    params, _ = trainer.strategy.ask(k_ask, state.strategy)
+    base = {"backend": "mjx", "sims": sims, "population": agents, "episodes": episodes,
+            "steps": steps, "substeps": substeps, "preset": preset,
+            "device": jax.devices()[0].device_kind, "devices": len(jax.devices()),
+            "shapes": list(trainer.scene.shapes)}
+    phases, compiled = compile_phases(backend, policy, params, keys, steps)
+    call = lambda: backend.episodes(policy, params, keys, steps)
+    record = dict(base, kind=f"training:{preset}:episodes",
+                  **_time_first_and_steady(call, sims * steps, substeps, args.repeats))
+    record["compile_seconds"] += sum(phases.values())
+    record.update(phases, **_evidence(record.pop("last")))
+    if args.profile:
+        record["profile"] = profiled(call, compiled, steps)
+    records = [record]
+    generation, states = training.make_generation([trainer], backend), [state]
+
+    def one_generation():
+        states[0] = generation(states)[0][0]
+        return states[0]
+
+    record = dict(base, kind=f"training:{preset}:generation",
+                  **_time_first_and_steady(one_generation, sims * steps, substeps, args.repeats))
+    record.pop("last")
+    records.append(record)
+    for r in records:
+        log(f"mjx {r['kind']}: {r['steps_per_second']:,.0f} steps/s "
+            f"({r['physics_steps_per_second']:,.0f} physics), compile {r['compile_seconds']:.1f} s")
+    return records
 
 
 # ----------------------------------------------------------------------------- report
