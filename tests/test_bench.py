@@ -74,6 +74,17 @@ def test_bad_arguments_exit_with_usage_error():
     assert e.value.code == 2
 
 
+def test_training_preset_is_checked(capsys):
+    """--training names an evolve.py preset; another name is refused with the valid ones."""
+    bench = _load_bench()
+    assert bench.parse_args(["--backend", "mjx", "--training", "gpu"]).training == "gpu"
+    with pytest.raises(SystemExit) as e:
+        bench.parse_args(["--backend", "mjx", "--training", "gpus"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "'gpus'" in err and "gpu" in err and "defend" in err
+
+
 def test_physics_variants_change_only_their_settings():
     """The MJX scene variants of the physics settings alone (bench.PHYSICS_VARIANTS): the
     solver's iterations and the servos' gain as named, everything else the scene's."""
