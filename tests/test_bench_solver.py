@@ -1,0 +1,62 @@
+"""scripts/bench_solver.py: counts MJX's Newton iterations without changing the physics."""
+
+import importlib.util
+import pathlib
+
+import jax
+import numpy as np
+import pytest
+
+from shaper import scene as scene_lib
+
+SCRIPT = pathlib.Path(__file__).resolve().parent.parent / "scripts" / "bench_solver.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("bench_solver", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_counting_solve_changes_only_the_count():
+    from shaper.sim.mjx import MjxBackend, step
+    bench = _load()
+    scene = scene_lib.load()
+    backend = MjxBackend(scene)
+    (_, _, _, data, shape), _ = backend.start(jax.random.key(3))
+    model = backend.shaped(shape)
+    data = data.replace(ctrl=jax.numpy.array([3.0, -3.0, 2.0]))   # the arm swings
+
+    def steps(d):   # 60 physics steps, and each one's count
+        def one(d, _):
+            d = step(model, d)
+            return d, d._impl.solver_niter
+        return jax.lax.scan(one, d, None, length=60)
+    from mujoco.mjx._src import solver
+    original = solver.solve
+    plain, plain_niter = jax.jit(steps)(data)
+    with bench.counting_solve():
+        counted, niter = jax.jit(lambda d: steps(d))(data)   # a new function: traced again
+    np.testing.assert_array_equal(np.asarray(plain.qpos), np.asarray(counted.qpos))
+    np.testing.assert_array_equal(np.asarray(plain.qvel), np.asarray(counted.qvel))
+    assert not np.asarray(plain_niter).any()           # MJX's own solve does not count
+    niter = np.asarray(niter)
+    assert niter.max() >= 1 and niter.max() <= scene.model.opt.iterations
+    assert solver.solve is original                    # put back on leaving
+
+
+def test_a_looser_tolerance_stops_the_batch_sooner(capsys):
+    bench = _load()
+    records = bench.count(scene_lib.load(), sims=8, steps=40, tolerances=(1e-8, 1e-5), seed=0)
+    tight, loose = records
+    assert 0 < tight["mean_per_physics_step"] <= tight["batch_most_per_physics_step"] <= 6
+    assert loose["mean_per_physics_step"] <= loose["batch_most_per_physics_step"]
+    assert loose["batch_most_per_physics_step"] < tight["batch_most_per_physics_step"]
+    assert tight["end_moved_median_m"] == 0.0
+
+
+def test_bad_tolerance_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit):
+        _load().main(["--tolerances", "1e-8", "0"])
+    assert "--tolerances [0.0]" in capsys.readouterr().err
