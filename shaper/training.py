@@ -128,7 +128,9 @@ def make_generation(trainers, backend):
             out.append(new)
             stats.append(st)
             at += n
-        return out, stats
+        # Strong types out (OpenAI-ES's tell keeps its std weak): the next generation's
+        # pytree.strong then casts nothing outside this program.
+        return pytree.strong(out), stats
 
     ask_jit, tell_jit = jax.jit(ask), jax.jit(tell)
 
