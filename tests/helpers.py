@@ -2,6 +2,8 @@
 
 import contextlib
 import dataclasses
+import importlib.util
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -69,3 +71,14 @@ def lowerings():
         yield seen
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
+
+
+SCRIPTS = pathlib.Path(__file__).resolve().parent.parent / "scripts"
+
+
+def script_module(name: str):
+    """scripts/<name>.py loaded as a module (the scripts are no package), to call its parts."""
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

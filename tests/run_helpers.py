@@ -1,7 +1,6 @@
 """What the run tests share: small settings, the run directory's files, evolve.py in a
 subprocess or in this process, and damage done to a checkpoint."""
 
-import importlib.util
 import pathlib
 import subprocess
 import sys
@@ -9,6 +8,7 @@ import sys
 import numpy as np
 
 from shaper import rundir
+from helpers import script_module
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 TINY = dict(population=6, parents=2, generations=4, episode_steps=120, curriculum="schedule",
@@ -47,10 +47,7 @@ def evolve_script(*args, final_flights=0, **kw):
 
 def evolve_module():
     """scripts/evolve.py as a module, to run its main() in this process (with a fake backend)."""
-    spec = importlib.util.spec_from_file_location("evolve", ROOT / "scripts" / "evolve.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return script_module("evolve")
 
 
 def truncate(path):

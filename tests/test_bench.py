@@ -1,6 +1,5 @@
 """scripts/bench.py: the cpu part at tiny sizes writes the documented JSON with positive rates."""
 
-import importlib.util
 import json
 import pathlib
 import subprocess
@@ -10,14 +9,13 @@ import pytest
 
 from shaper import scene
 
+from helpers import script_module
+
 BENCH = pathlib.Path(__file__).resolve().parent.parent / "scripts" / "bench.py"
 
 
 def _load_bench():
-    spec = importlib.util.spec_from_file_location("bench", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return script_module("bench")
 
 
 def test_cpu_bench_writes_documented_json(tmp_path):

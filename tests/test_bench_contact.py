@@ -1,7 +1,6 @@
 """scripts/bench_contact.py: times the contact tests on planar placements and compares a
 version of the module against the mend, placement by placement."""
 
-import importlib.util
 import pathlib
 
 import numpy as np
@@ -9,15 +8,13 @@ import pytest
 
 from shaper import scene as scene_lib
 
+from helpers import script_module
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-SCRIPT = ROOT / "scripts" / "bench_contact.py"
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location("bench_contact", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return script_module("bench_contact")
 
 
 def test_placements_are_planar_and_near_the_shape():

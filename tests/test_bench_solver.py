@@ -1,22 +1,15 @@
 """scripts/bench_solver.py: counts MJX's Newton iterations without changing the physics."""
 
-import importlib.util
-import pathlib
-
 import jax
 import numpy as np
 import pytest
 
 from shaper import scene as scene_lib
 
-SCRIPT = pathlib.Path(__file__).resolve().parent.parent / "scripts" / "bench_solver.py"
-
+from helpers import script_module
 
 def _load():
-    spec = importlib.util.spec_from_file_location("bench_solver", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return script_module("bench_solver")
 
 
 def test_the_counting_solve_changes_only_the_count():

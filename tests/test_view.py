@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+from helpers import script_module
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 VIEW = [sys.executable, str(ROOT / "scripts" / "view.py"), "--checkpoint", "docs/champion"]
 
@@ -30,10 +32,7 @@ def test_plays_the_champion_under_xvfb():
 
 
 def test_keys_pause_and_restart():
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("view", ROOT / "scripts" / "view.py")
-    view = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(view)
+    view = script_module("view")
     keys = view.Keys()
     keys(view.KEY_SPACE)
     assert keys.paused and not keys.restart
