@@ -53,3 +53,14 @@ def test_bad_tolerance_is_a_usage_error(capsys):
     with pytest.raises(SystemExit):
         _load().main(["--tolerances", "1e-8", "0"])
     assert "--tolerances [0.0]" in capsys.readouterr().err
+
+
+def test_a_lower_cap_holds_and_is_named(capsys):
+    bench = _load()
+    records = bench.count(scene_lib.load(), sims=8, steps=40, tolerances=(1e-8,), seed=0,
+                          solvers=[(6, 6), (2, 1)])
+    assert [(r["iterations"], r["ls_iterations"]) for r in records] == [(6, 6), (2, 1)]
+    assert records[1]["batch_most_per_physics_step"] <= 2
+    with pytest.raises(SystemExit):
+        bench.main(["--solvers", "6/0"])
+    assert "'6/0': both counts must be >= 1" in capsys.readouterr().err
