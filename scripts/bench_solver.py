@@ -92,10 +92,9 @@ def count(scene, sims: int, steps: int, tolerances, seed: int, solvers=None,
 
     records, first = [], None
     for iterations, ls_iterations in solvers:
-        if (iterations, ls_iterations) != (physics.solver_iterations, physics.ls_iterations):
-            backend = MjxBackend(scene_lib.load(dataclasses.replace(
-                physics, solver_iterations=iterations, ls_iterations=ls_iterations),
-                shapes=scene.shapes))
+        setting = dataclasses.replace(physics, solver_iterations=iterations,
+                                      ls_iterations=ls_iterations)
+        backend = MjxBackend(scene if setting == physics else scene_lib.load(setting))
         model0 = backend.model
         for tolerance in tolerances:
             # The backend's model with this tolerance: run's trace reads it, one trace each.
