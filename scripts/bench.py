@@ -552,6 +552,25 @@ def variant_model(scene, name: str):
     return spec.compile()
 
 
+def _random_rates(key, scene, sims: int):
+    """(sims, nu) fixed joint-rate commands, uniform over the actuators' range."""
+    import jax
+    return jax.random.uniform(key, (sims, scene.model.nu), minval=-1.0,
+                              maxval=1.0) * scene.physics.max_joint_rate
+
+
+def flight_starts(backend, sims: int, seed: int):
+    """`bare_flight`'s start states for `sims` simulations of MjxBackend `backend`: episode
+    starts (MjxBackend.start: each polygon launched, its shape the launch's), each with fixed
+    random joint-rate commands as ctrl. Returns (datas, shapes). scripts/bench_solver.py counts
+    the solver's iterations from the same states."""
+    import jax
+    k_rates, k_shapes = jax.random.split(jax.random.key(seed))
+    keys = jax.random.split(jax.random.fold_in(k_shapes, 1), sims)
+    (_, _, _, starts, shapes), _ = jax.vmap(backend.start)(keys)
+    return starts.replace(ctrl=_random_rates(k_rates, backend.scene, sims)), shapes
+
+
 def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = False,
              flight: bool = False) -> dict:
     """jit(scan of K = mjx_steps x substeps steps of vmap(mjx.step)) over `sims` datas of the
@@ -575,8 +594,7 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
     model = mjx.put_model(mj_model)
     data0 = mjx.make_data(mj_model)
     k_rates, k_shapes = jax.random.split(jax.random.key(args.seed))
-    rates = jax.random.uniform(k_rates, (sims, scene.model.nu), minval=-1.0,
-                               maxval=1.0) * scene.physics.max_joint_rate
+    rates = _random_rates(k_rates, scene, sims)
     # Fixed random joint-rate commands: the arms move, the polygon falls from its XML place.
     datas = jax.vmap(lambda ctrl: data0.replace(ctrl=ctrl))(rates)
     datas = jax.block_until_ready(datas)
@@ -602,9 +620,8 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
             return d.qpos
 
     if flight:
-        keys = jax.random.split(jax.random.fold_in(k_shapes, 1), sims)
-        (_, _, _, starts, shapes), _ = jax.vmap(backend.start)(keys)
-        datas = jax.block_until_ready(starts.replace(ctrl=rates))
+        datas, shapes = flight_starts(backend, sims, args.seed)
+        datas = jax.block_until_ready(datas)
 
         def run(m, d):
             # The sensors summed each control step, so that XLA keeps them, as an episode's

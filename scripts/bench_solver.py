@@ -7,13 +7,14 @@
 
 MJX's Newton solver is the physics step's one `lax.while_loop`; under `vmap` it runs until the
 batch's slowest simulation has converged, so a batch pays for its most iterations, not their
-mean (BENCHMARKS.md, the H100 profile); each iteration runs all its line-search iterations
-(a fixed `scan` under `lax.cond`, which `vmap` computes in full). This counts both, for the
-same start states as `scripts/bench.py`'s `bare_flight` kind (episode starts, each polygon
-launched, fixed random joint-rate commands), under each `opt.tolerance` (MuJoCo's default
-1e-8 first) and each `--solvers` setting (the scene's 6/6 by default), and how far each moves
-the polygon's end position from the first record's. The counts are the same on any device, so
-they can be had on a CPU; `--repeats N` adds the median seconds of N calls on this device, side by side.
+mean (BENCHMARKS.md, the H100 profile); each iteration runs all its line-search iterations (a
+fixed `scan` under `lax.cond`, which `vmap` computes in full). This counts both, for the start
+states of `scripts/bench.py`'s `bare_flight` kind (`bench.flight_starts`: episode starts, each
+polygon launched, fixed random joint-rate commands; the same for the same seed), under each
+`opt.tolerance` (MuJoCo's default 1e-8 first) and each `--solvers` setting (the scene's 6/6 by
+default), and how far each moves the polygon's end position from the first record's. The
+counts are the same on any device, so they can be had on a CPU; `--repeats N` adds the median
+seconds of N calls on this device, side by side.
 
 MJX's `solve` leaves `Data.solver_niter` at 0 (mujoco-mjx 4.1.0); this script runs a copy of
 it that keeps its iteration count there, and stops with an error where that copy cannot be
@@ -31,7 +32,9 @@ import pathlib
 import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
+import bench  # noqa: E402  (scripts/bench.py: bare_flight's start states)
 from shaper import scene as scene_lib  # noqa: E402
 
 _KEEP = "'_impl.efc_force': ctx.efc_force,"
@@ -82,11 +85,7 @@ def count(scene, sims: int, steps: int, tolerances, seed: int, solvers=None,
     physics = scene.physics
     solvers = solvers or [(physics.solver_iterations, physics.ls_iterations)]
     backend = MjxBackend(scene)
-    k_rates, k_starts = jax.random.split(jax.random.key(seed))
-    (_, _, _, starts, shapes), _ = jax.vmap(backend.start)(jax.random.split(k_starts, sims))
-    rates = jax.random.uniform(k_rates, (sims, scene.model.nu), minval=-1.0,
-                               maxval=1.0) * physics.max_joint_rate
-    starts = starts.replace(ctrl=rates)
+    starts, shapes = bench.flight_starts(backend, sims, seed)
     rows = jax.vmap(backend._shape_rows_of)(shapes)
     polygon_xz = np.asarray(scene.ids.polygon_qpos)[:2]
 

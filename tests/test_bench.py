@@ -99,3 +99,25 @@ def test_physics_variants_change_only_their_settings():
     assert np.isclose(as_is.opt.timestep, scene.CONTROL_DT / 3)
     with pytest.raises(ValueError, match="before"):
         bench.variant_model(scene.load(), "no_such_variant")
+
+
+def test_flight_starts_are_launched_and_seeded():
+    """bare_flight's start states (bench.flight_starts, which bench_solver.py shares): every
+    polygon launched and moving, every arm under a command within the actuators' range, the
+    same states for the same seed and others for another."""
+    import numpy as np
+    from shaper.sim.mjx import MjxBackend
+    bench = _load_bench()
+    scn = scene.load()
+    backend = MjxBackend(scn)
+    datas, shapes = bench.flight_starts(backend, 6, seed=0)
+    again, _ = bench.flight_starts(backend, 6, seed=0)
+    other, _ = bench.flight_starts(backend, 6, seed=1)
+    speed = np.linalg.norm(np.asarray(datas.qvel)[:, scn.ids.polygon_dof[:2]], axis=-1)
+    assert (speed > 1.0).all()
+    ctrl = np.asarray(datas.ctrl)
+    assert ctrl.shape == (6, scn.model.nu) and np.abs(ctrl).max() <= scn.physics.max_joint_rate
+    assert set(np.asarray(shapes)) <= set(range(len(scn.shapes)))
+    np.testing.assert_array_equal(np.asarray(again.qvel), np.asarray(datas.qvel))
+    np.testing.assert_array_equal(np.asarray(again.ctrl), ctrl)
+    assert not np.array_equal(np.asarray(other.ctrl), ctrl)

@@ -8,6 +8,7 @@ from shaper import scene as scene_lib
 
 from helpers import script_module
 
+
 def _load():
     return script_module("bench_solver")
 
@@ -39,7 +40,7 @@ def test_the_counting_solve_changes_only_the_count():
     assert solver.solve is original                    # put back on leaving
 
 
-def test_a_looser_tolerance_stops_the_batch_sooner(capsys):
+def test_a_looser_tolerance_stops_the_batch_sooner():
     bench = _load()
     records = bench.count(scene_lib.load(), sims=8, steps=40, tolerances=(1e-8, 1e-5), seed=0)
     tight, loose = records
