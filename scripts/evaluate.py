@@ -121,6 +121,8 @@ def main(argv=None) -> int:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2
     report = result.to_json()
+    if args.against:   # the policies named by their checkpoints (plot.py --curve reads them)
+        report["against"] = [str(path) for path in args.against]
     report["wall_seconds"] = round(time.perf_counter() - t0, 1)
     print(evaluate.format_table(report))
     print()

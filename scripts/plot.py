@@ -42,8 +42,10 @@ def parse_args(argv=None):
                         "target-wall share per slice of the flights, one series per policy, "
                         "95 %% intervals as error bars")
     p.add_argument("--curve", nargs="+", metavar="LABEL:REPORT.json,REPORT.json",
-                   help="evaluate.py reports of checkpoints, a colour per label: the held-out "
-                        "target-wall share against the steps each had trained, a line per run")
+                   help="evaluate.py reports of checkpoints (one each, or one report of "
+                        "a run's checkpoints flown --against each other), a colour per label: "
+                        "the held-out target-wall share against the steps each had trained, "
+                        "a line per run")
     p.add_argument("--figures", nargs="+", metavar="LABEL:RUN,RUN",
                    help="runs beside the paper's Figures 5-8, a colour per label: a milestone "
                         "run's windows go to Figures 5-7, a single-table run to Figure 8")

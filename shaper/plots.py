@@ -221,18 +221,22 @@ def heldout_png(reports: dict, path, shares=("target", "goal+cannon"), title: st
 
 def curve_points(reports, outcome: str = "target_wall") -> dict:
     """{run directory: [(steps, share, low, high)] in order of steps} from evaluate.py reports
-    of checkpoints (each report's "checkpoint"; its "champion" policy's share of `outcome` with
-    the 95 % interval), with the steps each checkpoint had trained (rundir.trained_so_far)."""
+    of checkpoints (each report's "checkpoint", its "champion" policy, and the checkpoints it
+    flew --against, policies named by their paths: each one's share of `outcome` with the 95 %
+    interval), with the steps each checkpoint had trained (rundir.trained_so_far)."""
     runs = {}
     for data in reports:
-        if "checkpoint" not in data or "champion" not in data.get("policies", {}):
+        policies = data.get("policies", {})
+        if "checkpoint" not in data or "champion" not in policies:
             raise ValueError("a report without a checkpoint's champion: write it with "
                              "evaluate.py --checkpoint ... --json")
-        path, _, run_dir = read_checkpoint(data["checkpoint"])
-        champion = data["policies"]["champion"]
-        low, high = champion["intervals"][outcome]
-        runs.setdefault(str(run_dir), []).append(
-            (trained_so_far(path)["steps"], champion["outcomes"][outcome], low, high))
+        flown = {"champion": data["checkpoint"], **{p: p for p in data.get("against", ())}}
+        for name, checkpoint in flown.items():
+            path, _, run_dir = read_checkpoint(checkpoint)
+            policy = policies[name]
+            low, high = policy["intervals"][outcome]
+            runs.setdefault(str(run_dir), []).append(
+                (trained_so_far(path)["steps"], policy["outcomes"][outcome], low, high))
     return {run: sorted(points) for run, points in runs.items()}
 
 

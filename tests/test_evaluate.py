@@ -158,6 +158,7 @@ def test_against_flies_two_champions_on_the_same_flights(checkpoint, tmp_path, c
     assert "goal_box+cannon share" in capsys.readouterr().out
     report = json.loads(out.read_text())
     assert set(report["policies"]) == {"champion", str(twin), "still"}
+    assert report["against"] == [str(twin)]
     assert report["policies"]["champion"]["outcomes"] == report["policies"][str(twin)]["outcomes"]
     for key in ("comparisons", "goal_or_cannon_comparisons"):
         pair = next(c for c in report[key] if {c["a"], c["b"]} == {"champion", str(twin)})

@@ -224,6 +224,12 @@ def test_curve_of_checkpoints_against_their_steps(tmp_path, capsys):
         reports[-1].write_text(json.dumps(data))
     points = plots.curve_points([json.loads(reports[0].read_text())])
     assert points == {str(es): [(4 * per, 0.3, pytest.approx(0.29), pytest.approx(0.31))]}
+    # One report of several checkpoints (evaluate.py --against): a point for each, by its steps.
+    (ppo / "checkpoints" / "eval_002.json").write_text(json.dumps({"generation": 2, "env_steps": 2000}))
+    both = checkpoint_report(ppo / "checkpoints" / "eval_002.json", 0.1)
+    both["policies"][str(ppo / "checkpoints" / "eval_001.json")] = checkpoint_report(None, 0.4)["policies"]["champion"]
+    both["against"] = [str(ppo / "checkpoints" / "eval_001.json")]
+    assert [p[:2] for p in plots.curve_points([both])[str(ppo)]] == [(1000, 0.4), (2000, 0.1)]
     out = tmp_path / "curve.png"
     assert plot_script.main(["--curve", f"es:{reports[0]}", f"ppo:{reports[1]}", "--out", str(out)]) == 0
     assert png_size(out) == (800, 420)
