@@ -559,13 +559,20 @@ def _random_rates(key, scene, sims: int):
                               maxval=1.0) * scene.physics.max_joint_rate
 
 
+def _seed_keys(seed: int):
+    """(rates key, shapes key) of the bare kinds' random draws for `seed`: one derivation, so
+    that every kind (and bench_solver.py) draws the same commands for the same seed."""
+    import jax
+    return jax.random.split(jax.random.key(seed))
+
+
 def flight_starts(backend, sims: int, seed: int):
     """`bare_flight`'s start states for `sims` simulations of MjxBackend `backend`: episode
     starts (MjxBackend.start: each polygon launched, its shape the launch's), each with fixed
     random joint-rate commands as ctrl. Returns (datas, shapes). scripts/bench_solver.py counts
     the solver's iterations from the same states."""
     import jax
-    k_rates, k_shapes = jax.random.split(jax.random.key(seed))
+    k_rates, k_shapes = _seed_keys(seed)
     keys = jax.random.split(jax.random.fold_in(k_shapes, 1), sims)
     (_, _, _, starts, shapes), _ = jax.vmap(backend.start)(keys)
     return starts.replace(ctrl=_random_rates(k_rates, backend.scene, sims)), shapes
@@ -593,7 +600,7 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
     collision.check_planar(mj_model)
     model = mjx.put_model(mj_model)
     data0 = mjx.make_data(mj_model)
-    k_rates, k_shapes = jax.random.split(jax.random.key(args.seed))
+    k_rates, k_shapes = _seed_keys(args.seed)
     rates = _random_rates(k_rates, scene, sims)
     # Fixed random joint-rate commands: the arms move, the polygon falls from its XML place.
     datas = jax.vmap(lambda ctrl: data0.replace(ctrl=ctrl))(rates)
@@ -679,7 +686,6 @@ def mjx_episode(scene, sims: int, args, physics: bool = True) -> dict:
     """MjxBackend.run for sims = P agents x E episodes of --mjx-steps control steps. Not
     `physics`: mjx.step left out (the state only moves by the rules' relaunches), to time the
     rest of a control step alone."""
-    import jax
     from shaper import rules
     from shaper.sim.mjx import MjxBackend
     episodes = args.mjx_episodes
