@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import pathlib
 import sys
 import time
@@ -114,6 +115,11 @@ def main(argv=None) -> int:
     print(f"{out}: {row['env_steps']:,} steps, eval reward {row['eval_reward']:.1f}, target wall "
           f"{100 * row['share_target_wall']:.1f} % of {row['flights']:.1f} flights an episode; "
           f"champion {out / 'champion.json'}")
+    best = out / "checkpoints" / "best.json"
+    if best.exists():
+        info = json.loads(best.read_text())
+        print(f"best evaluation {info['generation']} at {info['env_steps']:,} steps, eval reward "
+              f"{info['score']:.1f}: {best}")
     print(f"done in {time.perf_counter() - t0:.0f} s")
     return 0
 

@@ -7,6 +7,9 @@ Needs the `rl` extra (`pip install -e '.[rl]'`: brax). A run directory, like evo
                                   flights, outcome shares, events per episode
   checkpoints/latest.{npz,json}   the policy at the last evaluation
   checkpoints/eval_NNN.{npz,json} the policy at evaluation NNN
+  checkpoints/best.{npz,json}     the policy at the evaluation of the highest eval reward so far
+                                  (Brax's own evaluation episodes, from training's keys: not
+                                  the held-out flights, so choosing by it is fair)
   champion.{npz,json}             the policy at the end
   run.lock                        held by the process writing the run
 
@@ -275,7 +278,7 @@ def train(config: PPOConfig, out, progress: bool = True, log=None) -> dict:
             from tqdm import tqdm
             bar = tqdm(total=config.steps, unit="step", unit_scale=True, dynamic_ncols=True)
         t0 = time.perf_counter()
-        state = {"last": t0, "rows": [], "params": {}, "metrics": {}}
+        state = {"last": t0, "rows": [], "params": {}, "metrics": {}, "best": -math.inf}
         eval_steps = config.eval_envs * config.episode_steps
 
         def flush(step):
@@ -295,6 +298,9 @@ def train(config: PPOConfig, out, progress: bool = True, log=None) -> dict:
             info = {"generation": index, "env_steps": int(step), "score": row["eval_reward"]}
             save_policy(out / "checkpoints" / f"eval_{index:03d}", config, genome, info)
             save_policy(out / "checkpoints" / "latest", config, genome, info)
+            if row["eval_reward"] > state["best"]:       # NaN never is
+                state["best"] = row["eval_reward"]
+                save_policy(out / "checkpoints" / "best", config, genome, info)
             state["genome"], state["info"] = genome, info
             if bar is not None:
                 bar.update(min(int(step), config.steps) - bar.n)

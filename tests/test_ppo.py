@@ -101,8 +101,17 @@ def test_ppo_smoke_run_evaluates_like_a_champion(tmp_path):
         rows = list(csv.DictReader(f))
     assert [int(r["eval"]) for r in rows] == [0, 1]
     assert int(rows[0]["env_steps"]) == 0 and int(rows[1]["env_steps"]) >= 64
-    for name in ("champion", "checkpoints/latest", "checkpoints/eval_001"):
+    for name in ("champion", "checkpoints/latest", "checkpoints/eval_001", "checkpoints/best"):
         assert (out / f"{name}.json").exists() and (out / f"{name}.npz").exists()
+    # best: the evaluation of the highest eval reward (the first of equals), its genome that
+    # evaluation's own
+    rewards = [float(r["eval_reward"]) for r in rows]
+    best = json.loads((out / "checkpoints" / "best.json").read_text())
+    assert best["generation"] == rewards.index(max(rewards))
+    assert best["score"] == max(rewards)
+    np.testing.assert_array_equal(
+        load_champion(out / "checkpoints" / "best.json").genome,
+        load_champion(out / "checkpoints" / f"eval_{best['generation']:03d}.json").genome)
     champion = load_champion(out)
     assert champion.config.policy.network == "brax_ppo"
     assert champion.genome.shape == (champion.config.policy_config().n_genes,)
