@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import pathlib
 import sys
 import time
@@ -90,6 +89,7 @@ def main(argv=None) -> int:
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
     from shaper import ppo
+    from shaper.rundir import read_checkpoint
     from shaper.settings import UsageError
     why = ppo.missing_brax()
     if why:
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
           f"champion {out / 'champion.json'}")
     best = out / "checkpoints" / "best.json"
     if best.exists():
-        info = json.loads(best.read_text())
+        _, info, _ = read_checkpoint(best)
         print(f"best evaluation {info['generation']} at {info['env_steps']:,} steps, eval reward "
               f"{info['score']:.1f}: {best}")
     print(f"done in {time.perf_counter() - t0:.0f} s")
