@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +28,7 @@ from shaper import scene as scene_lib
 
 # Event counters of an episode, in this order.
 EVENTS = ("arm_contact", "target_wall", "safe_wall", "neutral_wall", "goal_box", "cannon",
-          "timeout", "nan", "launches")
+          "timeout", "nan", "launches", "goal_approach")
 # The ways a flight can end; each completed flight ends in exactly one of them.
 OUTCOMES = ("target_wall", "safe_wall", "neutral_wall", "goal_box", "cannon", "timeout")
 # Outcomes that may instead score at every strong hit and let the flight go on (the original
@@ -46,6 +47,14 @@ TABLES = {
     # Ours, for the held-out goal (few target-wall flights): the target wall costs twice as
     # much, and arm contacts earn nothing (under 'all', touching a polygon many times pays).
     "defend": {"safe_wall": 50.0, "goal_box": 300.0, "target_wall": -500.0, "cannon": 250.0},
+    # The goal box as the aim (issue 37): it pays most, the cannon little more than a safe
+    # wall, and each level of approach to the box's mouth after the arm struck the polygon
+    # (RulesConfig.goal_approach) pays a share of it, so that a flight steered nearly into the
+    # box ranks above one batted anywhere else. The target wall costs as under 'defend'.
+    "goal": {"goal_box": 500.0, "goal_approach": 50.0, "safe_wall": 50.0, "cannon": 100.0,
+             "target_wall": -500.0},
+    # The same without the approach levels: what the shaping adds.
+    "goal_plain": {"goal_box": 500.0, "safe_wall": 50.0, "cannon": 100.0, "target_wall": -500.0},
 }
 MILESTONES = ("contact", "safe_wall", "goal_box")
 NAN_SCORE = -1.0e9  # the score of an episode whose physics blew up: worse than any real one
@@ -86,6 +95,14 @@ OBSERVATIONS = {
         "approaching", "crossing_time", "crossing_z", "intercept_angle_sin",
         "intercept_angle_cos", "flight_age", "elbow_sin", "elbow_cos", "wrist_sin", "wrist_cos"),
 }
+# "sincos_intercept" and where the goal box's mouth is from the polygon (GOAL_INPUTS): its
+# offset over the arena's half sizes, whether the polygon moves towards the mouth's vertical
+# line (1 or 0), and the height of its free flight there relative to the mouth (over the
+# arena's half height, clipped; its height now if it does not approach). In the cannon's frame
+# the mouth is always at the same place, so this says what a linear read of the polygon's
+# position cannot: whether the flight, as it goes now, enters the box.
+GOAL_INPUTS = ("goal_dx", "goal_dz", "goal_approaching", "goal_crossing_z")
+OBSERVATIONS["sincos_goal"] = OBSERVATIONS["sincos_intercept"] + GOAL_INPUTS
 # The frame the policy sees and commands in. "world": as the scene is. "cannon": mirrored
 # left to right when the cannon fires left, so every flight comes from the left. The arena is
 # its own mirror image (walls, goal box and cannon placed symmetrically), so a policy in the
@@ -183,6 +200,12 @@ class RulesConfig:
     # when the polygon hits one of its three sides (a strong hit, from outside as well: the
     # original's). Either ends the flight.
     goal: str = "region"
+    # Distances (m, decreasing) from the goal box's mouth (the middle of its open side) that
+    # count as levels of approach: after the arm touched the polygon in a flight, each level
+    # the polygon's centre comes within counts one "goal_approach" event, once per flight (a
+    # flight's count is the deepest level it reached). Only tables that pay for the event
+    # ('goal') score it.
+    goal_approach: tuple = (2.0, 1.0, 0.5)
     obs_scaling: str = "program"               # "program" (pixels, y down, clip, /10) or "metric"
     # "sincos" (the default of new runs): the original's inputs with angles as sine and
     # cosine, 32; "paper": the original's 28; "intercept" adds 5 predictions to "paper"
@@ -213,6 +236,12 @@ class RulesConfig:
             raise ValueError(f"continuing={self.continuing!r}: each at most once, of {CONTINUABLE}")
         if self.goal not in GOAL_RULES:
             raise ValueError(f"goal={self.goal!r}: choose one of {GOAL_RULES}")
+        object.__setattr__(self, "goal_approach", tuple(float(d) for d in self.goal_approach))
+        levels = self.goal_approach
+        if not all(math.isfinite(d) and d > 0 for d in levels) or any(
+                a <= b for a, b in zip(levels, levels[1:])):
+            raise ValueError(f"goal_approach={self.goal_approach!r}: distances in m, > 0, "
+                             "finite and decreasing (e.g. 2/1/0.5)")
 
     @property
     def timeout_steps(self) -> int | None:
@@ -298,6 +327,8 @@ class Episode:
     flight_steps: jax.Array  # int32 control steps since the launch
     prev_vel: jax.Array     # (2,) polygon velocity after the previous control step
     arm_latched: jax.Array  # bool: the current arm contact was already counted
+    touched: jax.Array      # bool: the arm touched the polygon in this flight
+    approach: jax.Array     # int32: the deepest goal_approach level reached in this flight
     counts: jax.Array       # (len(EVENTS),) int32
     alive: jax.Array        # bool: False once the physics produced NaN
     command_ok: jax.Array   # bool: the last command was finite (a non-finite one is a blow-up)
@@ -471,7 +502,8 @@ def reset_episode(config: RulesConfig, consts: Consts, key):
     episode = Episode(
         fires_right=fires_right, cannon_pos=cannon_pos, goal_centre=goal_centre,
         launch=launch, flight=jnp.int32(0), flight_steps=jnp.int32(0), prev_vel=launch.velocity,
-        arm_latched=jnp.bool_(False), counts=jnp.zeros(len(EVENTS), jnp.int32).at[_E["launches"]].set(1),
+        arm_latched=jnp.bool_(False), touched=jnp.bool_(False), approach=jnp.int32(0),
+        counts=jnp.zeros(len(EVENTS), jnp.int32).at[_E["launches"]].set(1),
         alive=jnp.bool_(True), command_ok=jnp.bool_(True))
     # The goal box's XML place serves a cannon on the left; a half turn about z mirrors it.
     goal_quat = jnp.where(fires_right, jnp.array([1.0, 0, 0, 0]), jnp.array([0.0, 0, 0, 1]))
@@ -575,6 +607,13 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
         parts.append(jnp.minimum(age, 1.0)[None])
     if "elbow_sin" in names:
         parts.append(sincos(view.joint_angle[1:]).reshape(-1))
+    if "goal_crossing_z" in names:
+        flip_x = jnp.stack([jnp.where(mirror, -1.0, 1.0), 1.0])
+        mouth = goal_mouth(consts, episode) * flip_x
+        approaching, _, z = crossing(consts, view, base=mouth)
+        parts.append((mouth - view.polygon_pos) / jnp.array(ARENA_HALF))
+        parts.append(jnp.stack([approaching.astype(jnp.float32),
+                                jnp.clip((z - mouth[1]) / ARENA_HALF[1], -1.0, 1.0)]))
     obs = jnp.concatenate(parts).astype(jnp.float32)
     if config.obs_scaling == "program":
         obs = jnp.clip(obs, -1.0, 1.0) / PROGRAM_SHRINK
@@ -739,9 +778,35 @@ def detect_events(config: RulesConfig, consts: Consts, episode: Episode, view: V
         fired[name] = happened[name] & ~nan
     fired["arm_contact"] = arm_event & ~nan
     fired["launches"] = jnp.bool_(False)   # advance() counts the relaunch
+    # Approach to the goal box's mouth after the arm struck the polygon: each level newly
+    # reached in this flight counts once (the step that ends the flight still counts).
+    touched = episode.touched | arm_touch
+    level = jnp.where(touched & ~nan, approach_level(config, consts, episode, view), 0)
+    approach = jnp.maximum(episode.approach, level)
+    fired["goal_approach"] = approach - episode.approach
     # One stack in EVENTS order (one fused op, where a chain of .at[].set was one op each).
     events = jnp.stack([fired[e] for e in EVENTS]).astype(jnp.int32)
-    return events, latched & ~ended, ended
+    return events, Flight(latched & ~ended, touched, approach), ended
+
+
+class Flight(NamedTuple):
+    """What detect_events carries from one step of a flight to the next."""
+    arm_latched: jax.Array   # bool: the current arm contact was already counted
+    touched: jax.Array       # bool: the arm touched the polygon in this flight
+    approach: jax.Array      # int32: the deepest goal_approach level reached
+
+
+def goal_mouth(consts: Consts, episode: Episode):
+    """The middle of the goal box's open side (2,), the side that faces the arm."""
+    towards_arm = jnp.where(episode.fires_right, -1.0, 1.0)
+    return episode.goal_centre + jnp.stack([towards_arm * consts.goal_half[0], 0.0])
+
+
+def approach_level(config: RulesConfig, consts: Consts, episode: Episode, view: View):
+    """How many of `config.goal_approach`'s distances the polygon's centre is within of the
+    goal box's mouth (int32, 0 to their number)."""
+    distance = jnp.linalg.norm(view.polygon_pos - goal_mouth(consts, episode))
+    return (distance < jnp.asarray(config.goal_approach)).sum().astype(jnp.int32)
 
 
 def drag_kick(consts: Consts, view: View):
@@ -773,7 +838,7 @@ def advance(config: RulesConfig, consts: Consts, episode: Episode, view: View, p
 
     Returns (episode, reset, events)."""
     view = view.replace(finite=view.finite & episode.command_ok)
-    events, latched, ended = detect_events(config, consts, episode, view)
+    events, carried, ended = detect_events(config, consts, episode, view)
     events = jnp.where(episode.alive, events, 0)
     alive = episode.alive & view.finite
     relaunch = ended | ~alive
@@ -792,7 +857,9 @@ def advance(config: RulesConfig, consts: Consts, episode: Episode, view: View, p
         launch=launch, flight=flight,
         flight_steps=jnp.where(relaunch, 0, episode.flight_steps + 1),
         prev_vel=jnp.where(relaunch, new_launch.velocity, vel),
-        arm_latched=latched & ~relaunch,
+        arm_latched=carried.arm_latched & ~relaunch,
+        touched=carried.touched & ~relaunch,
+        approach=jnp.where(relaunch, 0, carried.approach),
         counts=episode.counts + events, alive=alive)
     reset = launch_reset(consts, new_launch, relaunch, revive=~alive, kick=kick, dqvel=dqvel)
     return episode, reset, events

@@ -42,6 +42,8 @@ def test_every_input_has_a_name(observation, scaling):
         assert len(names) == 32 and "link2_angle_cos" in names and "link2_angle" not in names
     elif observation == "sincos_intercept":
         assert names[:32] == rules.OBSERVATIONS["sincos"] and len(names) == 42
+    elif observation == "sincos_goal":
+        assert names == rules.OBSERVATIONS["sincos_intercept"] + rules.GOAL_INPUTS
     else:
         assert names[:28] == rules.OBSERVATIONS["paper"]
     assert np.all(np.isfinite(np.asarray(obs)))
@@ -72,6 +74,25 @@ def test_intercept_inputs():
     # It comes within reach on the left of the base, above it: between straight left
     # (-pi/2, clockwise from hanging down) and straight up.
     assert -1.0 < obs["intercept_angle"] < -0.5
+
+
+def test_goal_inputs_say_where_the_flight_meets_the_box_mouth():
+    config = rules.RulesConfig(observation="sincos_goal", obs_scaling="metric",
+                               cannon_side="left")
+    # The mouth of a left cannon's box: the middle of its side towards the arm.
+    mouth = np.array([4.5 - 0.95, 2.5])
+    # From the base's height 3.55 m left of the mouth at 7.1 m/s: 0.5 s to its vertical line.
+    z0 = 1.0
+    obs = observed(config, view(pos=(0.0, z0), vel=(7.1, 3.0)))
+    np.testing.assert_allclose([obs["goal_dx"], obs["goal_dz"]],
+                               (mouth - [0.0, z0]) / rules.ARENA_HALF, rtol=1e-6)
+    assert obs["goal_approaching"] == 1.0
+    z = z0 + 3.0 * 0.5 - 0.5 * G * 0.25
+    assert obs["goal_crossing_z"] == pytest.approx((z - mouth[1]) / rules.ARENA_HALF[1], rel=1e-5)
+    # Moving away from it: not approaching, its height now against the mouth's.
+    obs = observed(config, view(pos=(0.0, z0), vel=(-7.1, 3.0)))
+    assert obs["goal_approaching"] == 0.0
+    assert obs["goal_crossing_z"] == pytest.approx((z0 - mouth[1]) / rules.ARENA_HALF[1], rel=1e-5)
 
 
 @pytest.mark.parametrize("scaling", ("program", "metric"))
@@ -198,7 +219,7 @@ def _mirrored(ep, v):
     """The episode and view mirrored left to right: the cannon on the other side."""
     flip = jnp.array([-1.0, 1.0])
     ep = ep.replace(fires_right=~ep.fires_right, cannon_pos=ep.cannon_pos * flip,
-                    launch=ep.launch.replace(angle=math.pi - ep.launch.angle))
+                    goal_centre=ep.goal_centre * flip, launch=ep.launch.replace(angle=math.pi - ep.launch.angle))
     v = v.replace(polygon_pos=v.polygon_pos * flip, polygon_vel=v.polygon_vel * flip,
                   polygon_angle=-v.polygon_angle, polygon_angvel=-v.polygon_angvel,
                   joint_angle=-v.joint_angle, joint_vel=-v.joint_vel)
@@ -213,7 +234,7 @@ def test_the_cannon_frame_sees_a_mirrored_episode_as_it_is(scaling):
         polygon_angle=jnp.float32(0.7), polygon_angvel=jnp.float32(-3.0),
         joint_vel=jnp.array([1.0, -2.0, 0.5]))
     ep2, v2 = _mirrored(ep, v)
-    for observation in ("sincos_intercept", "intercept", "paper"):
+    for observation in ("sincos_goal", "sincos_intercept", "intercept", "paper"):
         cannon = rules.RulesConfig(observation=observation, obs_scaling=scaling, frame="cannon")
         world = dataclasses.replace(cannon, frame="world")
         np.testing.assert_allclose(rules.observe(cannon, CONSTS, ep2, v2),

@@ -350,3 +350,53 @@ def test_score_is_the_counts_points_or_the_nan_score():
         np.testing.assert_array_equal(score, expected)
         # Points have no NaN rule: pooled counts of many episodes.
         assert float(rules.points(xs.sum(axis=(0, 1)), CONTACT)) == 6 * (10.0 * 4 - 250.0)
+
+
+def test_goal_approach_counts_each_level_once_a_flight_after_the_arm_touched():
+    config = aimed(30.0, 9.5, 0.0)                      # a left cannon: the box on the right
+    consts = rules.make_consts(ARROW)
+    episode, pool, _, _ = rules.reset_episode(config, consts, jax.random.key(0))
+    mouth = np.asarray(rules.goal_mouth(consts, episode))
+    np.testing.assert_allclose(mouth, [4.5 - 0.95, 2.5])
+    touch_arm = np.zeros(len(scene.OBJECTS), bool)
+    touch_arm[scene.OBJECTS.index("link3")] = True
+    touch_target = np.zeros(len(scene.OBJECTS), bool)
+    touch_target[scene.OBJECTS.index("right_wall")] = True
+
+    def step(episode, distance, touching=np.zeros(len(scene.OBJECTS), bool), vel=None):
+        # Free flight (no hit) unless `vel` jumps; the polygon `distance` left of the mouth.
+        free = episode.prev_vel - jnp.array([0.0, consts.gravity * consts.control_dt])
+        v = rules.View(polygon_pos=jnp.asarray(mouth - [distance, 0.0], jnp.float32),
+                       polygon_angle=jnp.float32(0), polygon_angvel=jnp.float32(0),
+                       polygon_vel=free if vel is None else jnp.asarray(vel, jnp.float32),
+                       joint_angle=jnp.zeros(3), joint_vel=jnp.zeros(3),
+                       touching=jnp.asarray(touching), finite=jnp.bool_(True))
+        episode, _, events = rules.advance(config, consts, episode, v, pool)
+        return episode, int(events[rules.EVENTS.index("goal_approach")])
+
+    episode, n = step(episode, 0.7)
+    assert n == 0                                       # untouched: no approach counts
+    episode, n = step(episode, 1.5, touch_arm)
+    assert n == 1                                       # within 2 m once touched
+    episode, n = step(episode, 0.7)
+    assert n == 1                                       # within 1 m: one more level
+    episode, n = step(episode, 0.7)
+    assert n == 0                                       # a level counts once a flight
+    episode, n = step(episode, 0.3)
+    assert n == 1 and int(episode.counts[rules.EVENTS.index("goal_approach")]) == 3
+    # A hit on the target wall ends the flight; the next starts untouched, at level 0.
+    episode, n = step(episode, 0.3, touch_target, vel=(-5.0, 0.0))
+    assert int(episode.flight) == 1 and not bool(episode.touched) and int(episode.approach) == 0
+    episode, n = step(episode, 0.3)
+    assert n == 0
+    # The 'goal' table pays for each level; 'goal_plain' does not.
+    counts = episode.counts
+    assert float(rules.points(counts, rules.table_weights("goal"))) - float(
+        rules.points(counts, rules.table_weights("goal_plain"))) == 3 * 50.0
+
+
+def test_goal_approach_distances_are_checked():
+    with pytest.raises(ValueError, match="goal_approach"):
+        rules.RulesConfig(goal_approach=(1.0, 2.0))
+    with pytest.raises(ValueError, match="goal_approach"):
+        rules.RulesConfig(goal_approach=(float("inf"), 1.0))
