@@ -28,6 +28,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 
 def parse_args(argv=None):
+    from shaper import plots, rules
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("runs", nargs="*", help="run directories (each holds metrics.csv)")
@@ -35,7 +36,7 @@ def parse_args(argv=None):
                    help="groups of runs (e.g. seeds) to compare: mean and spread per group")
     p.add_argument("--sweep", help="a sweep directory: --compare its groups of seeds")
     p.add_argument("--heldout", nargs="+", metavar="REPORT.json",
-                   help="results.py reports: held-out target and goal+cannon shares per group, "
+                   help="results.py reports: held-out target and goal box shares per group, "
                         "both physics steps, seed ranges as error bars")
     p.add_argument("--slices", metavar="REPORT.json",
                    help="an evaluate.py or results.py report (its training physics): the "
@@ -50,7 +51,9 @@ def parse_args(argv=None):
                    help="runs beside the paper's Figures 5-8, a colour per label: a milestone "
                         "run's windows go to Figures 5-7, a single-table run to Figure 8")
     p.add_argument("--metric", default="all",
-                   help="--compare: best, mean, or a score table (contact, safe_wall, goal_box, all)")
+                   help="--compare: best, mean, a score table (" + ", ".join(rules.TABLES)
+                        + ") or an outcome's share of the training flights ("
+                        + ", ".join(plots.SHARE_METRICS) + ")")
     p.add_argument("--band", choices=("minmax", "std"), default="minmax", help="--compare spread")
     p.add_argument("--title")
     p.add_argument("--out", required=True, help="PNG file")

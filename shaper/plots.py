@@ -94,7 +94,8 @@ def runs_png(run_dirs, path, titles=None):
 
 # ------------------------------------------------------------------ curriculum against single table
 
-METRICS = ("best", "mean")  # and any score table's name: see metric_curve
+METRICS = ("best", "mean")  # and any score table's name, or an outcome's share: see metric_curve
+SHARE_METRICS = tuple(f"{o}_share" for o in rules.OUTCOMES)
 
 
 def metric_curve(run_dir, metric: str):
@@ -103,12 +104,14 @@ def metric_curve(run_dir, metric: str):
     metric: "best" or "mean", the logged episode scores under the table active at the time
     (not comparable across runs with different curricula); or a score table's name, e.g.
     "all": the population's mean episode score under that table, recomputed from the logged
-    event counts, so that runs trained under different tables compare on one scale."""
+    event counts, so that runs trained under different tables compare on one scale; or an
+    outcome's share, e.g. "goal_box_share": of the generation's completed training flights."""
     c = load_curves(run_dir)
     if metric in METRICS:
         return c["generation"], c[metric]
-    if metric not in rules.TABLES:
-        raise ValueError(f"metric={metric!r}: choose one of {METRICS + tuple(rules.TABLES)}")
+    if metric not in rules.TABLES and metric not in SHARE_METRICS:
+        raise ValueError(f"metric={metric!r}: choose one of "
+                         f"{METRICS + tuple(rules.TABLES) + SHARE_METRICS}")
     run_dir = pathlib.Path(run_dir)
     rows = read_metrics(run_dir / "metrics.csv")
     try:
@@ -116,7 +119,13 @@ def metric_curve(run_dir, metric: str):
         episodes = config.strategy.population * config.episodes_per_agent
     except UsageError:   # not an evolution run's settings (a PPO run's): one episode a row
         episodes = 1
-    counts = np.array([[float(r[f"n_{e}"]) for e in rules.EVENTS] for r in rows]).reshape(-1, len(rules.EVENTS))
+    # An event newer than the run (goal_approach, 2026-12-24) counted none: its cell is missing or empty.
+    counts = np.array([[float(r.get(f"n_{e}") or 0) for e in rules.EVENTS] for r in rows]
+                      ).reshape(-1, len(rules.EVENTS))
+    if metric in SHARE_METRICS:
+        flights = counts[:, [rules.EVENTS.index(o) for o in rules.OUTCOMES]].sum(axis=1)
+        ended = counts[:, rules.EVENTS.index(metric.removesuffix("_share"))]
+        return c["generation"], ended / np.maximum(flights, 1)
     # A generation's counts are pooled over its episodes: their points, not an episode's score.
     return c["generation"], rules.points(counts, rules.table_weights(metric)) / episodes
 
@@ -164,6 +173,8 @@ def compare_png(groups: dict, path, metric: str = "all", band: str = "minmax",
                         label=f"{label}: {'min-max' if band == 'minmax' else '+-1 std'}")
     if metric in METRICS:
         ylabel = f"{metric} episode score (active table)"
+    elif metric in SHARE_METRICS:
+        ylabel = f"{metric.removesuffix('_share').replace('_', ' ')} share of training flights"
     else:
         ylabel = f"population mean score, '{metric}' table"
     ax.set_xlabel("generation")
@@ -187,7 +198,7 @@ def heldout_rows(reports: dict) -> list:
     return rows + sorted(baselines.items())
 
 
-def heldout_png(reports: dict, path, shares=("target", "goal+cannon"), title: str | None = None):
+def heldout_png(reports: dict, path, shares=("target", "goal"), title: str | None = None):
     """Held-out outcome shares of results.py reports, one panel per share: per group the mean
     over seeds at each physics step, with the range over seeds as error bars."""
     plt = _pyplot()

@@ -86,6 +86,32 @@ def test_table_metric_recomputes_scores_from_counts(tmp_path):
     assert values.shape == (2, 20) and generation[-1] == 20
 
 
+def test_share_metric_is_an_outcome_over_the_completed_flights(tmp_path):
+    run = fake_run(tmp_path / "r", 5)
+    g, v = plots.metric_curve(run, "goal_box_share")
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    flights = sum(int(rows[0][f"n_{o}"]) for o in rules.OUTCOMES)
+    assert g[0] == 1 and v[0] == pytest.approx(int(rows[0]["n_goal_box"]) / flights)
+    assert np.all((v >= 0) & (v <= 1))
+    with pytest.raises(ValueError, match="goal_box_share"):
+        plots.metric_curve(run, "goal_share")
+
+
+def test_metrics_without_a_newer_event_count_none_of_it(tmp_path):
+    # A run written before goal_approach existed, resumed: its old rows hold an empty cell.
+    run = fake_run(tmp_path / "r", 6)
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    for r in rows:
+        r["n_goal_approach"] = ""
+    with open(run / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    g, v = plots.metric_curve(run, "goal")
+    points = sum(float(rows[0][f"n_{e}"] or 0) * rules.TABLES["goal"].get(e, 0.0) for e in rules.EVENTS)
+    assert v[0] == pytest.approx(points / 8)
+
+
 def test_bad_arguments_exit_2(tmp_path, capsys):
     a = fake_run(tmp_path / "a", 0)
     assert plot_script.main(["--compare", "nolabel", "--out", str(tmp_path / "x.png")]) == 2
@@ -112,7 +138,7 @@ def test_plots_a_real_run(tmp_path):
 
 def fake_report(groups):
     """A results.py report's summary: {group: {physics: {share: [values over seeds]}}}."""
-    shares = ("target", "safe", "neutral", "goal+cannon", "timeout")
+    shares = ("target", "safe", "neutral", "goal", "cannon", "timeout")
     return {"summary": {g: {p: {s: list(v) for s in shares} for p in ("2 substeps", "8 substeps")}
                         for g, v in groups.items()}}
 
