@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     print()
     print(evaluate.format_slices(report))
     print(evaluate.format_comparisons(report))
-    print(evaluate.format_comparisons(report, "goal_or_cannon_comparisons"))
+    print(evaluate.format_comparisons(report, "goal_box_comparisons"))
     for gap in evaluate.missing_coverage(report):
         print(f"note: {gap}: give more --flights")
     for name, text in ((args.json, lambda: json.dumps(report, indent=1)),

@@ -255,11 +255,11 @@ def main(argv=None) -> int:
             if not stats["flights"]:
                 print(f"{o}: champion held out: no flight completed", flush=True)
                 continue
-            lo, hi = stats["intervals"]["target_wall"]
-            print(f"{o}: champion held out: {stats['outcomes']['target_wall']:.1%} "
-                  f"[{lo:.1%}-{hi:.1%}] of {stats['flights']} flights to the target wall, "
-                  f"{stats['outcomes']['goal_box'] + stats['outcomes']['cannon']:.1%} goal box or "
-                  f"cannon (evaluate.py --flights {args.final_flights}: "
+            share = lambda e: (f"{stats['outcomes'][e]:.1%} [{stats['intervals'][e][0]:.1%}-"
+                               f"{stats['intervals'][e][1]:.1%}] {e.replace('_', ' ')}")
+            print(f"{o}: champion held out on {stats['flights']} flights: "
+                  + ", ".join(map(share, ("target_wall", "goal_box", "cannon", "safe_wall")))
+                  + f" (evaluate.py --flights {args.final_flights}: "
                   f"{time.perf_counter() - t1:.0f} s)", flush=True)
     return 0
 

@@ -69,10 +69,10 @@ SIDES = ("left", "right")
 # starts with the arm at rest, hanging down; later ones find it where the last one left it.
 FLIGHT_INDEX_GROUPS = ((1, 1), (2, 5), (6, 20), (21, None))
 SLICE_FAMILIES = ("cannon_side", "cannon_height", "launch_speed", "shape", "flight_index")
-# The outcome the paired comparisons test: the one the arm is there to prevent; and the ends
-# the arm is paid most for, tested too.
+# The outcome the paired comparisons test: the one the arm is there to prevent; and the end
+# the arm is paid most for, tested too (the cannon and the safe wall are shares of their own).
 COMPARED = "target_wall"
-GOAL_OR_CANNON = "goal_box+cannon"
+GOAL = "goal_box"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -417,7 +417,7 @@ class Evaluation:
                 "slices": {f: list(labels) for f, (labels, _) in self.slice_codes().items()},
                 "policies": {p: self.policy_stats(p) for p in names},
                 "comparisons": self.comparisons(),
-                "goal_or_cannon_comparisons": self.comparisons(GOAL_OR_CANNON)}
+                "goal_box_comparisons": self.comparisons(GOAL)}
 
 
 def evaluate(config: EvalConfig, champion=None, physics: scene_lib.Physics | None = None,
@@ -577,9 +577,14 @@ def format_slices(report: dict, outcome: str = COMPARED) -> str:
     return "\n".join(lines)
 
 
+# The report's paired tests: the target wall's, the goal box's (reports written before
+# 2026-12-24 tested the goal box and the cannon together).
+COMPARISON_KEYS = ("comparisons", "goal_box_comparisons", "goal_or_cannon_comparisons")
+
+
 def format_comparisons(report: dict, key: str = "comparisons") -> str:
     """One line per pair of policies: their shares of the compared outcome and McNemar's p
-    (key "goal_or_cannon_comparisons": of the goal box or the cannon)."""
+    (key "goal_box_comparisons": of the goal box)."""
     comparisons = report.get(key, [])
     outcome = comparisons[0]["outcome"] if comparisons else COMPARED
     lines = [f"paired tests (McNemar mid-p, the flights both completed) on the {outcome} share; "
@@ -620,7 +625,7 @@ def markdown(report: dict) -> str:
             for p in names:
                 s = report["policies"][p]["slices"][family][i]
                 lines.append(md_row([label, p, str(s["flights"])] + [share(s, e) for e in ends]))
-    for key in ("comparisons", "goal_or_cannon_comparisons"):
+    for key in COMPARISON_KEYS:
         comparisons = report.get(key, [])
         if not comparisons:
             continue

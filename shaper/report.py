@@ -22,7 +22,7 @@ from shaper import stats
 
 # The outcome shares a results table shows, and what they sum.
 SHARES = {"target": ("target_wall",), "safe": ("safe_wall",), "neutral": ("neutral_wall",),
-          "goal+cannon": ("goal_box", "cannon"), "timeout": ("timeout",)}
+          "goal": ("goal_box",), "cannon": ("cannon",), "timeout": ("timeout",)}
 
 
 def run_dirs(paths) -> dict:

@@ -147,7 +147,7 @@ def test_held_out_keys_are_not_training_keys():
 
 def test_against_flies_two_champions_on_the_same_flights(checkpoint, tmp_path, capsys):
     # The same genome under two paths: flight for flight the same ends, so neither the target
-    # wall nor the goal box or cannon differs, and both sit in one report beside the baselines.
+    # wall nor the goal box differs, and both sit in one report beside the baselines.
     import shutil
     twin = tmp_path / "twin"
     shutil.copytree(checkpoint, twin)
@@ -155,16 +155,16 @@ def test_against_flies_two_champions_on_the_same_flights(checkpoint, tmp_path, c
     argv = ["--checkpoint", str(checkpoint), "--against", str(twin), *SMALL_ARGS,
             "--random-genomes", "0", "--json", str(out), "--quiet"]
     assert evaluate_script.main(argv) == 0
-    assert "goal_box+cannon share" in capsys.readouterr().out
+    assert "goal_box share" in capsys.readouterr().out
     report = json.loads(out.read_text())
     assert set(report["policies"]) == {"champion", str(twin), "still"}
     assert report["against"] == [str(twin)]
     assert report["policies"]["champion"]["outcomes"] == report["policies"][str(twin)]["outcomes"]
-    for key in ("comparisons", "goal_or_cannon_comparisons"):
+    for key in ("comparisons", "goal_box_comparisons"):
         pair = next(c for c in report[key] if {c["a"], c["b"]} == {"champion", str(twin)})
         assert pair["a_only"] == pair["b_only"] == 0 and pair["p_value"] == 1.0
-    still = next(c for c in report["goal_or_cannon_comparisons"] if c["b"] == "still")
-    assert still["outcome"] == "goal_box+cannon"
+    still = next(c for c in report["goal_box_comparisons"] if c["b"] == "still")
+    assert still["outcome"] == "goal_box"
     assert evaluate_script.main(["--against", str(twin)]) == 2
     assert "--against needs --checkpoint" in capsys.readouterr().err
 

@@ -201,11 +201,13 @@ def test_summary_names_the_target_share_and_the_champions_held_out_flights(tmp_p
     share = re.search(r"generation 1, .*, (\d+\.\d)% of its flights to the target wall", result.stdout)
     row = rundir.read_metrics(tmp_path / "r" / "metrics.csv")[-1]
     assert share and float(share.group(1)) == pytest.approx(100 * rundir.outcome_share(row), abs=0.05)
-    held = re.search(r"champion held out: (\d+\.\d)% \[(\d+\.\d)%-(\d+\.\d)%\] of (\d+) flights",
-                     result.stdout)
-    assert held, result.stdout
-    share, lo, hi = map(float, held.groups()[:3])
-    assert lo <= share <= hi and int(held.group(4)) >= 1
+    held = re.search(r"champion held out on (\d+) flights: (.*) \(evaluate", result.stdout)
+    assert held and int(held.group(1)) >= 1, result.stdout
+    # Each end its own share with its interval, the target wall first.
+    ends = re.findall(r"(\d+\.\d)% \[(\d+\.\d)%-(\d+\.\d)%\] ([a-z ]+)", held.group(2))
+    assert [e[3] for e in ends] == ["target wall", "goal box", "cannon", "safe wall"]
+    for share, lo, hi, _ in ends:
+        assert float(lo) <= float(share) <= float(hi)
 
 
 def test_settings_nest_the_stages_own_and_resolve_their_links_once():
