@@ -95,6 +95,12 @@ INTERCEPT_DT = 1.0 / 60.0      # s between the predicted positions tested
 INTERCEPT_SAMPLES = 91         # predictions from now to INTERCEPT_HORIZON
 INTERCEPT_HORIZON = (INTERCEPT_SAMPLES - 1) * INTERCEPT_DT   # 1.5 s
 INTERCEPT_REACH = 0.75         # of the arm's length: a point the arm's outer part covers
+# The sample times, and (Consts.intercept_drop) gravity's drop at each, are computed here in
+# float32 and enter a program as literals: XLA rewrites arithmetic on constant arrays
+# (reassociating `0.5 g t t`, folding it, hoisting it out of a loop) differently in different
+# programs, so the cpu backend's two loops, whose rules are compiled into different programs,
+# rounded it differently and drifted apart.
+INTERCEPT_TIMES = np.arange(INTERCEPT_SAMPLES, dtype=np.float32) * np.float32(INTERCEPT_DT)
 ARENA_HALF = (7.5, 4.25)  # m: the window's half width and half height
 # The original program's window: 1500 x 850 px, 100 px a metre, the arena's centre at pixel
 # (750, 425), y down; its inputs are then clipped to [-1, 1] and divided by PROGRAM_SHRINK.
@@ -246,6 +252,7 @@ class Consts:
     link_lengths: jax.Array     # (3,)
     gravity: jax.Array
     control_dt: jax.Array
+    intercept_drop: jax.Array   # (INTERCEPT_SAMPLES,) 0.5 g t^2 at INTERCEPT_TIMES
     # The physics' drag on the polygon (scene.Physics; static: 0 leaves it out of the program).
     drag: float = dataclasses.field(default=0.0, metadata=dict(static=True))
     drag_tail: float = dataclasses.field(default=0.5, metadata=dict(static=True))
@@ -266,7 +273,16 @@ def make_consts(scene: scene_lib.Scene) -> Consts:
         muzzle_offset=f32(g.muzzle_offset), goal_centre=f32(g.goal_centre),
         goal_half=f32(g.goal_half), shape_radius=f32(g.shape_radius),
         link_lengths=f32(g.link_lengths), gravity=f32(scene.physics.gravity),
-        control_dt=f32(scene_lib.CONTROL_DT))
+        control_dt=f32(scene_lib.CONTROL_DT),
+        intercept_drop=f32(_gravity_drop(scene.physics.gravity)))
+
+
+def _gravity_drop(gravity: float) -> np.ndarray:
+    """0.5 g t^2 at INTERCEPT_TIMES, float32, on the host: sample k's (k 0.5 g dt) times its
+    time, the order XLA's simplifier gave the formula in the native loop's program, so that
+    loop's episodes (every run trained with a compiler) stay as they were."""
+    k = np.arange(INTERCEPT_SAMPLES, dtype=np.float32)
+    return (k * (np.float32(0.5) * np.float32(gravity) * np.float32(INTERCEPT_DT))) * INTERCEPT_TIMES
 
 
 _O = {name: i for i, name in enumerate(scene_lib.OBJECTS)}
@@ -677,9 +693,9 @@ def interception_angle(consts: Consts, view: View, base):
     INTERCEPT_DT up to INTERCEPT_HORIZON; in the links' convention (0 straight down,
     counter-clockwise positive). A flight that does not come near gives the angle of where it
     is now."""
-    t = jnp.arange(INTERCEPT_SAMPLES, dtype=jnp.float32) * INTERCEPT_DT
+    t = INTERCEPT_TIMES
     x = view.polygon_pos[0] + view.polygon_vel[0] * t
-    z = flight_height(consts, view.polygon_pos[1], view.polygon_vel[1], t)
+    z = view.polygon_pos[1] + view.polygon_vel[1] * t - consts.intercept_drop   # flight_height
     dx, dz = x - base[0], z - base[1]
     near = jnp.hypot(dx, dz) <= INTERCEPT_REACH * consts.link_lengths.sum()
     at = jnp.argmax(near)       # the first sample within reach; 0 (now) if none is

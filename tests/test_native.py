@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from shaper import policy as policy_lib
-from shaper import rules, scene
+from shaper import rules, scene, settings
 from shaper.sim import cpu, native
 
 from helpers import aimed, lowerings, outcomes
@@ -65,20 +65,35 @@ def test_native_loop_gives_the_batch_loops_episodes_bitwise():
     assert np.all(np.asarray(result.count("nan"))[[0, 1, 3]] == 0)
 
 
+# Every preset's rules, inputs, network and physics, and the inputs no preset uses (each
+# observation, frame and scaling is met at least once): the two loops compile the rules into
+# different XLA programs, and arithmetic XLA rewrites differently in each (the intercept inputs'
+# constant arrays did) would show here as episodes that drift apart.
+LOOP_CASES = {**{name: dict(settings.PRESETS[name]) for name in sorted(settings.PRESETS)},
+              "intercept-cannon-program": dict(observation="intercept", frame="cannon",
+                                               obs_scaling="program"),
+              "paper-cannon-metric": dict(observation="paper", frame="cannon",
+                                          obs_scaling="metric")}
+
+
 @needs_native
-def test_native_loop_gives_the_batch_loops_episodes_under_the_originals_rules():
-    # --preset original: its drag (a velocity change the rules write back every step), hits
-    # that go on, goal box sides, no time-out, the world-angle controller of random networks.
-    from shaper import settings
-    original = settings.RunConfig.of(**settings.PRESETS["original"])
-    pc = original.policy_config()
-    params = policy_lib.init_population(pc, jax.random.key(3), 3)
-    keys = jax.random.split(jax.random.key(5), 2)
-    runs = both(scene.load(original.physics), original.rules,
-                policy_lib.make_policy(pc), params, keys, 900)
+@pytest.mark.parametrize("case", sorted(LOOP_CASES))
+def test_native_loop_gives_the_batch_loops_episodes_under_every_presets_rules(case):
+    # Random networks of the preset's kind (the original's world-angle controller with its
+    # drag, hits that go on, goal box sides and no time-out; defend's tanh network in the
+    # cannon's frame with the intercept inputs), 8 agents x 4 episodes.
+    run = settings.RunConfig.of(**LOOP_CASES[case])
+    pc = run.policy_config()
+    params = policy_lib.init_population(pc, jax.random.key(5), 8)
+    keys = jax.random.split(jax.random.key(7), 4)
+    steps = 900 if case == "original" else 300
+    runs = both(scene.load(run.physics), run.rules, policy_lib.make_policy(pc), params, keys,
+                steps)
     assert_same(runs["batch"], runs["native"])
     c = outcomes(runs["native"][0])
-    assert c["launches"] >= 10 and c["arm_contact"] >= 1 and c["timeout"] == 0
+    assert c["launches"] >= 32 and c["arm_contact"] >= 1
+    if case == "original":
+        assert c["launches"] >= 40 and c["timeout"] == 0
 
 
 @needs_native
