@@ -36,6 +36,7 @@ import numpy as np
 
 from shaper import policy as policy_lib
 from shaper import rules
+from shaper import sim
 from shaper.settings import RunConfig, UsageError, setting_name, short_name
 
 
@@ -111,7 +112,7 @@ def save_checkpoint(path: pathlib.Path, trainer, state, info: dict, stats):
     atomic_write(path.with_suffix(".npz"), _npz_bytes(arrays))
     meta = {"generation": int(state.generation),
             "milestone": trainer.table_names[int(state.curriculum.milestone)],
-            "npz": path.with_suffix(".npz").name, **info}
+            "npz": path.with_suffix(".npz").name, "engine": sim.engine(trainer.backend), **info}
     atomic_write(path.with_suffix(".json"), json.dumps(meta, indent=1).encode())
 
 
@@ -134,7 +135,8 @@ def save_champion(run_dir: pathlib.Path, trainer, genome, score: float, generati
     """champion.npz (the genome) and champion.json (everything that replays it). `score` is
     its mean episode score in the last generation, under `table`."""
     meta = {"score": float(score), "generation": int(generation), "table": table,
-            "run": trainer.config.to_json(), "n_genes": int(np.size(genome))}
+            "run": trainer.config.to_json(), "n_genes": int(np.size(genome)),
+            "engine": sim.engine(trainer.backend)}
     atomic_write(run_dir / "champion.npz", _npz_bytes({"genome": np.asarray(genome, np.float32)}))
     atomic_write(run_dir / "champion.json", json.dumps(meta, indent=1).encode())
 
@@ -449,9 +451,31 @@ class RunDir:
                 print(f"resume {str(self.out)!r}: skipped damaged checkpoints {'; '.join(skipped)}; "
                       f"resuming from {path.name} (generation {int(state.generation)})",
                       file=sys.stderr, flush=True)
+            self._check_engine(path)
             return state
         raise UsageError(f"--resume {str(self.out)!r}: no intact checkpoint in {str(self.ckpt_dir)!r}: "
                          + "; ".join(skipped))
+
+    def _check_engine(self, path: pathlib.Path):
+        """A resume goes on with the engine its checkpoint `path` was made with (sim.engine):
+        on another backend (an "auto" that picks mjx here, cpu there) it is refused, its
+        episodes would differ; on the cpu backend's other loop (no compiler here) it is said,
+        the loops give bitwise the same episodes (tests/test_native.py). A checkpoint written
+        before the engine was recorded says nothing."""
+        ran = json.loads(path.with_suffix(".json").read_text()).get("engine")
+        if not isinstance(ran, dict):
+            return
+        here, out = sim.engine(self.trainer.backend), str(self.out)
+        if ran.get("backend") != here["backend"]:
+            hint = " (JAX_PLATFORMS=cpu has backend 'auto' pick it)" if ran.get("backend") == "cpu" else ""
+            raise UsageError(f"--resume {out!r}: its generations ran on the {ran.get('backend')} "
+                             f"backend, here backend={self.config.backend!r} is "
+                             f"{here['backend']}, whose episodes differ: resume on a machine "
+                             f"where it is {ran.get('backend')}{hint}")
+        if ran.get("loop") != here.get("loop"):
+            print(f"resume {out!r}: its generations ran on the cpu backend's {ran.get('loop')} "
+                  f"loop, these run on its {here.get('loop')} loop (the two give bitwise the same "
+                  "episodes)", file=sys.stderr, flush=True)
 
     def open(self):
         """The state to go on from: the newest intact checkpoint, or a fresh start (written

@@ -103,6 +103,42 @@ def test_damaged_checkpoint_resumes_from_the_newest_intact(tmp_path, capsys):
     assert (cut / "metrics.csv").read_bytes() == before
 
 
+def test_resume_on_the_other_cpu_loop_is_said_and_on_another_backend_refused(tmp_path, capsys):
+    # The defend preset's rules and inputs (the intercept predictions, the cannon's frame) at
+    # SMALL's size: its generations ran on the native loop (where a compiler is, else the
+    # batch loop), the resume goes on with the other one, says so, and ends as the run left
+    # alone. Each checkpoint and the champion name the engine that made them.
+    from shaper import scene, sim
+    from shaper.sim import cpu
+    config = settings.RunConfig.of(**{**settings.PRESETS["defend"], **SMALL,
+                                      "episodes_per_agent": 2})
+    training.train(config, tmp_path / "whole", progress=False)
+    ran = json.loads((tmp_path / "whole" / "checkpoints" / "latest.json").read_text())["engine"]
+    assert ran["backend"] == "cpu" and ran["loop"] in ("native", "batch")
+    assert json.loads((tmp_path / "whole" / "champion.json").read_text())["engine"] == ran
+    cut = tmp_path / "cut"
+    training.train(config, cut, progress=False, stop_after=3)
+    other = "batch" if ran["loop"] == "native" else "native"
+    if other == "native" and cpu.native.available() is not None:
+        pytest.skip("the native loop cannot be had here")
+    backend = cpu.CpuBackend(scene.load(config.physics), config.rules, loop=other)
+    capsys.readouterr()
+    training.train(config, cut, resume=True, progress=False, backend=backend)
+    err = capsys.readouterr().err
+    assert f"ran on the cpu backend's {ran['loop']} loop, these run on its {other} loop" in err, err
+    assert rows(cut) == rows(tmp_path / "whole")
+    assert_same_final(cut, tmp_path / "whole")
+    assert json.loads((cut / "checkpoints" / "latest.json").read_text())["engine"] == sim.engine(backend)
+    # A checkpoint made on another backend (mjx, where backend 'auto' found a GPU): refused
+    # before anything is written.
+    meta = cut / "checkpoints" / "latest.json"
+    meta.write_text(json.dumps({**json.loads(meta.read_text()), "engine": {"backend": "mjx"}}))
+    before = {p: p.stat().st_mtime_ns for p in cut.rglob("*") if p.name != "run.lock"}
+    with pytest.raises(settings.UsageError, match="ran on the mjx backend, here backend='cpu' is cpu"):
+        training.train(config.replace(generations=6), cut, resume=True, progress=False)
+    assert {p: p.stat().st_mtime_ns for p in cut.rglob("*") if p.name != "run.lock"} == before
+
+
 def test_one_writer_per_run_dir(tmp_path):
     config = settings.RunConfig.of(**SMALL)
     out = tmp_path / "run"

@@ -62,6 +62,15 @@ def resolve(name: str) -> str:
     return name
 
 
+def engine(backend) -> dict:
+    """What steps `backend`'s physics, as a run directory records it: {"backend": "cpu",
+    "loop": "native" or "batch"} (the cpu backend's loop) or {"backend": "mjx"}."""
+    out = {"backend": getattr(backend, "name", type(backend).__name__)}
+    if getattr(backend, "loop", None):
+        out["loop"] = backend.loop
+    return out
+
+
 def make_backend(name: str, scene: scene_lib.Scene, config: rules.RulesConfig,
                  threads: int | None = None) -> Backend:
     """The backend `name` ("auto", "mjx" or "cpu") for `scene` under the rules `config`.
