@@ -24,9 +24,11 @@
 <mujoco model="shaper">
   <compiler angle="radian" autolimits="true"/>
 
-  <!-- 120 Hz control; scene.py sets the physics substeps (timestep = 1/120 / substeps). -->
-  <option timestep="0.00416666666666667" gravity="0 0 -5" integrator="implicitfast"
-          cone="pyramidal" solver="Newton" iterations="4" ls_iterations="4" jacobian="dense">
+  <!-- The project's default physics (shaper/scene.py's Physics()), so the file alone is it: 120 Hz
+       control, 3 physics steps of 1/360 s each, Newton 6/6 (under 4/4 and a 1/240 s step, contacts
+       with the links gained energy now and then). A run's settings override these in scene.py. -->
+  <option timestep="0.002777777777777778" gravity="0 0 -5" integrator="implicitfast"
+          cone="pyramidal" solver="Newton" iterations="6" ls_iterations="6" jacobian="dense">
     <!-- No midphase: its bounding-volume tree is built from the geoms as compiled, and code
          changes the polygon's mesh per launch. -->
     <flag energy="disable" midphase="disable"/>
@@ -68,12 +70,12 @@
     </default>
     <default class="joint_rate">
       <!-- Velocity actuators; the control range is the joint-rate limit in rad/s. Each joint's kv
-           (below) is about its largest inertia (stretched arm) over the physics step: the
-           constraint solver sees the actuator's force explicitly while the implicit integrator
-           damps it, so a servo much stiffer than that (kv 40,000 on every joint, as before)
-           pressing a link into the 0.12 kg polygon made contact forces of kilonewtons and flung
-           it at 100-300 m/s. One joint alone reaches 90 % of its command within 4 control steps
-           under the arm's weight. -->
+           (below) is half its full gain, the servos of Physics() (joint_gain 0.5: a share of the
+           full gains 30,000 / 4,000 / 120, each about its joint's largest inertia, stretched arm,
+           over a 1/240 s step). The constraint solver sees the actuator's force explicitly while
+           the implicit integrator damps it, so a servo much stiffer than that (kv 40,000 on every
+           joint, as once) pressing a link into the 0.12 kg polygon made contact forces of
+           kilonewtons and flung it at 100-300 m/s. -->
       <velocity ctrlrange="-4 4"/>
     </default>
   </default>
@@ -176,9 +178,9 @@
   </worldbody>
 
   <actuator>
-    <velocity name="shoulder" class="joint_rate" joint="shoulder" kv="30000"/>
-    <velocity name="elbow"    class="joint_rate" joint="elbow"    kv="4000"/>
-    <velocity name="wrist"    class="joint_rate" joint="wrist"    kv="120"/>
+    <velocity name="shoulder" class="joint_rate" joint="shoulder" kv="15000"/>
+    <velocity name="elbow"    class="joint_rate" joint="elbow"    kv="2000"/>
+    <velocity name="wrist"    class="joint_rate" joint="wrist"    kv="60"/>
   </actuator>
 
   <!-- Contact sensors, one per object: 1 while the polygon touches it. Each names only the object,

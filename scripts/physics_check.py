@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     defaults = scene.Physics()
     for name, what in zip(PHYSICS_FLAGS, ("physics steps per control step", "Newton iterations",
                                           "Newton line-search iterations",
-                                          "scale of the velocity servos' kv")):
+                                          "the velocity servos' kv as a share of their full gains")):
         default = getattr(defaults, name)
         p.add_argument("--" + name.replace("_", "-"), type=type(default), default=default, help=what)
     p.add_argument("--seed", type=int, default=0)

@@ -65,7 +65,7 @@ class Physics:
     substeps: int = 3
     gravity: float = 5.0          # m/s^2 downwards; the original's 500 px/s^2. The paper: 10.
     max_joint_rate: float = 4.0   # rad/s, the velocity actuators' control range
-    joint_gain: float = 0.5       # scales the velocity actuators' kv (per joint, in the XML)
+    joint_gain: float = 0.5       # the velocity servos' kv as a share of their full gains (XML_JOINT_GAIN)
     solver_iterations: int = 6    # Newton iterations
     ls_iterations: int = 6        # and its line-search iterations
     # The original program's drag on a flying polygon, once per control step (its frame, 1/120
@@ -87,7 +87,7 @@ class Physics:
             raise ValueError(f"max_joint_rate={self.max_joint_rate!r}: must be in (0, {MAX_JOINT_RATE:g}] "
                              "rad/s (faster arms break the physics)")
         if not self.joint_gain > 0:
-            raise ValueError(f"joint_gain={self.joint_gain!r}: must be > 0 (1: the model's kv)")
+            raise ValueError(f"joint_gain={self.joint_gain!r}: must be > 0 (1: the servos' full gains)")
         for name in ("solver_iterations", "ls_iterations"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}={getattr(self, name)!r}: must be an integer >= 1")
@@ -110,6 +110,14 @@ class Physics:
         """The same settings with a `factor` times finer physics step."""
         return dataclasses.replace(self, substeps=self.substeps * factor)
 
+
+# models/shaper.xml's options and servo gains are Physics()'s, so the file alone, in any MuJoCo
+# tool, is the project's physics (tests/test_scene.py); load_spec overrides what a run sets.
+# Its kv are written at this share of the servos' full gains (kv 30,000 / 4,000 / 120, the
+# XML's own until 2026-12-21): Physics.joint_gain is a share of the full gains, so config.json
+# files mean what they meant (1.0 before then), and scaling by a power of two keeps every
+# gain's bits (joint_gain g gives kv x g exactly as before).
+XML_JOINT_GAIN = 0.5
 
 # The physics before 2026-12-21: 2 substeps, Newton 4/4, the servos at the XML's gains. Arm
 # contacts there gained energy now and then (README). A config.json that lacks one of these
@@ -196,10 +204,11 @@ def load_spec(physics: Physics = Physics(), path: str | pathlib.Path = MODEL_PAT
     spec.option.gravity = [0.0, 0.0, -physics.gravity]
     spec.option.iterations = physics.solver_iterations
     spec.option.ls_iterations = physics.ls_iterations
+    scale = physics.joint_gain / XML_JOINT_GAIN
     for act in spec.actuators:
         act.ctrlrange = [-physics.max_joint_rate, physics.max_joint_rate]
-        act.gainprm[0] *= physics.joint_gain
-        act.biasprm[2] *= physics.joint_gain
+        act.gainprm[0] *= scale
+        act.biasprm[2] *= scale
     return spec
 
 

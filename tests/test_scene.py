@@ -147,6 +147,45 @@ def test_physics_options():
     np.testing.assert_allclose(tuned.actuator_gainprm[:, 0], 0.5 * scene.load().model.actuator_gainprm[:, 0])
 
 
+def _model_arrays(model) -> dict:
+    """Every numeric array of a compiled model and every field of its options."""
+    out = {f"opt.{name}": np.asarray(getattr(model.opt, name)) for name in dir(model.opt)
+           if not name.startswith("_") and isinstance(getattr(model.opt, name), (int, float, np.ndarray))}
+    for name in dir(model):
+        value = getattr(model, name, None) if not name.startswith("_") else None
+        if isinstance(value, np.ndarray) and value.dtype != object:
+            out[name] = value
+    return out
+
+
+def test_the_model_file_alone_is_the_default_physics():
+    # Loaded as it is in plain MuJoCo (any MuJoCo tool), models/shaper.xml is Physics(): its
+    # options (timestep 1/360 s, Newton 6/6, gravity), its servos' gains and control range, and
+    # everything else, bit for bit the scene that scene.py compiles for a default run.
+    plain = mujoco.MjModel.from_xml_path(str(scene.MODEL_PATH))
+    physics = scene.Physics()
+    assert plain.opt.timestep == physics.timestep
+    assert (plain.opt.iterations, plain.opt.ls_iterations) == (physics.solver_iterations,
+                                                               physics.ls_iterations)
+    assert plain.opt.gravity[2] == -physics.gravity
+    np.testing.assert_array_equal(plain.actuator_ctrlrange, np.tile([-physics.max_joint_rate,
+                                                                     physics.max_joint_rate], (3, 1)))
+    ours = scene.load_model(physics, scene.SHAPES[0])   # the shape the XML has on the polygon
+    mine, theirs = _model_arrays(ours), _model_arrays(plain)
+    assert sorted(mine) == sorted(theirs)
+    for name in mine:
+        np.testing.assert_array_equal(mine[name], theirs[name], err_msg=name)
+
+
+def test_joint_gain_is_a_share_of_the_full_servo_gains():
+    # The XML's kv are half the full gains (scene.XML_JOINT_GAIN): joint_gain 1.0 (every run
+    # before 2026-12-21, scene.PHYSICS_BEFORE) is still the full gains, bit for bit.
+    full = scene.load_model(scene.Physics(**scene.PHYSICS_BEFORE))
+    np.testing.assert_array_equal(full.actuator_gainprm[:, 0], [30000.0, 4000.0, 120.0])
+    np.testing.assert_array_equal(full.actuator_biasprm[:, 2], [-30000.0, -4000.0, -120.0])
+    assert full.opt.timestep == scene.CONTROL_DT / 2 and full.opt.iterations == 4
+
+
 @pytest.mark.parametrize("bad", [dict(substeps=0), dict(max_joint_rate=0.0), dict(gravity=-1.0),
                                  dict(joint_gain=0.0), dict(solver_iterations=0),
                                  dict(ls_iterations=0)])
