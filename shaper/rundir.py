@@ -3,6 +3,7 @@
   config.json                 every setting (RunConfig), so a run can be resumed or replayed
   metrics.csv                 one row per generation
   checkpoints/latest.{npz,json}          after every generation (a killed run loses at most one)
+                              (each .json names the engine that made it: sim.engine)
   checkpoints/gen_NNNNN.{npz,json}       every `checkpoint_every` generations
   checkpoints/switch_NNNNN.{npz,json}    the whole population at each milestone switch
   champion.{npz,json}         the best agent of the last generation, with what replays it
