@@ -244,6 +244,13 @@ DEFEND = dict(population=64, parents=8, generations=150, episode_steps=600,
               # is the run section 2c measured, setting for setting.
               window=50, schedule=(250, 250, 100), **GENTLE_MUTATION)
 
+# The goal box as the aim (issue 37): DEFEND's search and network with the goal box's place
+# among the inputs ('sincos_goal') and the 'goal' table, which pays most for the goal box and
+# for each level of approach to its mouth after the arm struck the polygon. Its milestone
+# curriculum, where asked for (--schedule), ends in the same table.
+GOAL = dict(DEFEND, single_table="goal", observation="sincos_goal",
+            milestones=("contact", "safe_wall", "goal"))
+
 PRESETS = {
     # The paper: 16 agents, 6 parents, 700 generations of 7,200-step episodes, milestones in
     # the windows of its Figures 5-7.
@@ -261,6 +268,8 @@ PRESETS = {
     # champion at 0.6 % (RESULTS.md section 2f).
     "gpu": dict(DEFEND, population=512, parents=32, checkpoint_every=10),
     "defend": DEFEND,
+    # The goal box on a small CPU: GOAL for as long as 2 cores give in about 30 minutes.
+    "goal_cpu": dict(GOAL, generations=400),
     # The original pymunk program's rules as read in its code (../shared/reference), at the
     # paper's size, with its GA and its scores all at once (one table, 'all'). Its arrow alone,
     # from a cannon fixed at pixel (300, 325) firing right; whole-degree elevations with no
