@@ -46,7 +46,8 @@ from shaper import scene as scene_lib
 from shaper import sim
 from shaper import stats
 from shaper.rundir import load_champion
-from shaper.settings import RunConfig
+from shaper.settings import RUN_RANGES, RunConfig
+from shaper.usage import Range, check_numbers
 
 HELD_OUT_TAG = 0x48454C44  # "HELD"
 BACKENDS = ("cpu", "mjx")
@@ -75,6 +76,20 @@ COMPARED = "target_wall"
 GOAL_OR_CANNON = "goal_box+cannon"
 
 
+# Every numeric setting of EvalConfig, checked by its __post_init__ (shaper.usage); the
+# bounds, far past any real evaluation, are the run's own where they are the same setting.
+EVAL_RANGES = {
+    "flights": Range(1, 10_000_000, integer=True),
+    "episode_steps": dataclasses.replace(RUN_RANGES["episode_steps"], optional=True,
+                                         note="or None for the champion's training length"),
+    "seed": RUN_RANGES["seed"],
+    "random_genomes": Range(0, 10_000, integer=True, note="0: no random baseline"),
+    "episodes_per_run": Range(1, 100_000, integer=True),
+    "threads": dataclasses.replace(RUN_RANGES["threads"], optional=True,
+                                   note="None or 0: all cores"),
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """Settings of a held-out evaluation."""
@@ -91,16 +106,7 @@ class EvalConfig:
     scripted: bool = True            # fly the scripted interceptor too, where the inputs allow
 
     def __post_init__(self):
-        for name in ("flights", "episodes_per_run"):
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
-                raise ValueError(f"{name}={getattr(self, name)!r}: must be an integer >= 1")
-        if self.episode_steps is not None and not (
-                isinstance(self.episode_steps, int) and self.episode_steps >= 1):
-            raise ValueError(f"episode_steps={self.episode_steps!r}: must be an integer >= 1, "
-                             "or None for the champion's training length")
-        if not (isinstance(self.random_genomes, int) and self.random_genomes >= 0):
-            raise ValueError(f"random_genomes={self.random_genomes!r}: must be an integer >= 0 "
-                             "(0: no random baseline)")
+        check_numbers(self, EVAL_RANGES)
         if self.backend not in BACKENDS:
             raise ValueError(f"backend={self.backend!r}: choose one of {BACKENDS}")
 

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from shaper import rules
+from shaper.usage import Range, check_numbers
 
 BASES = ("none", "interceptor")
 # What the network's outputs command: "rate", each joint's rate (the paper's); "world_angle",
@@ -55,6 +56,16 @@ NETWORKS = ("paper", "brax_ppo")
 # The default network reads the default observation (a run's follows its own, RunConfig).
 N_INPUTS = len(rules.OBSERVATIONS[rules.RulesConfig.observation])
 N_OUTPUTS = 3
+
+
+# Every numeric setting of the policy (PolicySettings, and PolicyConfig's links), checked by
+# PolicySettings.__post_init__ (shaper.usage). A PolicyConfig's other numbers must be finite.
+POLICY_RANGES = {
+    "hidden": Range(1, 4096, integer=True, note="units of each hidden layer"),
+    "output_scale": Range(0, 100, unit="rad/s", note="0: the joint-rate limit"),
+    "max_rate": Range(0, 100, open_low=True, unit="rad/s"),
+    "inputs": Range(1, 10_000, integer=True),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,6 +90,7 @@ class PolicySettings:
     network: str = "paper"        # see NETWORKS
 
     def __post_init__(self):
+        check_numbers(self, POLICY_RANGES)
         if self.network not in NETWORKS:
             raise ValueError(f"network={self.network!r}: choose one of {NETWORKS}")
         if self.network == "brax_ppo" and not (self.biases and self.base == "none"
@@ -87,13 +99,8 @@ class PolicySettings:
                              "and commands joint rates (command='rate')")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation={self.activation!r}: choose one of {tuple(ACTIVATIONS)}")
-        if any(int(h) < 1 for h in self.hidden):
-            raise ValueError(f"hidden={self.hidden!r}: every layer needs >= 1 unit")
         if self.base not in BASES:
             raise ValueError(f"base={self.base!r}: choose one of {BASES}")
-        if not self.output_scale >= 0:
-            raise ValueError(f"output_scale={self.output_scale!r}: must be >= 0 rad/s (0: the "
-                             "joint-rate limit)")
         if self.command not in COMMANDS:
             raise ValueError(f"command={self.command!r}: choose one of {COMMANDS}")
         if self.command == "world_angle" and self.base != "none":

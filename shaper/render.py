@@ -19,6 +19,8 @@ import sys
 
 import numpy as np
 
+from shaper.usage import Range, check_numbers   # the standard library alone
+
 # ----------------------------------------------------------------------------- OpenGL platform
 
 GL_BACKENDS = ("egl", "osmesa")
@@ -85,6 +87,14 @@ FORMATS = (".mp4", ".gif", ".png")
 _EPISODE_TAG = 0x52454E44  # "REND": render keys are not the held-out or training ones
 
 
+# Every numeric setting of VideoConfig, checked by its __post_init__ (shaper.usage).
+VIDEO_RANGES = {
+    "seconds": Range(0, 3600, open_low=True, unit="s"),
+    "fps": Range(0, 120, open_low=True, note="at most the control rate"),
+    "size": Range(16, 7680, integer=True, unit="pixels", note="width and height"),
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class VideoConfig:
     """What a video shows and how. `size` is each panel's (width, height) in pixels."""
@@ -96,13 +106,7 @@ class VideoConfig:
     overlay: bool = True
 
     def __post_init__(self):
-        if not self.seconds > 0:
-            raise ValueError(f"seconds={self.seconds!r}: must be > 0")
-        if not 0 < self.fps <= 120:
-            raise ValueError(f"fps={self.fps!r}: must be in (0, 120], the control rate")
-        w, h = self.size
-        if int(w) < 16 or int(h) < 16:
-            raise ValueError(f"size={w}x{h}: each side must be >= 16 pixels")
+        check_numbers(self, VIDEO_RANGES)
 
     @property
     def steps(self) -> int:

@@ -24,6 +24,7 @@ import numpy as np
 from shaper import pytree
 
 from shaper import scene as scene_lib
+from shaper.usage import Range, check_numbers
 
 # Event counters of an episode, in this order.
 EVENTS = ("arm_contact", "target_wall", "safe_wall", "neutral_wall", "goal_box", "cannon",
@@ -151,6 +152,20 @@ def score(counts, table):
     return xp.where(counts[..., _E["nan"]] > 0, xp.asarray(NAN_SCORE, total.dtype), total)
 
 
+# Every numeric setting of RulesConfig, checked by its __post_init__ (shaper.usage).
+RULES_RANGES = {
+    "cannon_x": Range(0, 7, open_high=True, unit="m", note="inside the walls"),
+    "cannon_height": Range(-3.75, 3.75, unit="m"),
+    "elevation_right": Range(-90, 90, unit="degrees"),
+    "elevation_left": Range(-90, 90, unit="degrees"),
+    "speed": Range(0, 100, open_low=True, unit="m/s"),
+    "launch_tries": Range(1, 10_000, integer=True),
+    "launch_pool": Range(1, 100_000, integer=True),
+    "flight_timeout": Range(0, 3600, unit="s", note="0: none"),
+    "contact_dv": Range(0, 100, open_low=True, unit="m/s"),
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class RulesConfig:
     """Every tunable number of the episode rules. Defaults follow the original program."""
@@ -199,14 +214,7 @@ class RulesConfig:
             raise ValueError(f"observation={self.observation!r}: choose one of {tuple(OBSERVATIONS)}")
         if self.frame not in FRAMES:
             raise ValueError(f"frame={self.frame!r}: choose one of {FRAMES}")
-        if self.launch_pool < 1:
-            raise ValueError(f"launch_pool={self.launch_pool!r}: must be >= 1")
-        if self.launch_tries < 1:
-            raise ValueError(f"launch_tries={self.launch_tries!r}: must be >= 1")
-        if not self.flight_timeout >= 0:
-            raise ValueError(f"flight_timeout={self.flight_timeout!r}: must be >= 0 s (0: none)")
-        if not self.contact_dv > 0:
-            raise ValueError(f"contact_dv={self.contact_dv!r}: must be > 0 m/s")
+        check_numbers(self, RULES_RANGES)
         object.__setattr__(self, "continuing", tuple(self.continuing))
         bad = [e for e in self.continuing if e not in CONTINUABLE]
         if bad or len(set(self.continuing)) != len(self.continuing):

@@ -12,6 +12,8 @@ import pathlib
 import mujoco
 import numpy as np
 
+from shaper.usage import Range, UsageError, check_numbers
+
 MODEL_PATH = pathlib.Path(__file__).resolve().parent.parent / "models" / "shaper.xml"
 
 CONTROL_HZ = 120
@@ -53,6 +55,22 @@ def _check_shapes(shapes) -> tuple:
 ORIGINAL_ARROW_MOMENT = 0.0118
 
 
+# Every numeric setting of Physics, checked by its __post_init__ (shaper.usage).
+PHYSICS_RANGES = {
+    "substeps": Range(1, 100, integer=True),
+    "gravity": Range(0, 100, unit="m/s^2", note="its magnitude"),
+    "max_joint_rate": Range(0, MAX_JOINT_RATE, open_low=True, unit="rad/s",
+                            note="faster arms break the physics"),
+    "joint_gain": Range(0, 100, open_low=True, note="1: the model's kv"),
+    "solver_iterations": Range(1, 1000, integer=True),
+    "ls_iterations": Range(1, 1000, integer=True),
+    "drag": Range(0, 100, unit="per m", note="0: none"),
+    "drag_tail": Range(0, 10, unit="m"),
+    "drag_moment": Range(0, 100, open_low=True, unit="m^2"),
+    "spin_kept": Range(0, 1, open_low=True, note="1: no spin damping"),
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class Physics:
     """Physics and scene settings. `substeps` physics steps make one 1/120 s control step."""
@@ -81,25 +99,7 @@ class Physics:
     shapes: tuple = SHAPES                  # the polygon shapes launches draw from
 
     def __post_init__(self):
-        if int(self.substeps) < 1:
-            raise ValueError(f"substeps={self.substeps!r}: must be an integer >= 1")
-        if not 0 < self.max_joint_rate <= MAX_JOINT_RATE:
-            raise ValueError(f"max_joint_rate={self.max_joint_rate!r}: must be in (0, {MAX_JOINT_RATE:g}] "
-                             "rad/s (faster arms break the physics)")
-        if not self.joint_gain > 0:
-            raise ValueError(f"joint_gain={self.joint_gain!r}: must be > 0 (1: the model's kv)")
-        for name in ("solver_iterations", "ls_iterations"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name}={getattr(self, name)!r}: must be an integer >= 1")
-        if not self.gravity >= 0:
-            raise ValueError(f"gravity={self.gravity!r}: give the magnitude, >= 0 m/s^2")
-        if not self.drag >= 0:
-            raise ValueError(f"drag={self.drag!r}: must be >= 0 per m (0: none)")
-        if not (self.drag_tail >= 0 and self.drag_moment > 0):
-            raise ValueError(f"drag_tail={self.drag_tail!r}, drag_moment={self.drag_moment!r}: "
-                             "need >= 0 m and > 0 m^2")
-        if not 0 < self.spin_kept <= 1:
-            raise ValueError(f"spin_kept={self.spin_kept!r}: must be in (0, 1] (1: no spin damping)")
+        check_numbers(self, PHYSICS_RANGES)
         object.__setattr__(self, "shapes", _check_shapes(self.shapes))
 
     @property
@@ -215,11 +215,27 @@ def load_model(physics: Physics = Physics(), shape: str = SHAPES[0],
 def load(physics: Physics = Physics(), shapes=None) -> Scene:
     """Load the scene and look up what the rules and backends need. `shapes`: the polygon
     shapes launches draw from (default: physics.shapes, all five unless set; fewer for speed
-    studies); the scene's physics then names them."""
+    studies); the scene's physics then names them. UsageError naming the model file if it is
+    missing, does not parse or compile, or lacks an element the code names."""
+    if not MODEL_PATH.is_file():
+        raise UsageError(f"the model {str(MODEL_PATH)!r} does not exist: restore models/shaper.xml")
+    try:
+        return _load(physics, shapes)
+    except UsageError:
+        raise
+    except (ValueError, KeyError, AttributeError, IndexError) as e:
+        # MuJoCo's parse and compile errors (ValueError), a missing name (KeyError), a
+        # missing geom or mesh in the spec (None.meshname): the file is not the scene's.
+        why = " ".join(str(e).split())
+        raise UsageError(f"the model {str(MODEL_PATH)!r} does not load as the scene: "
+                         f"{type(e).__name__}: {why}") from None
+
+
+def _load(physics: Physics, shapes) -> Scene:
     if shapes is not None:
         physics = dataclasses.replace(physics, shapes=shapes)
     shapes = physics.shapes
-    shape_models = tuple(load_model(physics, s) for s in shapes)
+    shape_models = tuple(load_model(physics, s, MODEL_PATH) for s in shapes)
     model = shape_models[0]
 
     def qadr(name):

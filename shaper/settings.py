@@ -16,13 +16,10 @@ from shaper import scene as scene_lib
 from shaper import sim
 from shaper.evolve import curriculum as curriculum_lib
 from shaper.evolve import strategies as strategies_lib
+from shaper.usage import Range, UsageError, check_numbers
 
 BACKENDS = sim.BACKENDS
 CURRICULA = curriculum_lib.MODES
-
-
-class UsageError(ValueError):
-    """Bad settings or a bad run directory: the message names the value and what is valid."""
 
 
 def check_setting(config, ok: bool, name: str, valid: str, flag: str = "--") -> None:
@@ -39,6 +36,19 @@ STAGES = {"physics": scene_lib.Physics, "rules": rules.RulesConfig,
 # the settings were nested) is its own, except these.
 SHORT_NAMES = {"strategy.name": "strategy", "curriculum.mode": "curriculum",
                "policy.base": "base_policy"}
+
+
+# The run's own numeric settings (each stage declares its own the same way). The upper
+# bounds are far past any real run: a typo or a unit slip (--episode-steps 1e9) is refused
+# instead of hanging or filling the disk.
+RUN_RANGES = {
+    "generations": Range(1, 10_000_000, integer=True),
+    "episode_steps": Range(1, 432_000, integer=True, note="control steps at 120 a second: up to an hour"),
+    "episodes_per_agent": Range(1, 10_000, integer=True),
+    "seed": Range(0, 2**31 - 1, integer=True),
+    "threads": Range(0, 4096, integer=True, note="0: all cores"),
+    "checkpoint_every": Range(1, integer=True),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,10 +78,7 @@ class RunConfig:
         # The run's own settings, and the links between the stages', are checked here; every
         # other setting was checked by its stage's config when that was made.
         need = functools.partial(check_setting, self)
-        for name in ("generations", "episode_steps", "episodes_per_agent", "checkpoint_every"):
-            need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name,
-                 "must be an integer >= 1")
-        need(isinstance(self.threads, int) and self.threads >= 0, "threads", "must be an integer >= 0 (0: all cores)")
+        check_numbers(self, RUN_RANGES, UsageError, flag="--")
         need(self.backend in BACKENDS, "backend", f"choose one of {BACKENDS}")
         for stage, cls in STAGES.items():
             if not isinstance(getattr(self, stage), cls):

@@ -27,6 +27,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 from shaper import pytree
+from shaper.usage import Range, check_numbers
 
 # Score tables, in the order the paper trains them (names of shaper.rules' tables).
 MILESTONES: tuple[str, ...] = ("contact", "safe_wall", "goal_box")
@@ -120,6 +121,11 @@ def parse_schedule(text: str) -> tuple[int, ...]:
     return tuple(counts)
 
 
+# The curriculum's numeric settings, checked by CurriculumConfig.__post_init__ (shaper.usage);
+# min_generations (None or an integer) and schedule are checked there as well.
+CURRICULUM_RANGES = {"window": Range(1, integer=True), "gain": Range(0)}
+
+
 @dataclasses.dataclass(frozen=True)
 class CurriculumConfig:
     """Static curriculum settings (hashable, so it can be a static argument of jit).
@@ -148,10 +154,7 @@ class CurriculumConfig:
         if not milestones or not all(isinstance(m, str) and m for m in milestones):
             raise ValueError(f"milestones must be non-empty table names, got {self.milestones!r}")
         object.__setattr__(self, "milestones", milestones)
-        if not isinstance(self.window, int) or self.window < 1:
-            raise ValueError(f"window={self.window!r}: must be an integer >= 1")
-        if not self.gain >= 0:
-            raise ValueError(f"gain={self.gain!r}: must be >= 0")
+        check_numbers(self, CURRICULUM_RANGES)
         if self.least_generations < 0:
             raise ValueError(f"min_generations={self.min_generations!r}: must be >= 0")
         schedule = self.schedule

@@ -36,6 +36,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 from shaper import pytree
+from shaper.usage import Range, check_numbers
 
 from shaper.policy import uniform_genomes
 
@@ -210,6 +211,20 @@ def pick_pairs(key: jax.Array, n_children: int, n_parents: int) -> tuple[jax.Arr
 # --------------------------------------------------------------------------------------------
 
 
+# Every numeric setting of the GA, checked by GAConfig.__post_init__ (shaper.usage); the
+# run's strategy stage checks its settings against the same (strategies.StrategyConfig).
+# The population's bound is far past any real run.
+MAX_POPULATION = 100_000
+GA_RANGES = {
+    "population": Range(2, MAX_POPULATION, integer=True),
+    "parents": Range(1, MAX_POPULATION, integer=True),
+    "eta0": Range(0, 1), "eta_floor": Range(0, 1),
+    "eta_decay": Range(0, 1, open_low=True), "gamma_decay": Range(0, 1, open_low=True),
+    "gamma0": Range(0, 100), "gamma_floor": Range(0, 100), "plateau_gain": Range(0),
+    "plateau_window": Range(1, integer=True),
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class GAConfig:
     """Every tunable number of the GA, defaults from the original program and the paper.
@@ -241,9 +256,8 @@ class GAConfig:
 
     def __post_init__(self):
         # Each message starts "name=value:", as the run's settings name them (shaper.settings).
-        if not isinstance(self.population, int) or self.population < 2:
-            raise ValueError(f"population={self.population!r}: must be an integer >= 2")
-        if not isinstance(self.parents, int) or not 1 <= self.parents < self.population:
+        check_numbers(self, GA_RANGES)
+        if not 1 <= self.parents < self.population:
             raise ValueError(f"parents={self.parents!r}: must be an integer with 1 <= parents < "
                              f"population ({self.population})")
         get_crossover(self.crossover)
@@ -251,17 +265,6 @@ class GAConfig:
             raise ValueError(f"mutation={self.mutation!r}: choose one of {MUTATIONS}")
         if self.normalisation not in NORMALISATIONS:
             raise ValueError(f"normalisation={self.normalisation!r}: choose one of {NORMALISATIONS}")
-        for name in ("eta0", "eta_floor"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name}={getattr(self, name)!r}: must lie in [0, 1]")
-        for name in ("eta_decay", "gamma_decay"):
-            if not 0.0 < getattr(self, name) <= 1.0:
-                raise ValueError(f"{name}={getattr(self, name)!r}: must lie in (0, 1]")
-        for name in ("gamma0", "gamma_floor", "plateau_gain"):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"{name}={getattr(self, name)!r}: must be >= 0")
-        if not isinstance(self.plateau_window, int) or self.plateau_window < 1:
-            raise ValueError(f"plateau_window={self.plateau_window!r}: must be an integer >= 1")
 
 
 @pytree.dataclass

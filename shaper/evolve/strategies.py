@@ -35,7 +35,8 @@ import jax
 import jax.numpy as jnp
 from shaper import pytree
 
-from shaper.evolve.ga import GA, GAConfig
+from shaper.evolve.ga import GA, GA_RANGES, GAConfig
+from shaper.usage import Range, check_numbers
 
 STRATEGIES = ("ga", "openes", "cmaes", "sep_cmaes")
 
@@ -74,6 +75,15 @@ def to_evosax_fitness(fitness: jax.Array) -> jax.Array:
     return -jnp.where(finite, fitness, worst)
 
 
+# Every numeric setting of the evosax strategies, checked by ESConfig.__post_init__ and, with
+# the GA's, by the run's strategy stage (StrategyConfig).
+ES_RANGES = {
+    "population": GA_RANGES["population"],
+    "sigma": Range(0, 100, open_low=True),
+    "learning_rate": Range(0, 100, open_low=True),
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class ESConfig:
     """Settings of the evosax strategies.
@@ -89,12 +99,7 @@ class ESConfig:
     learning_rate: float = 0.05
 
     def __post_init__(self):
-        if not isinstance(self.population, int) or self.population < 2:
-            raise ValueError(f"population={self.population!r}: must be an integer >= 2")
-        if not self.sigma > 0:
-            raise ValueError(f"sigma={self.sigma!r}: must be > 0")
-        if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate={self.learning_rate!r}: must be > 0")
+        check_numbers(self, ES_RANGES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +125,7 @@ class StrategyConfig:
     learning_rate: float = ESConfig.learning_rate
 
     def __post_init__(self):
+        check_numbers(self, {**GA_RANGES, **ES_RANGES})
         if self.name not in STRATEGIES:
             raise ValueError(f"name={self.name!r}: choose one of {STRATEGIES}")
         if self.name == "openes" and isinstance(self.population, int) and self.population % 2:

@@ -1,0 +1,127 @@
+"""Bad input, said in one line: UsageError, the one check of every numeric setting, and the
+scripts' one way out (exit status 2).
+
+Imports nothing of shaper, so that every stage's config (scene.Physics, rules.RulesConfig,
+policy.PolicySettings, the strategies', the curriculum's) can check its numbers with
+`check_numbers` and every script can end with `script`."""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import functools
+import math
+import numbers
+import sys
+
+
+class UsageError(ValueError):
+    """Bad settings or a bad run directory: the message names the value and what is valid."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """What a numeric setting may be: a finite number (an integer if `integer`) from `low` to
+    `high` (None: unbounded; the ends included unless `open_low` / `open_high`). `unit` and
+    `note` are said after it. A tuple setting's every item must be in the range."""
+
+    low: float | None = None
+    high: float | None = None
+    integer: bool = False
+    open_low: bool = False
+    open_high: bool = False
+    unit: str = ""
+    note: str = ""
+    optional: bool = False      # None is valid too (the note says what it means)
+
+    def holds(self, value) -> bool:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            return False
+        if self.integer and not isinstance(value, numbers.Integral):
+            return False
+        if not math.isfinite(value):
+            return False
+        if self.low is not None and (value <= self.low if self.open_low else value < self.low):
+            return False
+        return self.high is None or (value < self.high if self.open_high else value <= self.high)
+
+    def __str__(self) -> str:
+        show = lambda v: f"{v:,}" if isinstance(v, int) else f"{v:g}"
+        if self.low is not None and self.high is not None:   # finite, as any such range is
+            where = (f"in {'(' if self.open_low else '['}{show(self.low)}, {show(self.high)}"
+                     f"{')' if self.open_high else ']'}")
+            text = f"an integer {where}" if self.integer else where
+        else:
+            text = "an integer" if self.integer else "a finite number"
+            if self.low is not None:
+                text += f" {'>' if self.open_low else '>='} {show(self.low)}"
+            elif self.high is not None:
+                text += f" {'<' if self.open_high else '<='} {show(self.high)}"
+        return (f"must be {text}{' ' + self.unit if self.unit else ''}"
+                f"{' (' + self.note + ')' if self.note else ''}")
+
+
+FINITE = Range()
+
+
+def check_numbers(config, ranges: dict, error=ValueError, flag: str = "") -> None:
+    """Check every numeric field of the dataclass `config` (numbers, and tuples of numbers;
+    not bools, not None) against its Range in `ranges` ({field: Range}; a field not named
+    must still be finite), and each field named in `ranges` that is not a number. Raises
+    `error`("field=value: must be ...") for the first that fails, in the fields' order: the
+    form shaper.settings turns into the flag's "--field=value: ..."; with `flag` ("--") in
+    that form at once."""
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        want = ranges.get(field.name)
+        if want is None and not _numeric(value):
+            continue
+        want = want or FINITE
+        items = value if isinstance(value, (tuple, list)) else (value,)
+        if value is None and want.optional:
+            continue
+        if value is None or not all(want.holds(v) for v in items):
+            name = flag + field.name.replace("_", "-") if flag else field.name
+            each = "each " if isinstance(value, (tuple, list)) else ""
+            raise error(f"{name}={value!r}: {each}{want}")
+
+
+def _numeric(value) -> bool:
+    items = value if isinstance(value, (tuple, list)) else (value,)
+    return bool(items) and all(isinstance(v, numbers.Real) and not isinstance(v, bool)
+                               for v in items)
+
+
+# ---------------------------------------------------------------------- the scripts' way out
+
+def os_error_line(e: OSError) -> str:
+    """One line for a file the program could not read or write: the file, and why."""
+    name = e.filename if e.filename is not None else "a file"
+    line = f"{str(name)!r}: {e.strerror or e}"
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        line += (": the disk is full. Files written before it are kept whole (a run's "
+                 "checkpoints included): free space, then --resume the run")
+    elif e.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        line += ": choose a directory this process can write (--out)"
+    elif e.errno in (errno.ENOTDIR, errno.EEXIST):
+        line += ": a file stands where a directory should be: choose another path"
+    return line
+
+
+def script(name: str):
+    """A script's main(argv) -> int, made to end every UsageError (bad settings, a damaged
+    or missing file) and every OSError (a file it cannot read or write, a full disk) with one
+    line "name: error: ..." on stderr and exit status 2: the one way every script says so."""
+    def wrap(main):
+        @functools.wraps(main)
+        def run(argv=None) -> int:
+            try:
+                return main(argv)
+            except UsageError as e:
+                line = str(e)
+            except OSError as e:
+                line = os_error_line(e)
+            print(f"{name}: error: {line}", file=sys.stderr, flush=True)
+            return 2
+        return run
+    return wrap

@@ -1,0 +1,91 @@
+"""Bad input said in one line: every numeric setting checked for finiteness and its range in
+one place (shaper.usage.check_numbers, called by each stage's config), and the scripts' one
+way out."""
+
+import errno
+import math
+import numbers
+
+import pytest
+
+from shaper import evaluate, render, settings, usage
+
+NON_FINITE = (math.inf, -math.inf, math.nan)
+
+
+def _numeric(value) -> bool:
+    items = value if isinstance(value, tuple) else (value,)
+    return bool(items) and all(isinstance(v, numbers.Real) and not isinstance(v, bool)
+                               for v in items)
+
+
+NUMERIC = [n for n in settings.NAMES if _numeric(settings.default_of(n))]
+
+
+def test_every_numeric_setting_is_declared():
+    # Each numeric setting has a range, so that none is left checked for finiteness alone.
+    assert len(NUMERIC) > 30
+    from shaper import policy, rules, scene
+    from shaper.evolve import curriculum, ga, strategies
+    declared = {**settings.RUN_RANGES, **scene.PHYSICS_RANGES, **rules.RULES_RANGES,
+                **policy.POLICY_RANGES, **ga.GA_RANGES, **strategies.ES_RANGES,
+                **curriculum.CURRICULUM_RANGES}
+    undeclared = [n for n in NUMERIC if n.rpartition(".")[2] not in declared
+                  and n != "curriculum.schedule"]   # its own check: whole numbers >= 1
+    assert undeclared == []
+
+
+@pytest.mark.parametrize("name", NUMERIC)
+def test_non_finite_settings_are_refused_naming_the_value(name):
+    default = settings.default_of(name)
+    flag = "--" + settings.short_name(name).replace("_", "-")
+    for bad in NON_FINITE:
+        value = tuple(bad for _ in default) if isinstance(default, tuple) else bad
+        with pytest.raises(settings.UsageError, match=f"^{flag}=.*: (each )?must be"):
+            settings.RunConfig.of(**{name: value})
+
+
+@pytest.mark.parametrize("name, value, valid", [
+    ("gravity", math.inf, "--gravity=inf: must be in [0, 100] m/s^2"),
+    ("learning_rate", math.inf, "--learning-rate=inf: must be in (0, 100]"),
+    ("output_scale", math.inf, "--output-scale=inf: must be in [0, 100] rad/s"),
+    ("episode_steps", 10**9, "--episode-steps=1000000000: must be an integer in [1, 432,000]"),
+    ("substeps", 10**9, "--substeps=1000000000: must be an integer in [1, 100]"),
+    ("hidden", (10**6,), "--hidden=(1000000,): each must be an integer in [1, 4,096]"),
+    ("threads", 10**10, "--threads=10000000000: must be an integer in [0, 4,096]"),
+    ("population", 10**9, "--population=1000000000: must be an integer in [2, 100,000]"),
+    # Not "use an even population" (openes's pairs): the range comes first.
+    ("population", -5, "--population=-5: must be an integer in [2, 100,000]"),
+])
+def test_absurd_sizes_are_refused_with_their_bound(name, value, valid):
+    with pytest.raises(settings.UsageError) as e:
+        settings.preset_config("defend").replace(**{name: value})
+    assert str(e.value).startswith(valid), e.value
+
+
+def test_evaluation_and_video_settings_are_checked_alike():
+    with pytest.raises(ValueError, match=r"^episode_steps=1000000000: must be an integer in \[1, 432,000\]"):
+        evaluate.EvalConfig(episode_steps=10**9)
+    evaluate.EvalConfig(episode_steps=None, threads=None)
+    with pytest.raises(ValueError, match=r"^flights=inf: must be an integer"):
+        evaluate.EvalConfig(flights=math.inf)
+    with pytest.raises(ValueError, match=r"^seconds=nan: must be in \(0, 3,600\] s"):
+        render.VideoConfig(seconds=math.nan)
+    with pytest.raises(ValueError, match=r"^size=\(8, 360\): each must be an integer in \[16, 7,680\]"):
+        render.VideoConfig(size=(8, 360))
+
+
+def test_script_ends_usage_and_os_errors_in_one_line(capsys):
+    def failing(error):
+        @usage.script("x.py")
+        def main(argv=None):
+            raise error
+        return main
+    assert failing(settings.UsageError("--gravity=inf: must be in [0, 100]"))() == 2
+    assert capsys.readouterr().err == "x.py: error: --gravity=inf: must be in [0, 100]\n"
+    full = OSError(errno.ENOSPC, "No space left on device", "/runs/x/checkpoints/latest.npz.tmp")
+    assert failing(full)() == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "latest.npz.tmp" in err and "--resume" in err, err
+    assert failing(PermissionError(errno.EACCES, "Permission denied", "/ro/run"))() == 2
+    assert "'/ro/run': Permission denied" in capsys.readouterr().err
