@@ -28,6 +28,8 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
+from shaper.usage import script, settings_checked  # noqa: E402
+
 
 def episode_steps(text: str) -> int:
     """--episode-steps as argparse reads it (shaper.evaluate.parse_episode_steps)."""
@@ -96,13 +98,13 @@ def against(args, config, log):
     return dataclasses.replace(result, checkpoint=str(args.checkpoint))
 
 
+@script("evaluate.py")
 def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
     from shaper import evaluate
-    from shaper.settings import UsageError
-    try:
+    with settings_checked():
         config = evaluate.EvalConfig(
             flights=args.flights, seed=args.seed, episode_steps=args.episode_steps,
             random_genomes=args.random_genomes, episodes_per_run=args.episodes_per_run,
@@ -117,9 +119,6 @@ def main(argv=None) -> int:
             result = evaluate.evaluate_checkpoint(args.checkpoint, config, args.substeps,
                                                   log=log, genome=args.genome,
                                                   today=args.physics == "today")
-    except (UsageError, ValueError) as e:
-        print(f"evaluate.py: error: {e}", file=sys.stderr)
-        return 2
     report = result.to_json()
     if args.against:   # the policies named by their checkpoints (plot.py --curve reads them)
         report["against"] = [str(path) for path in args.against]

@@ -22,6 +22,8 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
+from shaper.usage import script  # noqa: E402
+
 
 def default_used(name: str) -> str | None:
     """What a setting is when its flag is not given: the preset's value (RunConfig's where the
@@ -176,50 +178,56 @@ def refresh_plot(out: pathlib.Path):
     plots.scores_png(out, out / "scores.png")
 
 
+@script("evolve.py")
 def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
     from shaper import rundir, settings, sim, sweeps, training
-    try:
-        if args.final_flights < 0:
-            raise settings.UsageError(f"--final-flights={args.final_flights}: must be >= 0 (0: none)")
-        preset, config = build_config(args)
-        if args.resume is not None:
-            out = pathlib.Path(args.resume)
-            names = sweeps.read_sweep(out)
-            if args.vary or args.seeds is not None:
-                raise settings.UsageError(f"--resume {str(out)!r}: --vary and --seeds belong to "
-                                          "the sweep's start; resume it with no settings")
-            outs = [out / n for n in names] if names else [out]
-            given, configs, resume = config, [None] * len(outs), True   # each run's own
+    if args.final_flights < 0:
+        raise settings.UsageError(f"--final-flights={args.final_flights}: must be >= 0 (0: none)")
+    preset, config = build_config(args)
+    if args.resume is not None:
+        out = pathlib.Path(args.resume)
+        names = sweeps.read_sweep(out)
+        if args.vary or args.seeds is not None:
+            raise settings.UsageError(f"--resume {str(out)!r}: --vary and --seeds belong to "
+                                      "the sweep's start; resume it with no settings")
+        # The run's directory and preset are its own (config.json): a resume goes on in
+        # place with them, so another --out or a --preset is refused, not ignored.
+        if args.out is not None and pathlib.Path(args.out).resolve() != out.resolve():
+            raise settings.UsageError(f"--resume {str(out)!r} --out {args.out!r}: a resume "
+                                      "writes the run's own directory; drop --out")
+        if args.preset is not None:
+            raise settings.UsageError(f"--resume {str(out)!r} --preset {args.preset!r}: a run's "
+                                      "preset is in its config.json; resume with the run's own "
+                                      "settings (drop --preset)")
+        outs = [out / n for n in names] if names else [out]
+        given, configs, resume = config, [None] * len(outs), True   # each run's own
+    else:
+        out = pathlib.Path(args.out or f"runs/{preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+        names = []
+        if args.seeds is not None or args.vary:
+            if args.seeds is not None and args.seeds < 1:
+                raise settings.UsageError(f"--seeds={args.seeds}: must be an integer >= 1")
+            vary = [sweeps.parse_vary(v) for v in args.vary]
+            seeds = range(config.seed, config.seed + (args.seeds or 1))
+            sweep = sweeps.sweep_configs(config, seeds, vary)
+            names, configs = list(sweep), list(sweep.values())
+            if out.exists() and any(out.iterdir()):
+                raise settings.UsageError(f"--out {str(out)!r} exists and is not empty: "
+                                          "choose a new directory for the sweep")
+            outs = [out / n for n in names]
         else:
-            out = pathlib.Path(args.out or f"runs/{preset}-{time.strftime('%Y%m%d-%H%M%S')}")
-            names = []
-            if args.seeds is not None or args.vary:
-                if args.seeds is not None and args.seeds < 1:
-                    raise settings.UsageError(f"--seeds={args.seeds}: must be an integer >= 1")
-                vary = [sweeps.parse_vary(v) for v in args.vary]
-                seeds = range(config.seed, config.seed + (args.seeds or 1))
-                sweep = sweeps.sweep_configs(config, seeds, vary)
-                names, configs = list(sweep), list(sweep.values())
-                if out.exists() and any(out.iterdir()):
-                    raise settings.UsageError(f"--out {str(out)!r} exists and is not empty: "
-                                              "choose a new directory for the sweep")
-                outs = [out / n for n in names]
-            else:
-                configs, outs = [config], [out]
-            resume = False
-        # Checks and locks all before writing. Flags given with --resume must be the run's
-        # own, but --generations may extend it.
-        runs = training.open_runs(configs, outs, resume=resume, settings=given if resume else None,
-                                  refresh_plot=refresh_plot)
-        configs = [r.config for r in runs]
-        if names and not resume:
-            sweeps.write_sweep(out, dict(zip(names, configs)), vary)
-    except settings.UsageError as e:
-        print(f"evolve.py: error: {e}", file=sys.stderr)
-        return 2
+            configs, outs = [config], [out]
+        resume = False
+    # Checks and locks all before writing. Flags given with --resume must be the run's
+    # own, but --generations may extend it.
+    runs = training.open_runs(configs, outs, resume=resume, settings=given if resume else None,
+                              refresh_plot=refresh_plot)
+    configs = [r.config for r in runs]
+    if names and not resume:
+        sweeps.write_sweep(out, dict(zip(names, configs)), vary)
     c = configs[0]
     backend = sim.resolve(c.backend)
     what = (f"{len(configs)} runs of " if len(configs) > 1 else "")

@@ -26,6 +26,8 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
+from shaper.usage import script  # noqa: E402
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
@@ -71,6 +73,7 @@ def parse_groups(specs, flag: str = "--compare") -> dict:
     return groups
 
 
+@script("plot.py")
 def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper import plots

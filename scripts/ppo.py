@@ -21,6 +21,8 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
+from shaper.usage import script  # noqa: E402
+
 HELP = {
     "steps": "control steps of PPO's training rollouts: the budget (Brax's num_timesteps)",
     "num_envs": "environments stepped in parallel",
@@ -84,6 +86,7 @@ def build_config(args):
     return preset, ppo.PPOConfig(**{**ppo.PRESETS[preset], **given})
 
 
+@script("ppo.py")
 def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache

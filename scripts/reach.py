@@ -26,6 +26,8 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
+from shaper.usage import script  # noqa: E402
+
 
 def parse_args(argv=None):
     from shaper import reach, settings
@@ -46,6 +48,7 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+@script("reach.py")
 def main(argv=None):
     args = parse_args(argv)
     from shaper import reach, settings

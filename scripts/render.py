@@ -21,6 +21,7 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 from shaper import render  # noqa: E402  (standard library and numpy only: no mujoco yet)
+from shaper.usage import script, settings_checked  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -46,6 +47,7 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+@script("render.py")
 def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache
@@ -55,8 +57,7 @@ def main(argv=None) -> int:
     except render.GLUnavailable as e:
         print(f"render.py: error: {e}", file=sys.stderr)
         return 1
-    from shaper.settings import UsageError
-    try:
+    with settings_checked():
         video = render.VideoConfig(seconds=args.seconds, fps=args.fps,
                                    size=render.parse_size(args.size), camera=args.camera,
                                    overlay=not args.no_overlay)
@@ -64,19 +65,13 @@ def main(argv=None) -> int:
         render.check_camera(video.camera)
         subject = render.subject(args.policy, args.checkpoint, grid=args.grid,
                                  grid_of=args.grid_of, seed=args.seed, table=args.table)
-    except (UsageError, ValueError) as e:
-        print(f"render.py: error: {e}", file=sys.stderr)
-        return 2
     t0 = time.perf_counter()
     trace, scene = render.fly(subject, video.steps, threads=args.threads)
     t1 = time.perf_counter()
-    try:
+    with settings_checked():
         last_only = pathlib.Path(args.out).suffix.lower() == ".png"
         images = render.frames(subject, trace, scene, video, last_only=last_only)
         render.write(args.out, images, video.fps)
-    except ValueError as e:
-        print(f"render.py: error: {e}", file=sys.stderr)
-        return 2
     t2 = time.perf_counter()
     print(f"{args.out}: {len(images)} frame(s) of {images.shape[2]}x{images.shape[1]}, "
           f"{len(subject.panels)} panel(s), table {subject.table}, MUJOCO_GL={platform}; "

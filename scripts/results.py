@@ -27,6 +27,8 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
+from shaper.usage import script  # noqa: E402
+
 
 def episode_steps(text: str) -> int:
     """--episode-steps as argparse reads it (shaper.evaluate.parse_episode_steps)."""
@@ -68,6 +70,7 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+@script("results.py")
 def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache

@@ -27,6 +27,7 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 from shaper import render  # noqa: E402  (standard library and numpy only: no mujoco yet)
+from shaper.usage import UsageError, script, settings_checked  # noqa: E402
 
 OPEN_TIMEOUT = 30.0   # seconds the viewer may take to open its window
 FPS = 60.0            # playback frames a second (the episode has 120 control steps a second)
@@ -148,6 +149,7 @@ def play(viewer, poser, trace, subject, seconds: float, keys: Keys, hold: bool):
     viewer.close()
 
 
+@script("view.py")
 def main(argv=None) -> int:
     args = parse_args(argv)
     # The viewer draws in its own GLFW window; a headless MUJOCO_GL (egl, osmesa) set for
@@ -156,28 +158,22 @@ def main(argv=None) -> int:
         os.environ["MUJOCO_GL"] = "glfw"
     why = no_display()
     if why:
-        print(f"view.py: error: {why}. The MuJoCo viewer needs a desktop session (or xvfb-run); "
-              f"scripts/render.py --checkpoint {args.checkpoint} --out episode.mp4 writes the "
-              "episode to a video instead", file=sys.stderr)
-        return 2
+        raise UsageError(f"{why}. The MuJoCo viewer needs a desktop session (or xvfb-run); "
+                         f"scripts/render.py --checkpoint {args.checkpoint} --out episode.mp4 "
+                         "writes the episode to a video instead")
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
-    from shaper.settings import UsageError
-    try:
+    with settings_checked():
         video = render.VideoConfig(seconds=args.seconds)   # checks the length
         subject = render.subject("champion", args.checkpoint, seed=args.seed, table=args.table)
         render.check_camera(args.camera)
-    except (UsageError, ValueError) as e:
-        print(f"view.py: error: {e}", file=sys.stderr)
-        return 2
     trace, scene = render.fly(subject, video.steps, threads=args.threads)
     poser = Poser(scene, args.camera)
     keys = Keys()
     viewer, threads = open_viewer(poser.model, poser.data, keys)
     if viewer is None:
-        print(f"view.py: error: the MuJoCo viewer did not open a window within {OPEN_TIMEOUT:.0f} s "
-              f"on DISPLAY={os.environ.get('DISPLAY')!r}", file=sys.stderr)
-        return 2
+        raise UsageError(f"the MuJoCo viewer did not open a window within {OPEN_TIMEOUT:.0f} s "
+                         f"on DISPLAY={os.environ.get('DISPLAY')!r}")
     play(viewer, poser, trace, subject, video.steps / 120, keys, args.hold)
     # The viewer's thread closes its window after ours has asked it to: exiting before then
     # would terminate GLFW under it (a segmentation fault at exit).

@@ -158,7 +158,7 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
     from shaper import rules
     from shaper.evaluate import cached_policy
     from shaper.policy import Still, init_population
-    from shaper.rundir import load_champion
+    from shaper.rundir import check_genomes, load_champion, read_npz
     from shaper.settings import RunConfig, UsageError
 
     policy = policy or ("champion" if checkpoint else "random")
@@ -195,15 +195,16 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
         if agents == 1:
             params = jnp.asarray(champion.genome)[None]
         else:
-            with np.load(path.with_suffix(".npz")) as z:
-                if "population" not in z.files:
-                    raise UsageError(f"{str(path)!r} holds one agent: for --grid-of agents give a "
-                                     "checkpoint with a population (checkpoints/*.json)")
-                scores = np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)
-                order = np.argsort(-scores)[:agents]
-                params = jnp.asarray(z["population"][order], jnp.float32)
-                labels = [f"agent {i} (rank {r + 1}, score {scores[i]:.0f})"
-                          for r, i in enumerate(order)]
+            z = read_npz(path.with_suffix(".npz"))
+            if "population" not in z or "scores" not in z:
+                raise UsageError(f"{str(path)!r} holds one agent: for --grid-of agents give a "
+                                 "checkpoint with a population (checkpoints/*.json)")
+            scores = np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)
+            order = np.argsort(-scores)[:agents]
+            params = jnp.asarray(check_genomes(path.with_suffix(".npz"), z["population"][order],
+                                               config))
+            labels = [f"agent {i} (rank {r + 1}, score {scores[i]:.0f})"
+                      for r, i in enumerate(order)]
     table = table or last_table or "all"
     if table not in rules.TABLES:
         raise UsageError(f"table={table!r}: choose one of {tuple(rules.TABLES)}")

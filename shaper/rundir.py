@@ -16,6 +16,7 @@ trainer (shaper.training.Trainer) as an argument: its key, strategy, tables and 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import fcntl
@@ -77,11 +78,74 @@ def _unflatten(template, arrays):
 def atomic_write(path: pathlib.Path, data: bytes):
     """Write `path` whole or not at all: a reader never sees half of it."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        # A full disk (or a kill) mid-write: `path` is as it was; drop the partial copy.
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def read_json(path: pathlib.Path, what: str = "file"):
+    """The JSON in `path`, or a UsageError naming the file: missing, or not JSON (cut short,
+    garbled or overwritten)."""
+    path = pathlib.Path(path)
+    try:
+        return json.loads(path.read_bytes())
+    except FileNotFoundError:
+        raise UsageError(f"{what} {str(path)!r} does not exist") from None
+    except (ValueError, UnicodeDecodeError) as e:
+        raise UsageError(f"{what} {str(path)!r} is damaged: not JSON ({e})") from None
+
+
+def read_config(path: pathlib.Path, d: dict | None = None) -> RunConfig:
+    """The RunConfig of a config.json (or of `d`, read from `path`'s run): a UsageError naming
+    the file where it is damaged or holds what is not a run's settings."""
+    d = read_json(path, "run config") if d is None else d
+    try:
+        if not isinstance(d, dict):
+            raise TypeError(f"a {type(d).__name__}, not settings by name")
+        return RunConfig.from_json(d)
+    except UsageError as e:
+        raise UsageError(f"{str(path)!r}: {e}") from None
+    except (TypeError, ValueError, KeyError, AttributeError) as e:
+        raise UsageError(f"{str(path)!r} is damaged: {e}") from None
+
+
+def read_npz(path: pathlib.Path) -> dict:
+    """{name: array} of an .npz, or a UsageError naming the file: missing, or not a whole
+    archive (cut short, garbled or overwritten)."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise UsageError(f"{str(path)!r} does not exist: the checkpoint's arrays are missing")
+    if not zipfile.is_zipfile(path):   # np.load would take it for a pickle
+        raise UsageError(f"{str(path)!r} is damaged: not a zip archive (cut short or overwritten)")
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except (ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        raise UsageError(f"{str(path)!r} is damaged: {type(e).__name__}: {e}") from None
+
+
+def check_genomes(path, genomes: np.ndarray, config) -> np.ndarray:
+    """`genomes` ((G,) or (P, G)) as float32 if each is finite and has the genes of the network
+    of `config` (a RunConfig); else a UsageError naming `path` and both sizes."""
+    genomes = np.asarray(genomes, np.float32)
+    need = config.policy_config().n_genes
+    if genomes.ndim not in (1, 2) or genomes.shape[-1] != need:
+        have = genomes.shape[-1] if genomes.ndim else 0
+        raise UsageError(f"{str(path)!r} holds a genome of {have} genes, but its run's network "
+                         f"(layers {config.policy_config().layer_sizes}) has {need}: it belongs "
+                         "to another network")
+    bad = int(np.size(genomes) - np.isfinite(genomes).sum())
+    if bad:
+        raise UsageError(f"{str(path)!r}: {bad} of its genome's {genomes.size} weights are not "
+                         "finite (NaN or inf): a failed or damaged checkpoint")
+    return genomes
 
 
 def _npz_bytes(arrays: dict) -> bytes:
@@ -175,13 +239,18 @@ def read_checkpoint(path) -> tuple:
         raise UsageError(f"checkpoint {str(path)!r} does not exist: give a run directory, its "
                          "champion.json or a checkpoint .json")
     run_dir = path.parent if path.name == "champion.json" else path.parent.parent
-    return path, json.loads(path.read_text()), run_dir
+    meta = read_json(path, "checkpoint")
+    if not isinstance(meta, dict):
+        raise UsageError(f"checkpoint {str(path)!r} is damaged: not a checkpoint's description")
+    return path, meta, run_dir
 
 
-def _run_config(meta: dict, run_dir: pathlib.Path) -> RunConfig:
-    """The RunConfig a checkpoint replays under: its own, or its run directory's."""
-    return RunConfig.from_json(meta["run"] if "run" in meta else
-                               json.loads((run_dir / "config.json").read_text()))
+def _run_config(meta: dict, run_dir: pathlib.Path, path: pathlib.Path) -> RunConfig:
+    """The RunConfig a checkpoint replays under: its own (UsageError naming `path`, its .json,
+    where damaged), or its run directory's."""
+    if "run" in meta:
+        return read_config(path, meta["run"])
+    return read_config(run_dir / "config.json")
 
 
 def load_champion(path, genome: str = "best") -> Champion:
@@ -197,23 +266,27 @@ def load_champion(path, genome: str = "best") -> Champion:
     if genome == "mean" and path.name == "champion.json":
         path = path.parent / "checkpoints" / "latest.json"
     path, meta, run_dir = read_checkpoint(path)
-    config = _run_config(meta, run_dir)
-    with np.load(path.with_suffix(".npz")) as z:
-        if genome == "mean":
-            if ES_MEAN not in z.files:
-                raise UsageError(f"{str(path)!r}: strategy {config.strategy.name!r} keeps no "
-                                 "distribution mean: use genome 'best'")
-            genome = z[ES_MEAN]
-        elif "genome" in z.files:
-            genome = z["genome"]
-        elif "population" in z.files:
-            best = int(np.argmax(np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)))
-            genome = z["population"][best]
-        elif ES_MEAN in z.files:   # an evosax run's checkpoint from before populations were saved
-            genome = z[ES_MEAN]
-        else:
-            raise UsageError(f"{str(path)!r} holds no genome or population")
-    return Champion(genome=np.asarray(genome, np.float32), config=config,
+    config = _run_config(meta, run_dir, path)
+    npz = path.with_suffix(".npz")
+    z = read_npz(npz)
+    if genome == "mean":
+        if ES_MEAN not in z:
+            raise UsageError(f"{str(path)!r}: strategy {config.strategy.name!r} keeps no "
+                             "distribution mean: use genome 'best'")
+        genome = z[ES_MEAN]
+    elif "genome" in z:
+        genome = z["genome"]
+    elif "population" in z and "scores" in z:
+        best = int(np.argmax(np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)))
+        genome = z["population"][best]
+    elif ES_MEAN in z:   # an evosax run's checkpoint from before populations were saved
+        genome = z[ES_MEAN]
+    else:
+        raise UsageError(f"{str(npz)!r} holds no genome or population")
+    genome = check_genomes(npz, genome, config)
+    if genome.ndim != 1:
+        raise UsageError(f"{str(npz)!r} holds a {genome.shape} array where one genome belongs")
+    return Champion(genome=genome, config=config,
                     score=float(meta.get("score", math.nan)), generation=int(meta.get("generation", -1)),
                     table=meta.get("table") or meta.get("milestone") or "all", path=path)
 
@@ -254,12 +327,30 @@ def outcome_share(row: dict, outcome: str = "target_wall") -> float:
     return int(row[f"n_{outcome}"]) / done if done else math.nan
 
 
-def read_metrics(path) -> list:
+def read_metrics(path, damaged: list | None = None) -> list:
+    """metrics.csv's rows ({column: text}) that parse completely: a line ended, every column
+    filled, no NUL. A row torn by a kill or a full disk (its line cut short: `1`, the start of
+    `10,...`; a tail of NULs a crash left) is left out, and appended to `damaged` (a list) if
+    given: a resume drops it and redoes its generation."""
     path = pathlib.Path(path)
     if not path.exists():
         return []
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+    text = path.read_bytes().decode("utf-8", errors="replace")
+    lines = text.splitlines(keepends=True)
+    if not lines:
+        return []
+    header, body = lines[0], lines[1:]
+    names = next(csv.reader([header.strip("\r\n").replace("\0", "")]), [])
+    rows = []
+    for line in body:
+        cells = None
+        if line.endswith("\n") and "\0" not in line and "\ufffd" not in line:
+            cells = next(csv.reader([line.rstrip("\r\n")]), [])
+        if cells is not None and len(cells) == len(names) and all(c != "" for c in cells):
+            rows.append(dict(zip(names, cells)))
+        elif line.strip("\r\n") and damaged is not None:
+            damaged.append(line)
+    return rows
 
 
 def trained_so_far(path) -> dict:
@@ -268,7 +359,7 @@ def trained_so_far(path) -> dict:
     steps (env_steps) and its metrics.csv the elapsed seconds of each evaluation; an evolution
     run's is its generation x population x episodes x episode steps (the run's config), its
     seconds the sum of the generations' wall_seconds (in a sweep, the whole sweep's)."""
-    _, meta, run_dir = read_checkpoint(path)
+    path, meta, run_dir = read_checkpoint(path)
     rows = read_metrics(run_dir / "metrics.csv")
     if "env_steps" in meta:
         done = [r for r in rows if int(r["env_steps"]) <= int(meta["env_steps"])]
@@ -276,7 +367,7 @@ def trained_so_far(path) -> dict:
                 "seconds": float(done[-1]["elapsed_seconds"]) if done else math.nan}
     generation = int(meta["generation"])
     done = [float(r["wall_seconds"]) for r in rows if int(r["generation"]) <= generation]
-    return {"steps": generation * _run_config(meta, run_dir).steps_per_generation,
+    return {"steps": generation * _run_config(meta, run_dir, path).steps_per_generation,
             "seconds": sum(done) if len(done) == generation else math.nan}
 
 
@@ -294,9 +385,18 @@ class RunLock:
         self.directory = pathlib.Path(directory)
         self.path = self.directory / LOCK_NAME
         self._fd = None
+        self._made = False   # whether acquire made the directory
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
 
     def acquire(self):
-        """Take the lock, or raise UsageError naming its holder."""
+        """Take the lock (if this object does not hold it yet), or raise UsageError naming its
+        holder."""
+        if self.held:
+            return
+        self._made = not self.directory.exists()
         self.directory.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -319,6 +419,16 @@ class RunLock:
             fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
             self._fd = None
+
+    def abandon(self):
+        """Release the lock of a run that never started: a directory that acquire made is
+        removed again (it holds only run.lock), so a refused start leaves nothing behind."""
+        made, self._made = self._made and self.held, False
+        self.release()
+        if made:
+            self.path.unlink(missing_ok=True)
+            with contextlib.suppress(OSError):
+                self.directory.rmdir()
 
 
 def resumed_config(out: pathlib.Path, stored: RunConfig, asked: dict) -> RunConfig:
@@ -352,6 +462,21 @@ def resumed_config(out: pathlib.Path, stored: RunConfig, asked: dict) -> RunConf
     return config
 
 
+def _check_writable(out: pathlib.Path):
+    """UsageError unless `out` can be made and written: its nearest existing ancestor must be a
+    directory this process may write (a file there, or a read-only place, is refused before
+    anything is written)."""
+    where = out if out.is_dir() else out.parent
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    if not where.is_dir():
+        raise UsageError(f"--out {str(out)!r}: {str(where)!r} is a file, not a directory: "
+                         "choose a path under a directory")
+    if not os.access(where, os.W_OK | os.X_OK):
+        raise UsageError(f"--out {str(out)!r}: {str(where)!r} is not writable by this process: "
+                         "choose a directory it can write")
+
+
 def prepare_run_dir(out: pathlib.Path, config: RunConfig | None, resume: bool,
                     settings: dict | None = None):
     """Check `out` before anything is written. Returns the config to use. On resume the
@@ -360,12 +485,13 @@ def prepare_run_dir(out: pathlib.Path, config: RunConfig | None, resume: bool,
     if resume:
         if not cfg_path.exists():
             raise UsageError(f"--resume {str(out)!r}: no config.json there, so it is not a run")
-        stored = RunConfig.from_json(json.loads(cfg_path.read_text()))
+        stored = read_config(cfg_path)
         asked = config.flat() if config is not None else dict(settings or {})
         config = resumed_config(out, stored, asked)
         if not _checkpoint_paths(out / "checkpoints"):
             raise UsageError(f"--resume {str(out)!r}: no checkpoint yet (checkpoints/latest.json)")
         return config
+    _check_writable(out)
     # A run.lock alone is what a run killed before its first write leaves.
     if out.exists() and (not out.is_dir() or any(p.name != LOCK_NAME for p in out.iterdir())):
         if cfg_path.exists():
@@ -413,9 +539,10 @@ def _intact_state(path: pathlib.Path, template) -> tuple:
 class RunDir:
     """One run's directory: its config, metrics.csv, checkpoints and champion, written for the
     run's `trainer` (its config already checked against the directory: prepare_run_dir).
-    refresh_plot(out): called after the generations that checkpoint (None: no plot)."""
+    refresh_plot(out): called after the generations that checkpoint (None: no plot). lock:
+    the directory's RunLock, perhaps already held (default: a new one, taken by take())."""
 
-    def __init__(self, out, trainer, resume: bool, refresh_plot=None):
+    def __init__(self, out, trainer, resume: bool, refresh_plot=None, lock: RunLock | None = None):
         self.out = pathlib.Path(out)
         self.trainer = trainer
         self.config = trainer.config
@@ -423,7 +550,7 @@ class RunDir:
         self.refresh_plot = refresh_plot
         self.ckpt_dir = self.out / "checkpoints"
         self.names = metric_names(self.trainer)
-        self.lock = RunLock(self.out)
+        self.lock = lock or RunLock(self.out)   # open_runs takes it before the trainer is made
         self._resumed = None
 
     def take(self):
@@ -461,13 +588,19 @@ class RunDir:
             done = int(state.generation)
             # Rows past the checkpoint (a kill between the two writes, or a damaged latest
             # checkpoint) are redone.
-            rows = [r for r in read_metrics(self.out / "metrics.csv") if int(r["generation"]) <= done]
+            damaged = []
+            rows = [r for r in read_metrics(self.out / "metrics.csv", damaged)
+                    if int(r["generation"]) <= done]
+            if damaged:
+                print(f"resume {str(self.out)!r}: dropped {len(damaged)} damaged row(s) of "
+                      "metrics.csv (cut short); their generations are redone",
+                      file=sys.stderr, flush=True)
             buf = io.StringIO()
             w = csv.DictWriter(buf, fieldnames=self.names)
             w.writeheader()
             w.writerows(rows)
             atomic_write(self.out / "metrics.csv", buf.getvalue().encode())
-            if RunConfig.from_json(json.loads((self.out / "config.json").read_text())) != self.config:
+            if read_config(self.out / "config.json") != self.config:
                 # Extended (--generations): the new count, written whole or not at all.
                 atomic_write(self.out / "config.json",
                               json.dumps(self.config.to_json(), indent=1).encode())

@@ -9,7 +9,7 @@ import itertools
 import json
 import pathlib
 
-from shaper.rundir import atomic_write
+from shaper.rundir import atomic_write, read_json
 from shaper.settings import RunConfig, UsageError, default_of, first_difference, parse_value, setting_name
 
 
@@ -83,4 +83,8 @@ def read_sweep(out: pathlib.Path) -> list:
     path = pathlib.Path(out) / "sweep.json"
     if not path.exists():
         return []
-    return json.loads(path.read_text())["runs"]
+    d = read_json(path, "sweep file")
+    runs = d.get("runs") if isinstance(d, dict) else None
+    if not (isinstance(runs, list) and all(isinstance(r, str) and r for r in runs)):
+        raise UsageError(f"sweep file {str(path)!r} is damaged: it lists no runs")
+    return runs

@@ -26,7 +26,7 @@ from shaper import sim
 from shaper.evolve import curriculum as curriculum_lib
 from shaper.evolve import strategies as strategies_lib
 from shaper import rundir
-from shaper.rundir import RunDir, prepare_run_dir
+from shaper.rundir import RunDir, RunLock, prepare_run_dir
 from shaper.settings import RunConfig
 from shaper.sweeps import check_shared
 
@@ -167,19 +167,25 @@ def open_runs(configs, outs, resume: bool = False, backend=None, settings: dict 
     """RunDirs of several runs that will be stepped together, all checked and locked before any
     is written to; the later runs share the first one's backend. settings: on resume with
     configs of None, the settings given (each must be the run's own; generations may grow)."""
-    runs = []
-    for config, out in zip(configs, outs, strict=True):
-        out = pathlib.Path(out)
-        trainer = Trainer(prepare_run_dir(out, config, resume, settings), backend=backend)
-        runs.append(RunDir(out, trainer, resume, refresh_plot))
-        backend = runs[0].trainer.backend
-    check_shared([r.config for r in runs])   # before any is locked or written
+    outs = [pathlib.Path(out) for out in outs]
+    checked = [prepare_run_dir(out, config, resume, settings)
+               for config, out in zip(configs, outs, strict=True)]
+    check_shared(checked)   # before any is locked or written
+    # Every lock before the slow setup (the scene, the backend, the trainers' first states):
+    # a second writer is refused at once.
+    locks = [RunLock(out) for out in outs]
     try:
+        for lock in locks:
+            lock.acquire()
+        runs = []
+        for config, out, lock in zip(checked, outs, locks):
+            runs.append(RunDir(out, Trainer(config, backend=backend), resume, refresh_plot, lock))
+            backend = runs[0].trainer.backend
         for r in runs:
             r.take()
     except BaseException:
-        for r in runs:
-            r.lock.release()
+        for lock in locks:
+            lock.abandon()
         raise
     return runs
 

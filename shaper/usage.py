@@ -7,6 +7,7 @@ policy.PolicySettings, the strategies', the curriculum's) can check its numbers 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import functools
@@ -106,6 +107,18 @@ def os_error_line(e: OSError) -> str:
     elif e.errno in (errno.ENOTDIR, errno.EEXIST):
         line += ": a file stands where a directory should be: choose another path"
     return line
+
+
+@contextlib.contextmanager
+def settings_checked():
+    """The ValueErrors of the settings checks run inside (a stage's config, a parse of a flag)
+    are bad input: raised on as UsageError, so that `script` says them in one line."""
+    try:
+        yield
+    except UsageError:
+        raise
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def script(name: str):

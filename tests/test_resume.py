@@ -11,9 +11,9 @@ import time
 import numpy as np
 import pytest
 
-from shaper import rundir, settings, training
+from shaper import plots, rundir, settings, training
 
-from run_helpers import (ROOT, SMALL, TINY, assert_same_final, evolve_script, final, garble,
+from run_helpers import (ROOT, SMALL, TINY, assert_same_final, evolve_module, evolve_script, final, garble,
                          rows, truncate)
 
 
@@ -183,3 +183,65 @@ def test_checkpoints_keep_the_generations_best_agents(tmp_path):
     training.train(ga, tmp_path / "ga", progress=False)
     with pytest.raises(settings.UsageError, match="keeps no distribution mean"):
         rundir.load_champion(tmp_path / "ga", genome="mean")
+
+
+def test_torn_metrics_row_is_dropped_and_redone(tmp_path, capsys):
+    # A kill or a full disk mid-row leaves a torn last line of metrics.csv: `1` (the start of
+    # row 10,...) or a tail of NULs. The resume drops it, redoes the generation and plots.
+    config = settings.RunConfig.of(**{**SMALL, "generations": 3, "episode_steps": 30})
+    training.train(config, tmp_path / "whole", progress=False)
+    for name, tail in (("one", b"1"), ("nul", b"\0" * 256)):
+        cut = tmp_path / name
+        training.train(config, cut, progress=False, stop_after=2)
+        with open(cut / "metrics.csv", "ab") as f:
+            f.write(tail)
+        capsys.readouterr()
+        training.train(config, cut, resume=True, progress=False,
+                       refresh_plot=lambda out: plots.scores_png(out, out / "scores.png"))
+        assert "dropped 1 damaged row(s) of metrics.csv" in capsys.readouterr().err
+        assert rows(cut) == rows(tmp_path / "whole"), name
+        assert (cut / "scores.png").exists()
+
+
+def test_the_lock_is_checked_before_the_slow_setup(tmp_path, monkeypatch):
+    holder = rundir.RunLock(tmp_path / "run")
+    holder.acquire()
+
+    def no_setup(*args, **kw):
+        raise AssertionError("the trainer was set up before the lock was checked")
+    monkeypatch.setattr(training, "Trainer", no_setup)
+    with pytest.raises(settings.UsageError, match="is in use"):
+        training.open_runs([settings.RunConfig.of(**SMALL)], [tmp_path / "run"])
+    holder.release()
+
+
+def test_resume_refuses_out_and_preset(tmp_path, capsys):
+    main = evolve_module().main
+    for flags, named in ((["--out", str(tmp_path / "other")], "drop --out"),
+                         (["--preset", "cpu"], "drop --preset")):
+        assert main(["--resume", str(tmp_path / "run"), *flags, "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and named in err[0], err
+
+
+def test_full_disk_names_the_file_and_keeps_the_checkpoints(tmp_path, monkeypatch, capsys):
+    import errno
+    out = tmp_path / "run"
+    real = rundir.atomic_write
+
+    def full_at_generation_2(path, data):
+        if path.name == "latest.npz" and (out / "checkpoints" / "latest.json").exists():
+            raise OSError(errno.ENOSPC, "No space left on device", str(path) + ".tmp")
+        real(path, data)
+    monkeypatch.setattr(rundir, "atomic_write", full_at_generation_2)
+    status = evolve_module().main(["--preset", "cpu", "--population", "4", "--parents", "2",
+                                    "--generations", "2", "--episode-steps", "30", "--single",
+                                    "--backend", "cpu", "--no-progress", "--final-flights", "0",
+                                    "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1, err
+    assert "latest.npz.tmp': No space left on device" in err[0] and "--resume" in err[0], err
+    assert rundir.load_champion(out / "checkpoints" / "latest.json").generation == 1
+    monkeypatch.setattr(rundir, "atomic_write", real)
+    assert evolve_module().main(["--resume", str(out), "--no-progress", "--final-flights", "0"]) == 0
+    assert [r["generation"] for r in rows(out)] == ["1", "2"]

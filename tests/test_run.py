@@ -270,3 +270,27 @@ def test_bare_run_picks_the_preset_of_its_backend(monkeypatch):
     preset, config = evolve.build_config(evolve.parse_args([]))
     assert preset == "gpu" and config.strategy.population == 512
     assert evolve.build_config(evolve.parse_args(["--backend", "cpu"]))[0] == "defend"
+
+
+@pytest.mark.parametrize("model", [None, "<mujoco><worldbody>", "<mujoco><worldbody/></mujoco>"])
+def test_missing_or_malformed_model_is_one_line(tmp_path, monkeypatch, capsys, model):
+    # Missing, not XML, or a scene without the bodies the code names (a renamed body).
+    path = tmp_path / "shaper.xml"
+    if model is not None:
+        path.write_text(model)
+    monkeypatch.setattr(scene, "MODEL_PATH", path)
+    out = tmp_path / "run"
+    status = evolve_module().main(["--population", "4", "--episode-steps", "30", "--backend", "cpu",
+                                   "--no-progress", "--final-flights", "0", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1 and f"the model '{path}'" in err[0], err
+    assert not out.exists()   # the lock it took is given back with its directory
+
+
+def test_unwritable_out_is_one_line(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    for out, named in ((tmp_path / "file" / "run", "is a file, not a directory"),
+                       (tmp_path / "file", "exists and is not a run directory")):
+        assert evolve_module().main(["--population", "4", "--no-progress", "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and named in err[0], err
