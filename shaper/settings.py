@@ -51,6 +51,11 @@ RUN_RANGES = {
 }
 
 
+MAX_GENES = 1_000_000             # weights of one network
+MAX_GENOME_BYTES = 16e9           # a population's genomes (float32)
+MAX_SIMULATIONS = 2**20           # population x episodes per agent
+
+
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     """A training run's settings: the run's own few (how long, how many episodes, the seed,
@@ -91,8 +96,28 @@ class RunConfig:
                              "predicted crossing: add --observation intercept (or sincos_intercept)")
         with flags_named("policy"):
             self.policy_config()
+        self._check_sizes()
         with flags_named("strategy"):
             self.strategy_config()
+
+    def _check_sizes(self):
+        """The sizes that multiply, refused with what they would take before any work: far past
+        any real run (the paper's network has 3,100 weights; the gpu preset flies 4,096
+        simulations a generation)."""
+        genes, population = self.policy_config().n_genes, self.strategy.population
+        if genes > MAX_GENES:
+            raise UsageError(f"--hidden={'/'.join(map(str, self.policy.hidden))}: a network of "
+                             f"{genes:,} weights, at most {MAX_GENES:,} (each checkpoint keeps 16 "
+                             f"genomes: {16 * 4 * genes / 1e9:.1f} GB)")
+        if population * genes * 4 > MAX_GENOME_BYTES:
+            raise UsageError(f"--population={population} of {genes:,} weights: the population "
+                             f"alone would take {population * genes * 4 / 1e9:.1f} GB, at most "
+                             f"{MAX_GENOME_BYTES / 1e9:.0f} GB")
+        simulations = population * self.episodes_per_agent
+        if simulations > MAX_SIMULATIONS:
+            raise UsageError(f"--population={population} x --episodes-per-agent="
+                             f"{self.episodes_per_agent}: {simulations:,} simulations a generation, "
+                             f"at most {MAX_SIMULATIONS:,}")
 
     # ------------------------------------------------------------------ the links
     def policy_config(self) -> policy_lib.PolicyConfig:

@@ -89,3 +89,29 @@ def test_script_ends_usage_and_os_errors_in_one_line(capsys):
     assert err.count("\n") == 1 and "latest.npz.tmp" in err and "--resume" in err, err
     assert failing(PermissionError(errno.EACCES, "Permission denied", "/ro/run"))() == 2
     assert "'/ro/run': Permission denied" in capsys.readouterr().err
+
+
+def test_readme_table_of_bad_input_names_tests_that_exist():
+    import pathlib
+    import re
+    root = pathlib.Path(__file__).resolve().parent.parent
+    text = (root / "README.md").read_text()
+    table = text.split("### Bad input and damaged run directories", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in table.splitlines() if line.startswith("| ") and "`tests/" in line]
+    assert len(rows) >= 12
+    for row in rows:
+        module = None
+        for ref in re.findall(r"`((?:tests/\w+\.py)?)::(\w+)`", row):
+            module = ref[0] or module
+            source = (root / module).read_text()
+            assert f"def {ref[1]}(" in source, (module, ref[1])
+
+
+@pytest.mark.parametrize("change, said", [
+    (dict(hidden=(4096, 4096)), r"--hidden=4096/4096: a network of [\d,]+ weights, at most 1,000,000"),
+    (dict(population=100_000, hidden=(2048,)), r"--population=100000 of [\d,]+ weights: the population alone would take [\d.]+ GB"),
+    (dict(population=100_000, episodes_per_agent=100), "simulations a generation, at most 1,048,576"),
+])
+def test_sizes_that_multiply_are_refused_with_what_they_would_take(change, said):
+    with pytest.raises(settings.UsageError, match=said):
+        settings.preset_config("defend").replace(**change)
