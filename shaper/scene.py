@@ -58,7 +58,8 @@ ORIGINAL_ARROW_MOMENT = 0.0118
 # Every numeric setting of Physics, checked by its __post_init__ (shaper.usage).
 PHYSICS_RANGES = {
     "substeps": Range(1, 100, integer=True),
-    "gravity": Range(0, 100, unit="m/s^2", note="its magnitude"),
+    # Finite, but no upper bound: tests/test_native.py blows the physics up on purpose at 1e12.
+    "gravity": Range(0, unit="m/s^2", note="its magnitude"),
     "max_joint_rate": Range(0, MAX_JOINT_RATE, open_low=True, unit="rad/s",
                             note="faster arms break the physics"),
     "joint_gain": Range(0, 100, open_low=True, note="1: the model's kv"),

@@ -85,7 +85,7 @@ def test_garbled_config_is_named_on_resume(run, tmp_path):
     with pytest.raises(settings.UsageError, match=r"config.json' is damaged: not JSON"):
         rundir.prepare_run_dir(d, None, resume=True)
     (d / "config.json").write_text('{"physics": {"gravity": 1e999}}')
-    with pytest.raises(settings.UsageError, match=r"config.json': --gravity=inf: must be in"):
+    with pytest.raises(settings.UsageError, match=r"config.json': --gravity=inf: must be a finite number"):
         rundir.prepare_run_dir(d, None, resume=True)
 
 
