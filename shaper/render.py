@@ -19,6 +19,8 @@ import sys
 
 import numpy as np
 
+from shaper.usage import Range, check_numbers   # the standard library alone
+
 # ----------------------------------------------------------------------------- OpenGL platform
 
 GL_BACKENDS = ("egl", "osmesa")
@@ -85,6 +87,14 @@ FORMATS = (".mp4", ".gif", ".png")
 _EPISODE_TAG = 0x52454E44  # "REND": render keys are not the held-out or training ones
 
 
+# Every numeric setting of VideoConfig, checked by its __post_init__ (shaper.usage).
+VIDEO_RANGES = {
+    "seconds": Range(0, 3600, open_low=True, unit="s"),
+    "fps": Range(0, 120, open_low=True, note="at most the control rate"),
+    "size": Range(16, 7680, integer=True, unit="pixels", note="width and height"),
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class VideoConfig:
     """What a video shows and how. `size` is each panel's (width, height) in pixels."""
@@ -96,13 +106,7 @@ class VideoConfig:
     overlay: bool = True
 
     def __post_init__(self):
-        if not self.seconds > 0:
-            raise ValueError(f"seconds={self.seconds!r}: must be > 0")
-        if not 0 < self.fps <= 120:
-            raise ValueError(f"fps={self.fps!r}: must be in (0, 120], the control rate")
-        w, h = self.size
-        if int(w) < 16 or int(h) < 16:
-            raise ValueError(f"size={w}x{h}: each side must be >= 16 pixels")
+        check_numbers(self, VIDEO_RANGES)
 
     @property
     def steps(self) -> int:
@@ -154,7 +158,7 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
     from shaper import rules
     from shaper.evaluate import cached_policy
     from shaper.policy import Still, init_population
-    from shaper.rundir import load_champion
+    from shaper.rundir import check_genomes, load_champion, read_npz
     from shaper.settings import RunConfig, UsageError
 
     policy = policy or ("champion" if checkpoint else "random")
@@ -191,15 +195,16 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
         if agents == 1:
             params = jnp.asarray(champion.genome)[None]
         else:
-            with np.load(path.with_suffix(".npz")) as z:
-                if "population" not in z.files:
-                    raise UsageError(f"{str(path)!r} holds one agent: for --grid-of agents give a "
-                                     "checkpoint with a population (checkpoints/*.json)")
-                scores = np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)
-                order = np.argsort(-scores)[:agents]
-                params = jnp.asarray(z["population"][order], jnp.float32)
-                labels = [f"agent {i} (rank {r + 1}, score {scores[i]:.0f})"
-                          for r, i in enumerate(order)]
+            z = read_npz(path.with_suffix(".npz"))
+            if "population" not in z or "scores" not in z:
+                raise UsageError(f"{str(path)!r} holds one agent: for --grid-of agents give a "
+                                 "checkpoint with a population (checkpoints/*.json)")
+            scores = np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)
+            order = np.argsort(-scores)[:agents]
+            params = jnp.asarray(check_genomes(path.with_suffix(".npz"), z["population"][order],
+                                               config))
+            labels = [f"agent {i} (rank {r + 1}, score {scores[i]:.0f})"
+                      for r, i in enumerate(order)]
     table = table or last_table or "all"
     if table not in rules.TABLES:
         raise UsageError(f"table={table!r}: choose one of {tuple(rules.TABLES)}")
