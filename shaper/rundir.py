@@ -620,10 +620,12 @@ class RunDir:
                 print(f"resume {str(self.out)!r}: dropped {len(damaged)} damaged row(s) of "
                       "metrics.csv (cut short); their generations are redone",
                       file=sys.stderr, flush=True)
+            # An event newer than the run's rows (goal_approach, 2026-12-24) counted none in them.
+            newer = {n: "0" for n in self.names if n.startswith("n_")}
             buf = io.StringIO()
             w = csv.DictWriter(buf, fieldnames=self.names)
             w.writeheader()
-            w.writerows(rows)
+            w.writerows({**newer, **r} for r in rows)
             atomic_write(self.out / "metrics.csv", buf.getvalue().encode())
             if read_config(self.out / "config.json") != self.config:
                 # Extended (--generations): the new count, written whole or not at all.

@@ -281,3 +281,20 @@ def test_full_disk_names_the_file_and_keeps_the_checkpoints(tmp_path, monkeypatc
     monkeypatch.setattr(rundir, "atomic_write", real)
     assert evolve_module().main(["--resume", str(out), "--no-progress", "--final-flights", "0"]) == 0
     assert [r["generation"] for r in rows(out)] == ["1", "2"]
+
+
+def test_resume_keeps_rows_written_before_a_newer_event(tmp_path):
+    # metrics.csv of a run from before goal_approach: no such column. A resume keeps every
+    # row (the newer event counted none in them) and the run goes on to its end.
+    short = settings.RunConfig.of(**{**SMALL, "generations": 2})
+    longer = settings.RunConfig.of(**{**SMALL, "generations": 3})
+    training.train(short, tmp_path / "old", progress=False)
+    path = tmp_path / "old" / "metrics.csv"
+    lines = path.read_text().splitlines()
+    column = lines[0].split(",").index("n_goal_approach")
+    drop = lambda line: ",".join(c for i, c in enumerate(line.split(",")) if i != column)
+    path.write_text("\n".join(map(drop, lines)) + "\n")
+    training.train(longer, tmp_path / "old", resume=True, progress=False)
+    kept = rundir.read_metrics(path)
+    assert [int(r["generation"]) for r in kept] == [1, 2, 3]
+    assert [r["n_goal_approach"] for r in kept[:2]] == ["0", "0"]
