@@ -190,6 +190,7 @@ RULES_RANGES = {
     "launch_pool": Range(1, 100_000, integer=True),
     "flight_timeout": Range(0, 3600, unit="s", note="0: none"),
     "contact_dv": Range(0, 100, open_low=True, unit="m/s"),
+    "goal_approach": Range(0, 15, open_low=True, unit="m", note="from the goal box's mouth"),
 }
 
 
@@ -254,12 +255,11 @@ class RulesConfig:
             raise ValueError(f"continuing={self.continuing!r}: each at most once, of {CONTINUABLE}")
         if self.goal not in GOAL_RULES:
             raise ValueError(f"goal={self.goal!r}: choose one of {GOAL_RULES}")
-        object.__setattr__(self, "goal_approach", tuple(float(d) for d in self.goal_approach))
-        levels = self.goal_approach
-        if not all(math.isfinite(d) and d > 0 for d in levels) or any(
-                a <= b for a, b in zip(levels, levels[1:])):
-            raise ValueError(f"goal_approach={self.goal_approach!r}: distances in m, > 0, "
-                             "finite and decreasing (e.g. 2/1/0.5)")
+        levels = tuple(float(d) for d in self.goal_approach)
+        object.__setattr__(self, "goal_approach", levels)
+        if any(a <= b for a, b in zip(levels, levels[1:])):
+            raise ValueError(f"goal_approach={self.goal_approach!r}: the distances must decrease "
+                             "(e.g. 2/1/0.5)")
 
     @property
     def timeout_steps(self) -> int | None:
