@@ -98,17 +98,17 @@ def test_share_metric_is_an_outcome_over_the_completed_flights(tmp_path):
 
 
 def test_metrics_without_a_newer_event_count_none_of_it(tmp_path):
-    # A run written before goal_approach existed, resumed: its old rows hold an empty cell.
+    # A run written before goal_approach existed: its metrics have no such column.
     run = fake_run(tmp_path / "r", 6)
     rows = list(csv.DictReader(open(run / "metrics.csv")))
     for r in rows:
-        r["n_goal_approach"] = ""
+        del r["n_goal_approach"]
     with open(run / "metrics.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
     g, v = plots.metric_curve(run, "goal")
-    points = sum(float(rows[0][f"n_{e}"] or 0) * rules.TABLES["goal"].get(e, 0.0) for e in rules.EVENTS)
+    points = sum(float(rows[0].get(f"n_{e}", 0)) * rules.TABLES["goal"].get(e, 0.0) for e in rules.EVENTS)
     assert v[0] == pytest.approx(points / 8)
 
 
