@@ -454,11 +454,11 @@ def _evidence(counts) -> dict:
     """What the timed episodes did, to show they ran: launches and blown-up episodes, from
     their event counts (P, E, len(EVENTS))."""
     import numpy as np
-    from shaper import rules
+    from shaper import rules, scoring
     counts = np.asarray(counts)
     return {"launches": int(counts[..., rules.EVENTS.index("launches")].sum()),
             "nan_episodes": int((counts[..., rules.EVENTS.index("nan")] > 0).sum()),
-            "score_total": float(rules.score(counts, rules.table_weights(SCORE_TABLE)).sum())}
+            "score_total": float(scoring.score(counts, scoring.table_weights(SCORE_TABLE)).sum())}
 
 
 def cpu_plan(args):

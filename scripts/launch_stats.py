@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from shaper import rules, scene
+from shaper import launch as launch_lib, observation, rules, scene
 
 
 def main(argv=None):
@@ -29,11 +29,11 @@ def main(argv=None):
     consts = rules.make_consts(scn)
     raw = rules.RulesConfig(aim_at_target=False, launch_pool=1)
     keys = jax.random.split(jax.random.key(args.seed), args.launches)
-    episode, pool, _, _ = jax.vmap(lambda k: rules.reset_episode(raw, consts, k))(keys)
+    episode, pool, _, _ = jax.vmap(lambda k: launch_lib.reset_episode(raw, consts, k))(keys)
     launch = jax.tree.map(lambda x: x[:, 0], pool)
     radius = consts.shape_radius[launch.shape]
     no_goal = consts.replace(goal_half=jnp.array([-10.0, -10.0]))  # a goal box that is nowhere
-    check = lambda c: np.asarray(jax.vmap(lambda fr, gc, s, v, r: rules.free_flight_hits_target(
+    check = lambda c: np.asarray(jax.vmap(lambda fr, gc, s, v, r: launch_lib.free_flight_hits_target(
         c, fr, gc, s, v, r))(episode.fires_right, episode.goal_centre, launch.position,
                              launch.velocity, radius))
     reaches = check(consts)
@@ -47,10 +47,10 @@ def main(argv=None):
         print(f"  {name}: reach {reaches[m].mean():.1%}, ceiling/floor {1 - walls_only[m].mean():.1%}")
 
     aimed = rules.RulesConfig(launch_pool=1)
-    _, pool, _, _ = jax.vmap(lambda k: rules.reset_episode(aimed, consts, k))(keys)
+    _, pool, _, _ = jax.vmap(lambda k: launch_lib.reset_episode(aimed, consts, k))(keys)
     launch = jax.tree.map(lambda x: x[:, 0], pool)
     still = jnp.zeros(len(scene.OBJECTS), bool)
-    cross = jax.vmap(lambda p, v: rules.crossing(consts, rules.View(
+    cross = jax.vmap(lambda p, v: observation.crossing(consts, rules.View(
         polygon_pos=p, polygon_angle=0.0, polygon_vel=v, polygon_angvel=0.0, joint_angle=jnp.zeros(3),
         joint_vel=jnp.zeros(3), touching=still, finite=True), jnp.zeros(2)))
     approaching, t, z = (np.asarray(x) for x in cross(launch.position, launch.velocity))

@@ -30,7 +30,7 @@ from shaper.usage import script  # noqa: E402
 
 
 def parse_args(argv=None):
-    from shaper import plots, rules
+    from shaper import plots, scoring
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("runs", nargs="*", help="run directories (each holds metrics.csv)")
@@ -53,7 +53,7 @@ def parse_args(argv=None):
                    help="runs beside the paper's Figures 5-8, a colour per label: a milestone "
                         "run's windows go to Figures 5-7, a single-table run to Figure 8")
     p.add_argument("--metric", default="all",
-                   help="--compare: best, mean, a score table (" + ", ".join(rules.TABLES)
+                   help="--compare: best, mean, a score table (" + ", ".join(scoring.TABLES)
                         + ") or an outcome's share of the training flights ("
                         + ", ".join(plots.SHARE_METRICS) + ")")
     p.add_argument("--band", choices=("minmax", "std"), default="minmax", help="--compare spread")

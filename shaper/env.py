@@ -8,16 +8,16 @@ It follows Playground's API (`reset(rng) -> State`, `step(state, action) -> Stat
 `observation_size`, `action_size`, `State(data, obs, reward, done, metrics, info)`) without
 depending on the `playground` package. Nothing of the game is defined here: one control step
 is the mjx backend's physics (`MjxBackend.physics_step`, its shape pick and reset application)
-and the episode rules' step (`episode.after_physics`: `rules.advance` and `rules.observe`;
+and the episode rules' step (`episode.after_physics`: `events.advance` and `observation.observe`;
 `episode.checked_command`: the action, in the rules' frame, as the world's command), exactly
 as `MjxBackend.run` flies an episode (tests/test_env.py checks event for event). The rules
-only count events; the reward is their points (`rules.points`).
+only count events; the reward is their points (`scoring.points`).
 
 - action: the joint-rate commands, (3,) in [-1, 1] (clipped), times the scene's joint-rate
   limit (`Physics.max_joint_rate`, 4 rad/s by default): -1 and 1 are the actuators' range.
 - obs: the rules' observation (`RulesConfig.observation`, 32 inputs under "sincos").
 - reward: this control step's events under the score table `EnvConfig.table`,
-  `rules.points(events, table weights)`: 'defend' scores -500 a target-wall flight, +50 a safe
+  `scoring.points(events, table weights)`: 'defend' scores -500 a target-wall flight, +50 a safe
   wall, +300 the goal box, +250 the cannon, summed over an episode it is the episode's score.
 - done: 1 after `episode_steps` control steps, or once the physics blew up (NaN; the step's
   reward is then 0 and the episode is over).
@@ -42,7 +42,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from shaper import pytree
-from shaper import rules
+from shaper import rules, scoring
 from shaper import scene as scene_lib
 from shaper.sim import episode as episode_lib
 from shaper.sim.mjx import MjxBackend
@@ -53,7 +53,7 @@ class EnvConfig:
     """Every setting of the environment."""
 
     episode_steps: int = 1200                  # control steps (120 a second): 10 s
-    table: str = "defend"                      # the score table of the reward (rules.TABLES)
+    table: str = "defend"                      # the score table of the reward (scoring.TABLES)
     physics: scene_lib.Physics = scene_lib.Physics()
     rules: rules.RulesConfig = rules.RulesConfig()
     shapes: tuple | None = None                # the polygon shapes launches draw from (None: physics.shapes)
@@ -61,7 +61,7 @@ class EnvConfig:
     def __post_init__(self):
         if not (isinstance(self.episode_steps, int) and self.episode_steps >= 1):
             raise ValueError(f"episode_steps={self.episode_steps!r}: must be an integer >= 1")
-        rules.table_weights(self.table)        # names the valid tables
+        scoring.table_weights(self.table)        # names the valid tables
 
 
 def default_config() -> EnvConfig:
@@ -90,7 +90,7 @@ class ShaperEnv:
         # application are the environment's (its agents' mesh is unused here).
         self.backend = MjxBackend(scene, self.config.rules)
         self.consts = self.backend.consts
-        self._weights = jnp.asarray(rules.table_weights(self.config.table))
+        self._weights = jnp.asarray(scoring.table_weights(self.config.table))
         # reset and step jitted once per environment: every program that vmaps them (PPO's
         # training epoch, its evaluation, its resets) then reuses one trace of the MJX step
         # instead of tracing it again (tens of seconds each on a small CPU).
@@ -136,7 +136,7 @@ class ShaperEnv:
         data, shape = self.backend.apply_reset(data, reset, info["shape"])
         steps = info["step"] + 1
         done = (steps >= self.config.episode_steps) | ~episode.alive
-        reward = rules.points(events, self._weights)
+        reward = scoring.points(events, self._weights)
         info = dict(info, episode=episode, shape=shape, step=steps)
         return state.replace(data=data, obs=obs, reward=reward, done=done.astype(jnp.float32),
                              metrics=self._metrics(events), info=info)

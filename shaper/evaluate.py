@@ -18,7 +18,7 @@ would fly different flights. Each policy's report says how many flights it compl
 Each flight's outcome and its arm contacts are read off the per-step event trace: a flight
 ends at the step where one outcome event fires, and the arm contacts since the previous end
 belong to it. Its launch (shape, aim, speed) is the rules' own pool, drawn again from the
-episode's key (rules.reset_episode, rules.flight_launch), and checked against the trace.
+episode's key (launch.reset_episode, launch.flight_launch), and checked against the trace.
 
 Every share comes with its 95 % Wilson interval, over all flights and per slice (cannon side,
 cannon height and launch speed in thirds of their ranges, shape, flight index in the episode);
@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from shaper import policy as policy_lib
-from shaper import rules
+from shaper import launch as launch_lib, rules, scoring
 from shaper import scene as scene_lib
 from shaper import sim
 from shaper import stats
@@ -222,7 +222,7 @@ def cannon_sides(rules_config: rules.RulesConfig) -> tuple:
 def _episode_starts(rules_config: rules.RulesConfig):
     """jit(keys (n,) -> (Episode, pool)) of the rules' reset, batched over episodes."""
     def start(consts, keys):
-        episode, pool, _, _ = jax.vmap(lambda k: rules.reset_episode(rules_config, consts, k))(keys)
+        episode, pool, _, _ = jax.vmap(lambda k: launch_lib.reset_episode(rules_config, consts, k))(keys)
         return episode, pool
     return jax.jit(start)
 
@@ -232,7 +232,7 @@ def flight_launches(rules_config: rules.RulesConfig, consts: rules.Consts, keys,
     of each of the first `flights` flights (a Launch of numpy arrays (n, flights)), drawn again
     from the episode keys (n,) as every backend draws them."""
     episode, pool = jax.tree.map(np.asarray, _episode_starts(rules_config)(consts, keys))
-    per_episode = [rules.flight_launch(rules_config, jax.tree.map(lambda x: x[i], pool),
+    per_episode = [launch_lib.flight_launch(rules_config, jax.tree.map(lambda x: x[i], pool),
                                        np.arange(flights)) for i in range(len(keys))]
     launch = jax.tree.map(lambda *x: np.stack(x), *per_episode)
     return episode.fires_right, episode.cannon_pos[:, 1], launch
@@ -351,18 +351,18 @@ class Evaluation:
         if self.episode_counts is not None:
             c = self.episode_counts[rows].reshape(-1, len(rules.EVENTS)).astype(float)
             c[:, rules.EVENTS.index("launches")] += 1      # the trace holds the relaunches
-            score = lambda t: rules.points(c, rules.table_weights(t))
+            score = lambda t: scoring.points(c, scoring.table_weights(t))
             mean_ci = lambda x: [float(x.mean()), float(1.96 * x.std(ddof=1) / np.sqrt(len(x)))
                                  if len(x) > 1 else None]
             per_episode = {"episodes": len(c),
                            "events": {e: float(c[:, i].mean()) for i, e in enumerate(rules.EVENTS)},
                            # mean and the half width of its 95 % (normal) interval
-                           "score": {t: mean_ci(score(t)) for t in rules.TABLES}}
+                           "score": {t: mean_ci(score(t)) for t in scoring.TABLES}}
         return {"agents": len(rows), **summary,
                 "arm_contacts_per_flight": per_flight(counts[_ARM]),
                 "hits": hits, "per_episode": per_episode,
-                "mean_score": {t: per_flight(rules.points(counts, rules.table_weights(t)))
-                               for t in rules.TABLES},
+                "mean_score": {t: per_flight(scoring.points(counts, scoring.table_weights(t)))
+                               for t in scoring.TABLES},
                 "slices": slices}
 
     def compare(self, a: str, b: str, outcome: str = COMPARED) -> dict:
@@ -537,7 +537,7 @@ def format_table(report: dict) -> str:
     """The JSON report as a terminal table: outcome shares, the target wall's 95 % interval,
     contacts and scores per flight."""
     policies = report["policies"]
-    tables = list(rules.TABLES)
+    tables = list(scoring.TABLES)
     head = (["policy", "flights"] + [e.replace("_wall", "").replace("_box", "") for e in ENDS]
             + ["target 95% CI", "contacts"] + [f"score:{t}" for t in tables])
     rows = []

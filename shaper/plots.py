@@ -8,7 +8,7 @@ import pathlib
 
 import numpy as np
 
-from shaper import rules
+from shaper import rules, scoring
 from shaper.rundir import read_checkpoint, read_metrics, trained_so_far
 from shaper.settings import RunConfig, UsageError
 
@@ -109,9 +109,9 @@ def metric_curve(run_dir, metric: str):
     c = load_curves(run_dir)
     if metric in METRICS:
         return c["generation"], c[metric]
-    if metric not in rules.TABLES and metric not in SHARE_METRICS:
+    if metric not in scoring.TABLES and metric not in SHARE_METRICS:
         raise ValueError(f"metric={metric!r}: choose one of "
-                         f"{METRICS + tuple(rules.TABLES) + SHARE_METRICS}")
+                         f"{METRICS + tuple(scoring.TABLES) + SHARE_METRICS}")
     run_dir = pathlib.Path(run_dir)
     rows = read_metrics(run_dir / "metrics.csv")
     try:
@@ -127,7 +127,7 @@ def metric_curve(run_dir, metric: str):
         ended = counts[:, rules.EVENTS.index(metric.removesuffix("_share"))]
         return c["generation"], ended / np.maximum(flights, 1)
     # A generation's counts are pooled over its episodes: their points, not an episode's score.
-    return c["generation"], rules.points(counts, rules.table_weights(metric)) / episodes
+    return c["generation"], scoring.points(counts, scoring.table_weights(metric)) / episodes
 
 
 def group_curves(run_dirs, metric: str):

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from shaper import rules
+from shaper import observation as observation_lib, rules
 from shaper.usage import Range, check_numbers
 
 BASES = ("none", "interceptor")
@@ -85,7 +85,7 @@ class PolicySettings:
     # to +-10 and then to +-pi, is link i's target world angle (pymunk's, clockwise on screen:
     # ours is its negative), and joint i's rate is angle_gain x (target - the link's world
     # angle), clipped to +-angle_rate. The world angles are read from the inputs under
-    # `command_rules` (rules.input_world_angles), the rules config of the observation.
+    # `command_rules` (observation.input_world_angles), the rules config of the observation.
     command: str = "rate"
     network: str = "paper"        # see NETWORKS
 
@@ -274,10 +274,10 @@ class Network(Policy):
 def world_angle_rates(config: PolicyConfig, out, obs):
     """The original program's controller: joint rates (3,) from the network's outputs `out`
     (3,), read as the links' target world angles, and the inputs `obs` (the links' world
-    angles now, rules.input_world_angles under config.command_rules). See PolicyConfig."""
+    angles now, observation.input_world_angles under config.command_rules). See PolicyConfig."""
     target = -jnp.clip(jnp.clip(out * config.angle_scale, -10.0, 10.0), -jnp.pi, jnp.pi)
     names = rules.observation_names(config.command_rules)
-    angle = rules.input_world_angles(config.command_rules, lambda n: obs[names.index(n)])
+    angle = observation_lib.input_world_angles(config.command_rules, lambda n: obs[names.index(n)])
     rate = jnp.clip(config.angle_gain * (target - angle), -config.angle_rate, config.angle_rate)
     return jnp.clip(rate, -config.max_rate, config.max_rate).astype(obs.dtype)
 
@@ -312,7 +312,7 @@ def interceptor_can_read(rules_config) -> bool:
 class Interceptor(Policy):
     """A scripted baseline, not evolved: what the arm does with the "intercept" inputs and a
     simple rule. The straight arm stands in the way: straight up while the flight will cross
-    the vertical line through the base above it (`rules.crossing`), straight down while it
+    the vertical line through the base above it (`observation.crossing`), straight down while it
     will cross below; it turns between the two through the side away from the incoming flight
     (the target wall's side). The elbow and wrist are held straight. Each joint's command is
     gain x angle error, clipped to the joint-rate limit. `params` is ignored.
@@ -336,7 +336,7 @@ class Interceptor(Policy):
         del prepared
         names = rules.observation_names(self.rules_config)
         at = lambda name: obs[names.index(name)]
-        world = rules.input_link_angles(self.rules_config, at)
+        world = observation_lib.input_link_angles(self.rules_config, at)
         wrap = lambda a: jnp.angle(jnp.exp(1j * a))
         # Angles 0 (down) and +-pi (up) meet on the far side: +pi/2 points right, and a flight
         # from the left (vx > 0) is met by turning through the right half, and vice versa.
@@ -377,7 +377,7 @@ class Program(Policy):
     def apply(self, prepared, obs):
         rates = prepared["rates"]
         names = rules.observation_names(self.rules_config)
-        age = rules.input_flight_age(self.rules_config, lambda name: obs[names.index(name)])
+        age = observation_lib.input_flight_age(self.rules_config, lambda name: obs[names.index(name)])
         segment = jnp.floor(age / self.segment_seconds).astype(jnp.int32)
         inside = segment < rates.shape[0]
         ctrl = rates[jnp.clip(segment, 0, rates.shape[0] - 1)] * self.max_rate

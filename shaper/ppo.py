@@ -39,7 +39,7 @@ import time
 import numpy as np
 
 from shaper import policy as policy_lib
-from shaper import rules
+from shaper import rules, scoring
 from shaper import scene as scene_lib
 from shaper.rundir import LOCK_NAME, RunLock, atomic_write
 from shaper.settings import RunConfig, UsageError, check_setting
@@ -86,7 +86,7 @@ class PPOConfig:
                  "must be an integer >= 1")
         need(isinstance(self.evals, int) and self.evals >= 2, "evals",
              "must be an integer >= 2 (one before training, one or more after)")
-        need(self.table in rules.TABLES, "table", f"choose one of {tuple(rules.TABLES)}")
+        need(self.table in scoring.TABLES, "table", f"choose one of {tuple(scoring.TABLES)}")
         need(self.observation in rules.OBSERVATIONS, "observation",
              f"choose one of {tuple(rules.OBSERVATIONS)}")
         need(self.activation in policy_lib.ACTIVATIONS, "activation",

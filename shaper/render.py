@@ -155,7 +155,7 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
     import jax
     import jax.numpy as jnp
 
-    from shaper import rules
+    from shaper import scoring
     from shaper.evaluate import cached_policy
     from shaper.policy import Still, init_population
     from shaper.rundir import check_genomes, load_champion, read_npz
@@ -206,8 +206,8 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
             labels = [f"agent {i} (rank {r + 1}, score {scores[i]:.0f})"
                       for r, i in enumerate(order)]
     table = table or last_table or "all"
-    if table not in rules.TABLES:
-        raise UsageError(f"table={table!r}: choose one of {tuple(rules.TABLES)}")
+    if table not in scoring.TABLES:
+        raise UsageError(f"table={table!r}: choose one of {tuple(scoring.TABLES)}")
     if grid_of == "agents":
         agents = int(jax.tree.leaves(params)[0].shape[0])
         panels = [(a, 0, (labels or [name] * agents)[a]) for a in range(agents)]
@@ -260,13 +260,13 @@ class Replayer:
     def draw(self, qpos, shape: int, aim: float, cannon_pos, goal_pos, goal_quat) -> np.ndarray:
         """(height, width, 3) uint8: the scene with arm and polygon at `qpos` (nq,), shape index
         `shape` in play, the barrel aimed at `aim` and the mocap bodies placed."""
-        from shaper import rules
+        from shaper import launch
         m, d, ids = self.model, self.data, self.scene.ids
         self.scene.set_shape(m, int(shape))
         d.qpos[:] = qpos
         d.qvel[:] = 0.0
         d.mocap_pos[ids.cannon_mocap] = cannon_pos
-        d.mocap_quat[ids.cannon_mocap] = np.asarray(rules.aim_quat(np.float32(aim)))
+        d.mocap_quat[ids.cannon_mocap] = np.asarray(launch.aim_quat(np.float32(aim)))
         d.mocap_pos[ids.goal_mocap] = goal_pos
         d.mocap_quat[ids.goal_mocap] = goal_quat
         self._mj.mj_forward(m, d)
@@ -279,9 +279,9 @@ class Replayer:
 
 def overlay_text(trace: dict, table: str) -> dict:
     """Per-step overlay quantities of every simulation, arrays (P, E, T): the running score
-    under `table` (rules.score of the counts so far: NAN_SCORE from a blow-up on), the flight
+    under `table` (scoring.score of the counts so far: NAN_SCORE from a blow-up on), the flight
     in play (1-based), and the step and bitmask of the last event."""
-    from shaper import rules
+    from shaper import rules, scoring
     events = np.asarray(trace["events"])
     shown = np.array([e != "launches" for e in rules.EVENTS])
     # A flight ends at a launch of the next (or a blow-up): under the original's rules a
@@ -291,7 +291,7 @@ def overlay_text(trace: dict, table: str) -> dict:
     fired = (events[..., shown] > 0).any(-1)
     last = np.maximum.accumulate(np.where(fired, steps, -1), axis=2)
     mask = (events > 0) @ (1 << np.arange(len(rules.EVENTS)))
-    return {"score": rules.score(np.cumsum(events, axis=2), rules.table_weights(table)),
+    return {"score": scoring.score(np.cumsum(events, axis=2), scoring.table_weights(table)),
             "flight": np.cumsum(events[..., outcome].sum(-1), axis=2) + 1,
             "last_step": last,
             "last_mask": np.take_along_axis(mask, np.maximum(last, 0), axis=2)}

@@ -1,23 +1,27 @@
-"""The episode rules, defined once: launches, observation, events and milestone scores.
+"""The episode rules' settings and state: RulesConfig, the names it chooses among, and the
+pytrees every stage of the rules passes on.
 
-Everything here is a pure JAX function of one simulation (callers vmap it) and of arrays that
-both backends produce: qpos, qvel and sensordata of the scene. `shaper.sim.mjx` and
-`shaper.sim.cpu` only step physics and write back what these functions decide.
+The rules are pure JAX functions of one simulation (callers vmap it) and of arrays that both
+backends produce: qpos, qvel and sensordata of the scene. `shaper.sim.mjx` and
+`shaper.sim.cpu` only step physics and write back what the rules decide. By job:
+    shaper.launch       the cannon, the goal box and the launches: an episode's start
+    shaper.events       what a control step's contacts count as, and the relaunch after an end
+    shaper.observation  the policy's inputs, in its frame, and their inverses
+    shaper.scoring      score tables: event counts -> an episode's score
 
 Per control step a backend does (shaper.sim.episode.control_step):
-    view = make_view(consts, qpos, qvel, sensordata)     # after the physics substeps
-    episode, reset, events = advance(config, consts, episode, view, pool)
+    view = rules.make_view(consts, qpos, qvel, sensordata)     # after the physics substeps
+    episode, reset, events = events.advance(config, consts, episode, view, pool)
     (apply `reset` to the physics state)
-    obs = observe(config, consts, episode, with_reset(view, reset, consts))
-An episode only counts events; `score(counts, table)` turns its counts into its score under a
-milestone's table afterwards, outside the physics loop.
+    obs = observation.observe(config, consts, episode, rules.with_reset(view, reset, consts))
+An episode only counts events; `scoring.score(counts, table)` turns its counts into its score
+under a milestone's table afterwards, outside the physics loop.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,34 +40,6 @@ OUTCOMES = ("target_wall", "safe_wall", "neutral_wall", "goal_box", "cannon", "t
 # program's safe wall and cannon): RulesConfig.continuing.
 CONTINUABLE = ("safe_wall", "cannon")
 GOAL_RULES = ("region", "sides")
-
-# Milestone score tables: points per event. -250 target wall and +250 cannon hold throughout.
-TABLES = {
-    "contact": {"arm_contact": 10.0, "target_wall": -250.0, "cannon": 250.0},
-    "safe_wall": {"safe_wall": 50.0, "target_wall": -250.0, "cannon": 250.0},
-    "goal_box": {"goal_box": 300.0, "target_wall": -250.0, "cannon": 250.0},
-    # The original program's scores, all at once: the single-table baseline.
-    "all": {"arm_contact": 10.0, "safe_wall": 50.0, "goal_box": 300.0,
-            "target_wall": -250.0, "cannon": 250.0},
-    # Ours, for the held-out goal (few target-wall flights): the target wall costs twice as
-    # much, and arm contacts earn nothing (under 'all', touching a polygon many times pays).
-    "defend": {"safe_wall": 50.0, "goal_box": 300.0, "target_wall": -500.0, "cannon": 250.0},
-    # The goal box as the aim (issue 37): it pays most, the cannon little more than a safe
-    # wall, and each level of approach to the box's mouth after the arm struck the polygon
-    # (RulesConfig.goal_approach) pays a share of it, so that a flight steered nearly into the
-    # box ranks above one batted anywhere else. The target wall costs as under 'defend'.
-    "goal": {"goal_box": 500.0, "goal_approach": 50.0, "safe_wall": 50.0, "cannon": 100.0,
-             "target_wall": -500.0},
-    # The same without the approach levels: what the shaping adds.
-    "goal_plain": {"goal_box": 500.0, "safe_wall": 50.0, "cannon": 100.0, "target_wall": -500.0},
-    # 'goal' with the target wall at four times the goal box: under 'goal' a champion traded
-    # 36 % goal box for 11 % target wall (held out), a trade this table makes a loss.
-    "goal_strict": {"goal_box": 500.0, "goal_approach": 50.0, "safe_wall": 50.0, "cannon": 100.0,
-                    "target_wall": -2000.0},
-}
-MILESTONES = ("contact", "safe_wall", "goal_box")
-NAN_SCORE = -1.0e9  # the score of an episode whose physics blew up: worse than any real one
-
 
 
 def _inputs(angle) -> tuple:
@@ -84,10 +60,10 @@ OBSERVATIONS = {
     # raw / 2 pi under "program" scaling, clipped after one turn, and wraps with a jump under
     # "metric"). The cannon's aim never winds and stays one input.
     "sincos": _inputs(lambda name: (f"{name}_sin", f"{name}_cos")),
-    # Free-flight predictions, gravity only. `crossing`: whether the polygon moves towards the
-    # vertical line through the arm's base (1 or 0), the time until it crosses it (over
-    # INTERCEPT_HORIZON, at most 1; 1 if it does not) and the height where it crosses (over the
-    # arena's half height, clipped; its height now if it does not approach).
+    # Free-flight predictions, gravity only (shaper.observation). `crossing`: whether the
+    # polygon moves towards the vertical line through the arm's base (1 or 0), the time until
+    # it crosses it (over INTERCEPT_HORIZON, at most 1; 1 if it does not) and the height where
+    # it crosses (over the arena's half height, clipped; its height now if it does not approach).
     # `interception_angle`: the direction from the base of the point where the flight comes
     # within reach, scaled as the links' angles are (so a linear policy can steer a link
     # towards it). And the flight's age over its time-out.
@@ -113,10 +89,11 @@ OBSERVATIONS["sincos_goal"] = OBSERVATIONS["sincos_intercept"] + GOAL_INPUTS
 # its own mirror image (walls, goal box and cannon placed symmetrically), so a policy in the
 # cannon's frame meets one task instead of two; its joint-rate commands are mirrored back.
 FRAMES = ("world", "cannon")
+# The grid of the intercept prediction (observation.interception_angle): Consts carries
+# gravity's drop at each of its times.
 INTERCEPT_DT = 1.0 / 60.0      # s between the predicted positions tested
 INTERCEPT_SAMPLES = 91         # predictions from now to INTERCEPT_HORIZON
 INTERCEPT_HORIZON = (INTERCEPT_SAMPLES - 1) * INTERCEPT_DT   # 1.5 s
-INTERCEPT_REACH = 0.75         # of the arm's length: a point the arm's outer part covers
 # The sample times, and (Consts.intercept_drop) gravity's drop at each, are computed here in
 # float32 and enter a program as literals: XLA rewrites arithmetic on constant arrays
 # (reassociating `0.5 g t t`, folding it, hoisting it out of a loop) differently in different
@@ -125,9 +102,9 @@ INTERCEPT_REACH = 0.75         # of the arm's length: a point the arm's outer pa
 INTERCEPT_TIMES = np.arange(INTERCEPT_SAMPLES, dtype=np.float32) * np.float32(INTERCEPT_DT)
 ARENA_HALF = (7.5, 4.25)  # m: the window's half width and half height
 # The original program's window: 1500 x 850 px, 100 px a metre, the arena's centre at pixel
-# (750, 425), y down; its inputs are then clipped to [-1, 1] and divided by PROGRAM_SHRINK.
-_WINDOW_PX, _CENTRE_PX, _PX_PER_M = (1500.0, 850.0), (750.0, 425.0), 100.0
-PROGRAM_SHRINK = 10.0
+# (750, 425), y down; its inputs are then clipped to [-1, 1] and divided by
+# observation.PROGRAM_SHRINK.
+WINDOW_PX, CENTRE_PX, PX_PER_M = (1500.0, 850.0), (750.0, 425.0), 100.0
 # The original's contact threshold: a collision impulse over 300 (pymunk units, mass x px/s)
 # on its arrow of mass 12 (density 0.1 x 120 px^2).
 ORIGINAL_HIT_IMPULSE = 300.0
@@ -139,44 +116,17 @@ def impulse_dv(impulse: float = ORIGINAL_HIT_IMPULSE, mass: float = ORIGINAL_ARR
     (its units) as the velocity change it makes, in m/s: impulse / mass / 100 px per m. An
     impulse of 300 on the arrow (mass 12) changes its velocity by 25 px/s = 0.25 m/s. A change
     of velocity is the same on our polygon (0.12 kg: 0.03 N s), whatever its mass."""
-    return impulse / mass / _PX_PER_M
+    return impulse / mass / PX_PER_M
 
 
 def original_pixel(x_px: float, y_px: float) -> tuple:
     """World (x, z) in metres of a pixel of the original's window (y down, centre (750, 425))."""
-    return (x_px - _CENTRE_PX[0]) / _PX_PER_M, (_CENTRE_PX[1] - y_px) / _PX_PER_M
+    return (x_px - CENTRE_PX[0]) / PX_PER_M, (CENTRE_PX[1] - y_px) / PX_PER_M
 
 
 def observation_names(config: "RulesConfig") -> tuple:
     """The names of the policy's inputs under `config`, in order."""
     return OBSERVATIONS[config.observation]
-
-
-def table_weights(name: str) -> np.ndarray:
-    """Points per event of a named table, (len(EVENTS),)."""
-    if name not in TABLES:
-        raise ValueError(f"score table {name!r}: choose one of {tuple(TABLES)}")
-    return np.array([TABLES[name].get(e, 0.0) for e in EVENTS], np.float32)
-
-
-def points(counts, table):
-    """Points of event counts (..., len(EVENTS)) under `table` (len(EVENTS),): (...,). No NaN
-    rule: also for counts pooled over many episodes or flights. JAX arrays give float32 (an
-    episode's points are whole multiples of the table's entries, exact there); numpy counts
-    give float64 (pooled counts can pass float32's 2**24 of exact integers)."""
-    if isinstance(counts, jax.Array):
-        return counts.astype(jnp.float32) @ jnp.asarray(table, jnp.float32)
-    return np.asarray(counts, np.float64) @ np.asarray(table, np.float64)
-
-
-def score(counts, table):
-    """The score of episodes from their event counts (..., len(EVENTS)) under `table`
-    (len(EVENTS),): (...,), their points, or NAN_SCORE for an episode whose physics blew up
-    (a "nan" count), whatever it scored before. JAX or numpy, as `points`."""
-    xp = jnp if isinstance(counts, jax.Array) else np
-    counts = counts if xp is jnp else np.asarray(counts)
-    total = points(counts, table)
-    return xp.where(counts[..., _E["nan"]] > 0, xp.asarray(NAN_SCORE, total.dtype), total)
 
 
 # Every numeric setting of RulesConfig, checked by its __post_init__ (shaper.usage).
@@ -326,9 +276,6 @@ def _gravity_drop(gravity: float) -> np.ndarray:
     return (k * (np.float32(0.5) * np.float32(gravity) * np.float32(INTERCEPT_DT))) * INTERCEPT_TIMES
 
 
-_O = {name: i for i, name in enumerate(scene_lib.OBJECTS)}
-_E = {name: i for i, name in enumerate(EVENTS)}
-_LAUNCHES_ONE_HOT = np.eye(len(EVENTS), dtype=np.int32)[EVENTS.index("launches")]
 
 
 @pytree.dataclass
@@ -399,150 +346,7 @@ class Placement:
     goal_quat: jax.Array       # (4,)
 
 
-# ----------------------------------------------------------------------------- launches
 
-def _elevation_degrees(config: RulesConfig, fires_right):
-    lo = jnp.where(fires_right, config.elevation_right[0], config.elevation_left[0])
-    hi = jnp.where(fires_right, config.elevation_right[1], config.elevation_left[1])
-    return lo, hi
-
-
-def _elevation_range(config: RulesConfig, fires_right):
-    lo, hi = _elevation_degrees(config, fires_right)
-    return jnp.deg2rad(lo), jnp.deg2rad(hi)
-
-
-def launch_start(consts: Consts, cannon_pos, angle, radius):
-    """Start position of the polygon's centre: out of the muzzle by its own radius."""
-    direction = jnp.stack([jnp.cos(angle), jnp.sin(angle)])
-    return cannon_pos + direction * (consts.muzzle_offset + radius)
-
-
-def flight_height(consts: Consts, z0, vz, t):
-    """Height after t seconds of free flight (gravity only) from height z0 at vertical speed vz."""
-    return z0 + vz * t - 0.5 * consts.gravity * t * t
-
-
-def free_flight_hits_target(consts: Consts, fires_right, goal_centre, start, velocity, radius):
-    """Whether a flight with no arm in the way reaches the target wall, missing the ceiling,
-    the floor and the goal box (all kept `radius` away). Closed form of the parabola."""
-    g = consts.gravity
-    left, right, ceiling, floor = consts.walls
-    sign = jnp.where(fires_right, 1.0, -1.0)
-    wall_x = jnp.where(fires_right, right - radius, left + radius)
-    vx, vz = velocity
-    ok_dir = sign * vx > 1e-3
-    safe_vx = jnp.where(ok_dir, vx, sign * 1.0)
-
-    def z_range(x0, x1):
-        """Lowest and highest z of the flight while x is between x0 and x1 (x0 nearer)."""
-        t0 = jnp.clip((x0 - start[0]) / safe_vx, 0.0, None)
-        t1 = jnp.clip((x1 - start[0]) / safe_vx, 0.0, None)
-        z = lambda t: flight_height(consts, start[1], vz, t)
-        t_apex = jnp.clip(vz / jnp.maximum(g, 1e-6), t0, t1)
-        zs = jnp.stack([z(t0), z(t1), z(t_apex)])
-        return zs.min(), zs.max()
-
-    lo, hi = z_range(start[0], wall_x)
-    in_arena = (hi < ceiling - radius) & (lo > floor + radius)
-    gx = goal_centre[0] + jnp.array([-1.0, 1.0]) * (consts.goal_half[0] + radius)
-    gx_near = jnp.where(fires_right, gx[0], gx[1])
-    gx_far = jnp.where(fires_right, gx[1], gx[0])
-    glo, ghi = z_range(gx_near, gx_far)
-    gz = goal_centre[1] + jnp.array([-1.0, 1.0]) * (consts.goal_half[1] + radius + 0.1)
-    misses_goal = (ghi < gz[0]) | (glo > gz[1])
-    return ok_dir & in_arena & misses_goal
-
-
-def draw_launch(config: RulesConfig, consts: Consts, key, fires_right, cannon_pos, goal_centre):
-    """Draw one launch: shape, angle and speed from the original's ranges (the elevation in
-    whole degrees with `config.whole_degrees`); with `config.aim_at_target`, the first of
-    `launch_tries` candidates whose free flight reaches the target wall (a 10-degree shot at
-    top speed if none does), else the first candidate as drawn."""
-    n_shapes = consts.shape_radius.shape[0]
-    k_shape, k_elev, k_speed = jax.random.split(key, 3)
-    shape = jax.random.randint(k_shape, (), 0, n_shapes)
-    radius = consts.shape_radius[shape]
-    lo, hi = _elevation_range(config, fires_right)
-    n = config.launch_tries
-    if config.whole_degrees:
-        lo_deg, hi_deg = _elevation_degrees(config, fires_right)
-        degrees = jax.random.randint(k_elev, (n,), jnp.ceil(lo_deg).astype(jnp.int32),
-                                     jnp.floor(hi_deg).astype(jnp.int32) + 1)
-        elevation = jnp.deg2rad(degrees.astype(jnp.float32))
-    else:
-        elevation = jax.random.uniform(k_elev, (n,), minval=lo, maxval=hi)
-    speed = jax.random.uniform(k_speed, (n,), minval=config.speed[0], maxval=config.speed[1])
-    if config.aim_at_target:
-        elevation = jnp.append(elevation, jnp.deg2rad(10.0))
-        speed = jnp.append(speed, config.speed[1])
-    angle = jnp.where(fires_right, elevation, jnp.pi - elevation)
-    velocity = jnp.stack([jnp.cos(angle), jnp.sin(angle)], -1) * speed[:, None]
-    start = jax.vmap(lambda a: launch_start(consts, cannon_pos, a, radius))(angle)
-    if config.aim_at_target:
-        ok = jax.vmap(lambda s, v: free_flight_hits_target(
-            consts, fires_right, goal_centre, s, v, radius))(start, velocity)
-        pick = jnp.argmax(ok.at[-1].set(True))
-    else:
-        pick = 0
-    power = (speed[pick] - config.speed[0]) / (config.speed[1] - config.speed[0])
-    return Launch(shape=shape, angle=angle[pick], speed=speed[pick], power=power,
-                  position=start[pick], velocity=velocity[pick])
-
-
-def flight_launch(config: RulesConfig, pool: Launch, flight):
-    """The launch of flight number `flight` (0: the episode's first; an int or an (F,) array)
-    of an episode's `pool` (leading axis config.launch_pool): the pool is reused in turn."""
-    return jax.tree.map(lambda x: x[flight % config.launch_pool], pool)
-
-
-def aim_quat(angle):
-    """mocap_quat that turns the cannon's barrel (local +x) to `angle` about the hinge axis -y."""
-    return jnp.stack([jnp.cos(angle / 2), 0.0, -jnp.sin(angle / 2), 0.0])
-
-
-def launch_reset(consts: Consts, launch: Launch, relaunch, revive=False, kick=False,
-                 dqvel=None) -> Reset:
-    qpos = jnp.concatenate([launch.position - consts.polygon_origin, launch.angle[None]])
-    qvel = jnp.concatenate([launch.velocity, jnp.zeros(1)])
-    dqvel = jnp.zeros(3, jnp.float32) if dqvel is None else dqvel
-    return Reset(relaunch=jnp.asarray(relaunch), polygon_qpos=qpos, polygon_qvel=qvel,
-                 shape=launch.shape, cannon_quat=aim_quat(launch.angle),
-                 revive=jnp.asarray(revive), kick=jnp.asarray(kick), polygon_dqvel=dqvel)
-
-
-def reset_episode(config: RulesConfig, consts: Consts, key):
-    """Start an episode: the cannon's side and height, the goal box's side, its launches.
-
-    Returns (episode, pool, reset, placement); pool is a Launch with a leading
-    (config.launch_pool,) axis, shared by every agent that meets this episode."""
-    k_side, k_height, k_launch = jax.random.split(key, 3)
-    fires_right = {"random": jax.random.bernoulli(k_side), "left": jnp.bool_(True),
-                   "right": jnp.bool_(False)}[config.cannon_side]
-    height = jax.random.uniform(k_height, minval=config.cannon_height[0],
-                                maxval=config.cannon_height[1])
-    cannon_x = jnp.where(fires_right, -config.cannon_x, config.cannon_x)
-    cannon_pos = jnp.stack([cannon_x, height])
-    goal_centre = consts.goal_centre * jnp.stack([jnp.where(fires_right, 1.0, -1.0), 1.0])
-    pool = jax.vmap(lambda k: draw_launch(config, consts, k, fires_right, cannon_pos, goal_centre))(
-        jax.random.split(k_launch, config.launch_pool))
-    launch = jax.tree.map(lambda x: x[0], pool)
-    episode = Episode(
-        fires_right=fires_right, cannon_pos=cannon_pos, goal_centre=goal_centre,
-        launch=launch, flight=jnp.int32(0), flight_steps=jnp.int32(0), prev_vel=launch.velocity,
-        arm_latched=jnp.bool_(False), touched=jnp.bool_(False), approach=jnp.int32(0),
-        counts=jnp.zeros(len(EVENTS), jnp.int32).at[_E["launches"]].set(1),
-        alive=jnp.bool_(True), command_ok=jnp.bool_(True))
-    # The goal box's XML place serves a cannon on the left; a half turn about z mirrors it.
-    goal_quat = jnp.where(fires_right, jnp.array([1.0, 0, 0, 0]), jnp.array([0.0, 0, 0, 1]))
-    # The goal body sits at the region's centre minus the site's offset (0 in the XML).
-    placement = Placement(cannon_pos=jnp.stack([cannon_x, 0.0, height]),
-                          goal_pos=jnp.stack([goal_centre[0], 0.0, goal_centre[1]]),
-                          goal_quat=goal_quat)
-    return episode, pool, launch_reset(consts, launch, True), placement
-
-
-# ----------------------------------------------------------------------------- observing
 
 def make_view(consts: Consts, qpos, qvel, sensordata) -> View:
     """The rules' view of one simulation from its qpos (nq,), qvel (nv,), sensordata (ns,)."""
@@ -570,325 +374,3 @@ def with_reset(view: View, reset: Reset, consts: Consts) -> View:
         polygon_angvel=pick(reset.polygon_qvel[2], angvel),
         joint_angle=zero_arm(view.joint_angle), joint_vel=zero_arm(view.joint_vel),
         touching=view.touching & ~reset.relaunch)
-
-
-def link_geometry(consts: Consts, joint_angle, joint_vel):
-    """World angles (3,), angular rates (3,), start and end points (3, 2) of the links.
-
-    Zero angles hang the arm straight down from the base at the origin; positive is
-    counter-clockwise."""
-    angle = jnp.cumsum(joint_angle)
-    rate = jnp.cumsum(joint_vel)
-    step = consts.link_lengths[:, None] * jnp.stack([jnp.sin(angle), -jnp.cos(angle)], -1)
-    ends = jnp.cumsum(step, axis=0)
-    starts = ends - step
-    return angle, rate, starts, ends
-
-
-def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
-    """The policy's inputs, (len(observation_names(config)),) float32.
-
-    "paper" (the original's 28): polygon x, z, angle, angular rate, vx, vz. Each link: angle,
-    angular rate, start x, z, end x, z. Cannon: aim angle, x, z. Launch power in [0, 1].
-    "sincos": the same with the polygon's and each link's angle as its sine and cosine (in the
-    scaling's sense of rotation, so unclipped in [-1, 1]).
-    "program" scaling is the original's: pixel positions over the window size with y down,
-    angles over 2 pi, the polygon's velocity over 2500 px/s, link rates over 4; clipped to
-    [-1, 1] and divided by 10. "metric" centres positions on the arena and scales them by its
-    half sizes, velocities by 10 m/s, angles by pi, rates by the joint limit of 4 rad/s.
-    "intercept" appends 5 inputs (see OBSERVATIONS): the angle scaled as the links' angles,
-    the others in [-1, 1]; "program" clips and divides them by 10 too."""
-    mirror = mirrors(config, episode)
-    view, launch_angle, cannon_pos = in_frame(mirror, view, episode)
-    angle, rate, starts, ends = link_geometry(consts, view.joint_angle, view.joint_vel)
-    launch = episode.launch
-    if config.obs_scaling == "program":
-        px = lambda p: jnp.stack([(p[..., 0] * _PX_PER_M + _CENTRE_PX[0]) / _WINDOW_PX[0],
-                                  (_CENTRE_PX[1] - p[..., 1] * _PX_PER_M) / _WINDOW_PX[1]], -1)
-        heading = lambda a: -a                       # pygame angles turn clockwise (y down)
-        turn = lambda a: heading(a) / (2 * math.pi)
-        pvel = view.polygon_vel * jnp.array([_PX_PER_M, -_PX_PER_M]) / 2500
-        spin, link_rate = -view.polygon_angvel, -rate / 4
-    else:
-        px = lambda p: p / jnp.array(ARENA_HALF)
-        heading = lambda a: a
-        turn = lambda a: jnp.angle(jnp.exp(1j * a)) / math.pi
-        pvel = view.polygon_vel / 10
-        spin, link_rate = view.polygon_angvel / 10, rate / 4
-    names = observation_names(config)
-    sincos = lambda a: jnp.stack([jnp.sin(heading(a)), jnp.cos(heading(a))], -1)
-    rotation = sincos if "polygon_angle_sin" in names else (lambda a: turn(a)[..., None])
-    links = jnp.concatenate([rotation(angle), link_rate[:, None],
-                             px(starts), px(ends)], axis=1).reshape(-1)
-    parts = [px(view.polygon_pos), rotation(view.polygon_angle), spin[None], pvel,
-             links,
-             jnp.stack([turn(launch_angle)]), px(cannon_pos), jnp.stack([launch.power])]
-    if "crossing_z" in names:
-        approaching, t, z = crossing(consts, view, base=starts[0])
-        toward = interception_angle(consts, view, base=starts[0])
-        # The flight's age over its time-out (over the default's 10 s where there is none).
-        age = episode.flight_steps * consts.control_dt / _age_scale(config)
-        parts.append(jnp.stack([approaching.astype(jnp.float32),
-                                jnp.where(approaching, jnp.minimum(t / INTERCEPT_HORIZON, 1.0), 1.0),
-                                jnp.clip(z / ARENA_HALF[1], -1.0, 1.0)]))
-        parts.append(rotation(toward).reshape(-1))
-        parts.append(jnp.minimum(age, 1.0)[None])
-    if "elbow_sin" in names:
-        parts.append(sincos(view.joint_angle[1:]).reshape(-1))
-    if "goal_crossing_z" in names:
-        flip_x = jnp.stack([jnp.where(mirror, -1.0, 1.0), 1.0])
-        mouth = goal_mouth(consts, episode) * flip_x
-        approaching, _, z = crossing(consts, view, base=mouth)
-        parts.append((mouth - view.polygon_pos) / jnp.array(ARENA_HALF))
-        parts.append(jnp.stack([approaching.astype(jnp.float32),
-                                jnp.clip((z - mouth[1]) / ARENA_HALF[1], -1.0, 1.0)]))
-    obs = jnp.concatenate(parts).astype(jnp.float32)
-    if config.obs_scaling == "program":
-        obs = jnp.clip(obs, -1.0, 1.0) / PROGRAM_SHRINK
-    return jnp.where(jnp.isfinite(obs), obs, 0.0)
-
-
-def mirrors(config: RulesConfig, episode: Episode):
-    """Whether the policy's frame is the world's mirror image in this episode (bool)."""
-    return jnp.asarray(config.frame == "cannon") & ~episode.fires_right
-
-
-def in_frame(mirror, view: View, episode: Episode):
-    """(view, launch angle, cannon position) in the policy's frame: mirrored left to right
-    where `mirror`, which turns x and every angle and rate about the y axis round."""
-    sign = jnp.where(mirror, -1.0, 1.0)
-    flip_x = jnp.stack([sign, jnp.ones_like(sign)])
-    view = view.replace(polygon_pos=view.polygon_pos * flip_x, polygon_vel=view.polygon_vel * flip_x,
-                        polygon_angle=view.polygon_angle * sign,
-                        polygon_angvel=view.polygon_angvel * sign,
-                        joint_angle=view.joint_angle * sign, joint_vel=view.joint_vel * sign)
-    launch_angle = jnp.where(mirror, math.pi - episode.launch.angle, episode.launch.angle)
-    return view, launch_angle, episode.cannon_pos * flip_x
-
-
-def world_command(config: RulesConfig, episode: Episode, ctrl):
-    """The policy's joint-rate command (3,) in its frame, as the world's arm takes it."""
-    return jnp.where(mirrors(config, episode), -ctrl, ctrl)
-
-
-def input_point(config: RulesConfig, x, z):
-    """A point (x, z) in metres from its two observed inputs: the inverse of `observe`'s
-    scaling of positions (exact for points inside the window, which "program" never clips)."""
-    if config.obs_scaling == "program":
-        x, z = x * PROGRAM_SHRINK, z * PROGRAM_SHRINK
-        return ((x * _WINDOW_PX[0] - _CENTRE_PX[0]) / _PX_PER_M,
-                (_CENTRE_PX[1] - z * _WINDOW_PX[1]) / _PX_PER_M)
-    return x * ARENA_HALF[0], z * ARENA_HALF[1]
-
-
-def _age_scale(config: RulesConfig) -> float:
-    """Seconds of flight age per unit of the "flight_age" input (before its cap at 1)."""
-    return config.flight_timeout or RulesConfig.flight_timeout
-
-
-def input_flight_age(config: RulesConfig, obs_of):
-    """The flight's age in seconds from its observed "flight_age" input (`obs_of(name)` reads
-    one): the inverse of `observe`'s scaling, exact up to the input's cap (the time-out, or
-    10 s where there is none)."""
-    age = obs_of("flight_age") * _age_scale(config)
-    return age * PROGRAM_SHRINK if config.obs_scaling == "program" else age
-
-
-def input_link_angles(config: RulesConfig, obs_of):
-    """World angles (3,) of the links, in (-pi, pi], from their observed end points;
-    `obs_of(name)` reads one input. (The observed angles themselves are not wrapped under
-    "program", and clip once a link has turned 2 pi.)"""
-    point = lambda link, end: input_point(config, obs_of(f"link{link}_{end}_x"),
-                                          obs_of(f"link{link}_{end}_z"))
-    angles = []
-    for link in (1, 2, 3):
-        (x0, z0), (x1, z1) = point(link, "start"), point(link, "end")
-        angles.append(jnp.arctan2(x1 - x0, -(z1 - z0)))
-    return jnp.stack(angles)
-
-
-def input_world_angles(config: RulesConfig, obs_of):
-    """World angles (3,) of the links, in the rules' convention (0 hanging down,
-    counter-clockwise positive), from their observed angle inputs; `obs_of(name)` reads one.
-    Under "program" scaling the "paper" inputs give each angle exactly while it is within one
-    turn (|angle| <= 2 pi, where they clip), as the original's controller read them (unwrapped);
-    "metric" and the sine and cosine inputs give it wrapped into (-pi, pi]."""
-    names = observation_names(config)
-    program = config.obs_scaling == "program"
-    angles = []
-    for link in (1, 2, 3):
-        if f"link{link}_angle" in names:
-            x = obs_of(f"link{link}_angle")
-            angle = -x * PROGRAM_SHRINK * 2 * math.pi if program else x * math.pi
-        else:
-            heading = jnp.arctan2(obs_of(f"link{link}_angle_sin"), obs_of(f"link{link}_angle_cos"))
-            angle = -heading if program else heading
-        angles.append(angle)
-    return jnp.stack(angles)
-
-
-def crossing(consts: Consts, view: View, base):
-    """Free flight (gravity only) of the polygon to the vertical line through `base` (2,):
-    (whether it moves towards the line, seconds until it crosses it (0 if not), the height
-    where it crosses (its height now if not))."""
-    dx = base[0] - view.polygon_pos[0]
-    vx, vz = view.polygon_vel[0], view.polygon_vel[1]
-    approaching = dx * vx > 0
-    t = jnp.where(approaching, dx / jnp.where(approaching, vx, 1.0), 0.0)
-    return approaching, t, flight_height(consts, view.polygon_pos[1], vz, t)
-
-
-def interception_angle(consts: Consts, view: View, base):
-    """The world angle, seen from `base` (2,), of the point where the polygon's free flight
-    (gravity only) first comes within INTERCEPT_REACH of the arm's length, sampled every
-    INTERCEPT_DT up to INTERCEPT_HORIZON; in the links' convention (0 straight down,
-    counter-clockwise positive). A flight that does not come near gives the angle of where it
-    is now."""
-    t = INTERCEPT_TIMES
-    x = view.polygon_pos[0] + view.polygon_vel[0] * t
-    z = view.polygon_pos[1] + view.polygon_vel[1] * t - consts.intercept_drop   # flight_height
-    dx, dz = x - base[0], z - base[1]
-    near = jnp.hypot(dx, dz) <= INTERCEPT_REACH * consts.link_lengths.sum()
-    at = jnp.argmax(near)       # the first sample within reach; 0 (now) if none is
-    return jnp.arctan2(dx[at], -dz[at])
-
-
-# ----------------------------------------------------------------------------- events
-
-def detect_events(config: RulesConfig, consts: Consts, episode: Episode, view: View):
-    """This step's events, (len(EVENTS),) int32, the arm latch, and whether the flight ended.
-
-    A contact event needs the polygon touching the object (a contact sensor) while its
-    velocity changed by more than `contact_dv` beyond gravity in this step (grazing and
-    resting do not count). Arm contact counts once when a contact starts, or every step with
-    `count_per_step`. The goal box counts when the polygon's centre is inside its region, or
-    with goal="sides" at a hit on one of its sides. Each outcome ends the flight (the first
-    in order of precedence, if several), except those in `continuing`, which count at every
-    step with a hit and let it go on."""
-    touch = view.touching
-    expected = episode.prev_vel - jnp.array([0.0, consts.gravity * consts.control_dt])
-    strong = jnp.linalg.norm(view.polygon_vel - expected) > config.contact_dv
-    hit = touch & strong
-    arm_touch = touch[_O["link1"]] | touch[_O["link2"]] | touch[_O["link3"]]
-    arm_hit = arm_touch & strong
-    if config.count_per_step:
-        arm_event, latched = arm_hit, jnp.bool_(False)
-    else:
-        arm_event = arm_hit & ~episode.arm_latched
-        latched = arm_touch & (episode.arm_latched | arm_event)
-
-    # Static indices and a select, not a gather by a traced index: XLA fuses these.
-    right, left = hit[_O["right_wall"]], hit[_O["left_wall"]]
-    target = jnp.where(episode.fires_right, right, left)
-    safe = jnp.where(episode.fires_right, left, right)
-    neutral = hit[_O["ceiling"]] | hit[_O["floor"]]
-    cannon = hit[_O["cannon"]]
-    if config.goal == "sides":
-        goal = hit[_O["goal_top"]] | hit[_O["goal_bottom"]] | hit[_O["goal_back"]]
-    else:
-        inside = jnp.abs(view.polygon_pos - episode.goal_centre) < consts.goal_half
-        goal = inside.all()
-    if config.timeout_steps is None:
-        timeout = jnp.bool_(False)
-    else:
-        timeout = episode.flight_steps + 1 >= config.timeout_steps
-    nan = ~view.finite
-
-    # One outcome per flight, in this order of precedence; the continuing ones fire on their own.
-    happened = {"nan": nan, "goal_box": goal, "cannon": cannon, "target_wall": target,
-                "safe_wall": safe, "neutral_wall": neutral, "timeout": timeout}
-    ending = [name for name in happened if name not in config.continuing]
-    outcome = jnp.stack([happened[name] for name in ending])
-    first = jnp.argmax(outcome)
-    ended = outcome.any()
-    fired = {name: ended & (first == i) for i, name in enumerate(ending)}
-    for name in config.continuing:
-        fired[name] = happened[name] & ~nan
-    fired["arm_contact"] = arm_event & ~nan
-    fired["launches"] = jnp.bool_(False)   # advance() counts the relaunch
-    # Approach to the goal box's mouth after the arm struck the polygon: each level newly
-    # reached in this flight counts once (the step that ends the flight still counts).
-    touched = episode.touched | arm_touch
-    level = jnp.where(touched & ~nan, approach_level(config, consts, episode, view), 0)
-    approach = jnp.maximum(episode.approach, level)
-    fired["goal_approach"] = approach - episode.approach
-    # One stack in EVENTS order (one fused op, where a chain of .at[].set was one op each).
-    events = jnp.stack([fired[e] for e in EVENTS]).astype(jnp.int32)
-    return events, Flight(latched & ~ended, touched, approach), ended
-
-
-class Flight(NamedTuple):
-    """What detect_events carries from one step of a flight to the next."""
-    arm_latched: jax.Array   # bool: the current arm contact was already counted
-    touched: jax.Array       # bool: the arm touched the polygon in this flight
-    approach: jax.Array      # int32: the deepest goal_approach level reached
-
-
-def goal_mouth(consts: Consts, episode: Episode):
-    """The middle of the goal box's open side (2,), the side that faces the arm."""
-    towards_arm = jnp.where(episode.fires_right, -1.0, 1.0)
-    return episode.goal_centre + jnp.stack([towards_arm * consts.goal_half[0], 0.0])
-
-
-def approach_level(config: RulesConfig, consts: Consts, episode: Episode, view: View):
-    """How many of `config.goal_approach`'s distances the polygon's centre is within of the
-    goal box's mouth (int32, 0 to their number)."""
-    distance = jnp.linalg.norm(view.polygon_pos - goal_mouth(consts, episode))
-    return (distance < jnp.asarray(config.goal_approach)).sum().astype(jnp.int32)
-
-
-def drag_kick(consts: Consts, view: View):
-    """The original program's drag on the flying polygon for one control step (its frame), as
-    the change of the polygon's velocity, (3,): slide x, slide z, angle.
-
-    An impulse J = (1 - |d|) x speed^2 x drag x mass against the flight direction f, d = f .
-    heading (the polygon's local +x, at its angle), applied at the tail, `drag_tail` behind the
-    centre along the heading: the velocity changes by J / mass, the spin by (tail x J) over
-    the moment `drag_moment` x mass (the original arrow's, so it turns as fast as that arrow
-    did), which turns the nose into the flight. Then the spin is scaled by `spin_kept` (the
-    original halved it every frame). Zero at rest."""
-    vel, spin = view.polygon_vel, view.polygon_angvel
-    speed = jnp.linalg.norm(vel)
-    flight = vel / jnp.maximum(speed, 1e-9)
-    heading = jnp.stack([jnp.cos(view.polygon_angle), jnp.sin(view.polygon_angle)])
-    along = jnp.dot(flight, heading)
-    dv = -(1.0 - jnp.abs(along)) * speed * speed * consts.drag * flight    # J / mass
-    tail = -consts.drag_tail * heading
-    dspin = (tail[0] * dv[1] - tail[1] * dv[0]) / consts.drag_moment       # counter-clockwise
-    new_spin = consts.spin_kept * (spin + dspin)
-    return jnp.concatenate([dv, (new_spin - spin)[None]]).astype(jnp.float32)
-
-
-def advance(config: RulesConfig, consts: Consts, episode: Episode, view: View, pool: Launch):
-    """Count one control step's events into the episode and launch the next polygon of `pool`
-    if the flight ended; otherwise, where the physics has drag (consts.drag, spin_kept), kick
-    the flying polygon (drag_kick).
-
-    Returns (episode, reset, events)."""
-    view = view.replace(finite=view.finite & episode.command_ok)
-    events, carried, ended = detect_events(config, consts, episode, view)
-    events = jnp.where(episode.alive, events, 0)
-    alive = episode.alive & view.finite
-    relaunch = ended | ~alive
-    flight = episode.flight + ended.astype(jnp.int32)
-    new_launch = flight_launch(config, pool, flight)
-    relaunched = relaunch & alive
-    events = events + jnp.asarray(_LAUNCHES_ONE_HOT) * relaunched.astype(jnp.int32)
-    launch = jax.tree.map(lambda new, old: jnp.where(relaunch, new, old), new_launch, episode.launch)
-    vel, kick, dqvel = view.polygon_vel, False, None
-    if consts.drag or consts.spin_kept != 1:   # static: without drag, none of this is traced
-        kick = ~relaunch
-        dqvel = jnp.where(kick, drag_kick(consts, view), 0.0)
-        # The physics starts the next step from the kicked velocity: a hit is a change beyond it.
-        vel = vel + dqvel[:2]
-    episode = episode.replace(
-        launch=launch, flight=flight,
-        flight_steps=jnp.where(relaunch, 0, episode.flight_steps + 1),
-        prev_vel=jnp.where(relaunch, new_launch.velocity, vel),
-        arm_latched=carried.arm_latched & ~relaunch,
-        touched=carried.touched & ~relaunch,
-        approach=jnp.where(relaunch, 0, carried.approach),
-        counts=episode.counts + events, alive=alive)
-    reset = launch_reset(consts, new_launch, relaunch, revive=~alive, kick=kick, dqvel=dqvel)
-    return episode, reset, events
-

@@ -91,7 +91,7 @@ class Physics:
     # s): an impulse of (1 - |d|) x speed^2 x drag x mass against the flight, at the point
     # `drag_tail` behind the centre along the polygon's heading (its local +x: the arrow's
     # nose), d the cosine between flight and heading; then the spin is scaled by `spin_kept`.
-    # The rules compute it (rules.drag_kick) and every backend adds it to the polygon's
+    # The rules compute it (events.drag_kick) and every backend adds it to the polygon's
     # velocity. The original's 0.0002 per px is 0.02 per m; 0: no drag (the default).
     drag: float = 0.0                       # 1/m
     drag_tail: float = 0.5                  # m: the original's 50 px

@@ -11,7 +11,7 @@ import functools
 import json
 
 from shaper import policy as policy_lib
-from shaper import rules
+from shaper import rules, scoring
 from shaper import scene as scene_lib
 from shaper import sim
 from shaper.evolve import curriculum as curriculum_lib
@@ -88,9 +88,9 @@ class RunConfig:
         for stage, cls in STAGES.items():
             if not isinstance(getattr(self, stage), cls):
                 raise UsageError(f"{stage}={getattr(self, stage)!r}: must be a {cls.__module__}.{cls.__name__}")
-        if self.curriculum.single_table not in rules.TABLES:
+        if self.curriculum.single_table not in scoring.TABLES:
             raise UsageError(f"--single-table={self.curriculum.single_table!r}: choose one of "
-                             f"{tuple(rules.TABLES)}")
+                             f"{tuple(scoring.TABLES)}")
         if self.policy.base == "interceptor" and not policy_lib.interceptor_can_read(self.rules):
             raise UsageError(f"--base-policy={self.policy.base!r}: the interceptor reads the "
                              "predicted crossing: add --observation intercept (or sincos_intercept)")

@@ -20,7 +20,7 @@ import numpy as np
 
 from shaper import policy as policy_lib
 from shaper import pytree
-from shaper import rules
+from shaper import scoring
 from shaper import scene as scene_lib
 from shaper import sim
 from shaper.evolve import curriculum as curriculum_lib
@@ -62,7 +62,7 @@ class Trainer:
                                                      n_genes)
         self.curriculum_config = config.curriculum
         self.table_names = curriculum_lib.tables(self.curriculum_config)
-        self.tables = jnp.stack([jnp.asarray(rules.table_weights(t)) for t in self.table_names])
+        self.tables = jnp.stack([jnp.asarray(scoring.table_weights(t)) for t in self.table_names])
         self.key = jax.random.key(config.seed)
 
     def init(self) -> TrainState:
@@ -81,9 +81,9 @@ class Trainer:
     def _finish(self, state: TrainState, population, counts):
         """Score the episodes under the milestone's table, tell the strategy, update the
         curriculum. counts: (P, E, n_events)."""
-        score = rules.score(counts, self.tables[state.curriculum.milestone])
+        score = scoring.score(counts, self.tables[state.curriculum.milestone])
         fitness = score.mean(axis=1)
-        finite = jnp.isfinite(fitness) & (fitness > rules.NAN_SCORE / 2)
+        finite = jnp.isfinite(fitness) & (fitness > scoring.NAN_SCORE / 2)
         mean = jnp.sum(jnp.where(finite, fitness, 0.0)) / jnp.maximum(finite.sum(), 1)
         strategy_state = self.strategy.tell(population, jnp.where(finite, fitness, -jnp.inf),
                                             state.strategy)

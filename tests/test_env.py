@@ -13,7 +13,7 @@ import pytest
 
 from shaper import env as env_lib
 from shaper import policy as policy_lib
-from shaper import rules
+from shaper import rules, scoring
 
 STEPS = 600   # 5 s a episode
 EPISODES = 4  # both cannon sides, several flights, arm contacts
@@ -77,8 +77,8 @@ def test_fixed_actions_same_events_as_backend(flown):
 def test_reward_is_the_episode_score_step_by_step(flown):
     # The rewards of an episode sum to its score under the environment's table ('defend').
     np.testing.assert_allclose(np.sum(flown["reward"], axis=1),
-                               np.asarray(flown["result"].score(env_lib.rules.table_weights("defend"))[:, 0]))
-    weights = rules.table_weights("defend")
+                               np.asarray(flown["result"].score(scoring.table_weights("defend"))[:, 0]))
+    weights = scoring.table_weights("defend")
     np.testing.assert_allclose(np.asarray(flown["reward"]), flown["events"] @ weights)
 
 

@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from shaper import evaluate, rules, scene
+from shaper import evaluate, launch, rules, scene, scoring
 from shaper import policy as policy_lib
 from shaper import settings
 from shaper.settings import RunConfig
@@ -87,7 +87,7 @@ def test_script_report_and_json(checkpoint, tmp_path, capsys):
             lo, hi = p["intervals"][e]
             assert 0 <= lo <= share <= hi <= 1
         assert p["arm_contacts_per_flight"] >= 0
-        assert set(p["mean_score"]) == set(rules.TABLES)
+        assert set(p["mean_score"]) == set(scoring.TABLES)
         o = p["outcomes"]
         expected = (10 * p["arm_contacts_per_flight"] - 250 * o["target_wall"] + 50 * o["safe_wall"]
                     + 300 * o["goal_box"] + 250 * o["cannon"])
@@ -130,7 +130,7 @@ def test_same_seed_same_numbers_and_same_flights_for_everyone(monkeypatch):
     assert not np.allclose(other.aim[:, 0], first.aim[:, 0])
     # Each flight's launch is checked against the trace: the check would catch a pool read
     # one flight off.
-    real = rules.flight_launch
+    real = launch.flight_launch
     monkeypatch.setattr(rules, "flight_launch", lambda c, pool, f: real(c, pool, f + 1))
     with pytest.raises(RuntimeError, match="rules' pool"):
         evaluate.evaluate(evaluate.EvalConfig(**SMALL), genome)

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 
 from shaper import policy as policy_lib
-from shaper import rules, scene
+from shaper import rules, scene, scoring
 from shaper.sim import cpu
 from shaper.sim import mjx as sim_mjx
 
 from helpers import aimed, lowerings, outcomes
 
 ARROW = scene.load(shapes=("arrow",))
-CONTACT = rules.table_weights("contact")
+CONTACT = scoring.table_weights("contact")
 STEPS = 240
 
 
@@ -75,7 +75,7 @@ def test_contact_free_events_identical(mixed):
 def test_nan_isolated_on_both(mixed):
     (rc, _), (rm, _) = mixed
     for r in (rc, rm):
-        assert np.all(np.asarray(r.score(CONTACT)[2]) == rules.NAN_SCORE)
+        assert np.all(np.asarray(r.score(CONTACT)[2]) == scoring.NAN_SCORE)
         assert np.all(np.asarray(r.count("nan")[2]) == 1)
         assert np.all(np.asarray(r.count("nan")[:2]) == 0)
         assert np.all(np.isfinite(np.asarray(r.score(CONTACT)[:2])))

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from shaper import policy as policy_lib
-from shaper import rules, scene, settings
+from shaper import rules, scene, scoring, settings
 from shaper.sim import cpu, native
 
 from helpers import aimed, lowerings, outcomes
 
-CONTACT = rules.table_weights("contact")
+CONTACT = scoring.table_weights("contact")
 SCENE = scene.load()
 
 # Skipped only where the native loop cannot be had on purpose: no compiler, or SHAPER_NATIVE=0.
@@ -116,7 +116,7 @@ def test_native_physics_blow_ups_read_as_the_batch_loops(tmp_path, monkeypatch):
     assert_same(runs["batch"], runs["native"])
     result, trace = runs["native"]
     assert np.all(np.asarray(result.count("nan")) == 1)
-    assert np.all(np.asarray(result.score(CONTACT)) == rules.NAN_SCORE)
+    assert np.all(np.asarray(result.score(CONTACT)) == scoring.NAN_SCORE)
     assert np.isnan(trace["qpos"]).all()          # from the first control step on
 
 

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shaper import evaluate, policy as policy_lib, rules, scene, settings
+from shaper import evaluate, launch as launch_lib, observation as observation_lib
+from shaper import policy as policy_lib, rules, scene, settings
 
 SCENE = scene.load()
 CONSTS = rules.make_consts(SCENE)
@@ -24,9 +25,9 @@ def view(pos=(0.0, 0.0), vel=(0.0, 0.0), joints=(0.0, 0.0, 0.0)):
 
 
 def observed(config, v, flight_steps=0):
-    ep, _, _, _ = rules.reset_episode(config, CONSTS, jax.random.key(0))
+    ep, _, _, _ = launch_lib.reset_episode(config, CONSTS, jax.random.key(0))
     ep = ep.replace(flight_steps=jnp.int32(flight_steps))
-    obs = np.asarray(rules.observe(config, CONSTS, ep, v))
+    obs = np.asarray(observation_lib.observe(config, CONSTS, ep, v))
     return dict(zip(rules.observation_names(config), obs))
 
 
@@ -35,8 +36,8 @@ def observed(config, v, flight_steps=0):
 def test_every_input_has_a_name(observation, scaling):
     config = rules.RulesConfig(observation=observation, obs_scaling=scaling)
     names = rules.observation_names(config)
-    ep, _, _, _ = rules.reset_episode(config, CONSTS, jax.random.key(0))
-    obs = rules.observe(config, CONSTS, ep, view(pos=(-3.0, 1.0), vel=(6.0, 2.0)))
+    ep, _, _, _ = launch_lib.reset_episode(config, CONSTS, jax.random.key(0))
+    obs = observation_lib.observe(config, CONSTS, ep, view(pos=(-3.0, 1.0), vel=(6.0, 2.0)))
     assert obs.shape == (len(names),) and len(set(names)) == len(names)
     if observation == "sincos":   # each of the polygon's and links' 4 angles as 2 inputs
         assert len(names) == 32 and "link2_angle_cos" in names and "link2_angle" not in names
@@ -51,11 +52,11 @@ def test_every_input_has_a_name(observation, scaling):
 
 def test_crossing_predicts_the_parabola():
     # From 2 m left of the base at 4 m/s: it crosses the base's vertical after 0.5 s.
-    approaching, t, z = rules.crossing(CONSTS, view(pos=(-2.0, 1.0), vel=(4.0, 1.0)), jnp.zeros(2))
+    approaching, t, z = observation_lib.crossing(CONSTS, view(pos=(-2.0, 1.0), vel=(4.0, 1.0)), jnp.zeros(2))
     assert bool(approaching)
     np.testing.assert_allclose([float(t), float(z)], [0.5, 1.0 + 0.5 - 0.5 * G * 0.25], rtol=1e-6)
     # Moving away: not approaching, the height now.
-    approaching, t, z = rules.crossing(CONSTS, view(pos=(-2.0, 1.0), vel=(-4.0, 1.0)), jnp.zeros(2))
+    approaching, t, z = observation_lib.crossing(CONSTS, view(pos=(-2.0, 1.0), vel=(-4.0, 1.0)), jnp.zeros(2))
     assert not bool(approaching) and float(t) == 0.0 and float(z) == 1.0
 
 
@@ -101,7 +102,7 @@ def test_link_angles_read_back_from_the_inputs(scaling):
     # Wound past 2 pi, where the "program" angle inputs clip: the end points still tell.
     for joints in ((0.4, -1.1, 0.3), (2.5 * math.pi, 0.2, -0.1)):
         obs = observed(config, view(joints=joints))
-        got = np.asarray(rules.input_link_angles(config, obs.__getitem__))
+        got = np.asarray(observation_lib.input_link_angles(config, obs.__getitem__))
         want = np.angle(np.exp(1j * np.cumsum(joints)))
         np.testing.assert_allclose(np.angle(np.exp(1j * (got - want))), 0.0, atol=1e-4)
 
@@ -191,8 +192,8 @@ def test_sincos_angles_do_not_jump_as_a_link_winds(scaling):
 
     def inputs(observation, names):
         config = rules.RulesConfig(observation=observation, obs_scaling=scaling)
-        ep, _, _, _ = rules.reset_episode(config, CONSTS, jax.random.key(0))
-        obs = np.asarray(jax.jit(jax.vmap(lambda v: rules.observe(config, CONSTS, ep, v)))(views))
+        ep, _, _, _ = launch_lib.reset_episode(config, CONSTS, jax.random.key(0))
+        obs = np.asarray(jax.jit(jax.vmap(lambda v: observation_lib.observe(config, CONSTS, ep, v)))(views))
         order = rules.observation_names(config)
         return obs[:, [order.index(n) for n in names]]
 
@@ -228,7 +229,7 @@ def _mirrored(ep, v):
 
 @pytest.mark.parametrize("scaling", ("program", "metric"))
 def test_the_cannon_frame_sees_a_mirrored_episode_as_it_is(scaling):
-    ep, _, _, _ = rules.reset_episode(rules.RulesConfig(), CONSTS, jax.random.key(3))
+    ep, _, _, _ = launch_lib.reset_episode(rules.RulesConfig(), CONSTS, jax.random.key(3))
     ep = ep.replace(fires_right=jnp.bool_(True))
     v = view(pos=(-3.0, 1.0), vel=(6.0, 2.0), joints=(0.4, -1.1, 2.5)).replace(
         polygon_angle=jnp.float32(0.7), polygon_angvel=jnp.float32(-3.0),
@@ -237,16 +238,16 @@ def test_the_cannon_frame_sees_a_mirrored_episode_as_it_is(scaling):
     for observation in ("sincos_goal", "sincos_intercept", "intercept", "paper"):
         cannon = rules.RulesConfig(observation=observation, obs_scaling=scaling, frame="cannon")
         world = dataclasses.replace(cannon, frame="world")
-        np.testing.assert_allclose(rules.observe(cannon, CONSTS, ep2, v2),
-                                   rules.observe(cannon, CONSTS, ep, v), atol=2e-6)
+        np.testing.assert_allclose(observation_lib.observe(cannon, CONSTS, ep2, v2),
+                                   observation_lib.observe(cannon, CONSTS, ep, v), atol=2e-6)
         # The world frame sees the two apart, and the cannon frame is the world's when the
         # cannon fires right.
-        assert not np.allclose(rules.observe(world, CONSTS, ep2, v2), rules.observe(world, CONSTS, ep, v))
-        np.testing.assert_array_equal(rules.observe(cannon, CONSTS, ep, v), rules.observe(world, CONSTS, ep, v))
+        assert not np.allclose(observation_lib.observe(world, CONSTS, ep2, v2), observation_lib.observe(world, CONSTS, ep, v))
+        np.testing.assert_array_equal(observation_lib.observe(cannon, CONSTS, ep, v), observation_lib.observe(world, CONSTS, ep, v))
     ctrl = jnp.array([1.0, -2.0, 3.0])
-    np.testing.assert_array_equal(rules.world_command(cannon, ep2, ctrl), -ctrl)
-    np.testing.assert_array_equal(rules.world_command(cannon, ep, ctrl), ctrl)
-    np.testing.assert_array_equal(rules.world_command(world, ep2, ctrl), ctrl)
+    np.testing.assert_array_equal(observation_lib.world_command(cannon, ep2, ctrl), -ctrl)
+    np.testing.assert_array_equal(observation_lib.world_command(cannon, ep, ctrl), ctrl)
+    np.testing.assert_array_equal(observation_lib.world_command(world, ep2, ctrl), ctrl)
 
 
 def test_the_interceptor_commands_alike_in_either_frame():
@@ -254,13 +255,13 @@ def test_the_interceptor_commands_alike_in_either_frame():
     # command mirrored back, it gives the world frame's command.
     world = rules.RulesConfig(observation="sincos_intercept")
     cannon = dataclasses.replace(world, frame="cannon")
-    ep, _, _, _ = rules.reset_episode(world, CONSTS, jax.random.key(1))
+    ep, _, _, _ = launch_lib.reset_episode(world, CONSTS, jax.random.key(1))
     ep = ep.replace(fires_right=jnp.bool_(False))
     rng = np.random.default_rng(0)
     for _ in range(20):
         v = view(pos=(rng.uniform(1, 5), rng.uniform(-2, 2)), vel=(rng.uniform(-9, -5), rng.uniform(-2, 4)),
                  joints=tuple(rng.uniform(-3, 3, 3)))
-        commands = [rules.world_command(c, ep, policy_lib.Interceptor(c)(None, rules.observe(c, CONSTS, ep, v)))
+        commands = [observation_lib.world_command(c, ep, policy_lib.Interceptor(c)(None, observation_lib.observe(c, CONSTS, ep, v)))
                     for c in (world, cannon)]
         np.testing.assert_allclose(*commands, atol=1e-3)
 

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shaper import evaluate, policy as policy_lib, rules, scene, settings, stats, sweeps
+from shaper import evaluate, events as events_lib, launch, policy as policy_lib, rules, scene
+from shaper import scoring, settings, stats, sweeps
 from shaper.evolve import ga
 from shaper.sim import cpu, episode
 
@@ -20,7 +21,7 @@ RULES = ORIGINAL.rules
 PHYSICS = ORIGINAL.physics
 SCENE = scene.load(PHYSICS)              # the original's arrow alone, with its drag
 CONSTS = rules.make_consts(SCENE)
-ALL = rules.table_weights("all")         # the original program's scores, all at once
+ALL = scoring.table_weights("all")         # the original program's scores, all at once
 _E = {e: i for i, e in enumerate(rules.EVENTS)}
 
 
@@ -46,15 +47,15 @@ def one_step(config, objects, dv, before=jnp.array([3.0, 0.0]), pos=(6.9, 0.0), 
     """advance() of one control step in which the polygon touched `objects` and its velocity
     changed by `dv` (2,) beyond gravity. Returns (episode before, after, reset, events)."""
     if episode_ is None:
-        episode_, pool, _, _ = rules.reset_episode(config, CONSTS, jax.random.key(0))
+        episode_, pool, _, _ = launch.reset_episode(config, CONSTS, jax.random.key(0))
         episode_ = episode_.replace(prev_vel=before)
-    _, pool, _, _ = rules.reset_episode(config, CONSTS, jax.random.key(0))
+    _, pool, _, _ = launch.reset_episode(config, CONSTS, jax.random.key(0))
     gravity = jnp.array([0.0, -float(CONSTS.gravity) * float(CONSTS.control_dt)])
     view = rules.View(polygon_pos=jnp.array(pos), polygon_angle=jnp.float32(0.0),
                       polygon_vel=episode_.prev_vel + gravity + jnp.asarray(dv, jnp.float32),
                       polygon_angvel=jnp.float32(0.0), joint_angle=jnp.zeros(3),
                       joint_vel=jnp.zeros(3), touching=touching(*objects), finite=jnp.bool_(True))
-    after, reset, events = rules.advance(config, CONSTS, episode_, view, pool)
+    after, reset, events = events_lib.advance(config, CONSTS, episode_, view, pool)
     return episode_, after, reset, dict(zip(rules.EVENTS, np.asarray(events).tolist()))
 
 
@@ -66,7 +67,7 @@ def test_the_hit_threshold_is_the_originals_impulse_of_300():
         dv = [-rules.impulse_dv(impulse), 0.0]          # the target (right) wall stops it
         before, after, reset, events = one_step(RULES, ["right_wall"], dv)
         assert events["target_wall"] == int(hit), impulse
-        assert float(rules.points(after.counts - before.counts, ALL)) == (-250.0 if hit else 0.0)
+        assert float(scoring.points(after.counts - before.counts, ALL)) == (-250.0 if hit else 0.0)
         assert bool(reset.relaunch) == hit and int(after.flight) == int(hit)
 
 
@@ -76,7 +77,7 @@ def test_a_safe_wall_hit_scores_at_every_step_and_the_flight_goes_on():
     for step in range(3):     # three steps pressed into the safe (left) wall: +50 each
         before, ep, reset, events = one_step(RULES, ["left_wall"], dv, before=jnp.array([-3.0, 0.0]),
                                              pos=(-6.9, 0.0), episode_=ep)
-        assert events["safe_wall"] == 1 and float(rules.points(ep.counts - before.counts, ALL)) == 50.0
+        assert events["safe_wall"] == 1 and float(scoring.points(ep.counts - before.counts, ALL)) == 50.0
         assert not bool(reset.relaunch) and int(ep.flight) == 0
     # Under the default rules the first hit ends the flight.
     _, after, reset, events = one_step(rules.RulesConfig(cannon_side="left"), ["left_wall"], dv,
@@ -88,10 +89,10 @@ def test_cannon_arm_and_goal_side_hits():
     dv = [0.0, rules.impulse_dv(301.0)]
     _, after, reset, events = one_step(RULES, ["cannon", "link2"], dv)
     assert events["cannon"] == 1 and events["arm_contact"] == 1 and not bool(reset.relaunch)
-    assert float(rules.points(after.counts, ALL)) == 250.0 + 10.0
+    assert float(scoring.points(after.counts, ALL)) == 250.0 + 10.0
     for side in ("goal_top", "goal_bottom", "goal_back"):   # from outside the region as well
         _, after, reset, events = one_step(RULES, [side], dv, pos=(0.0, 0.0))
-        assert events["goal_box"] == 1 and bool(reset.relaunch) and float(rules.points(after.counts, ALL)) == 300.0
+        assert events["goal_box"] == 1 and bool(reset.relaunch) and float(scoring.points(after.counts, ALL)) == 300.0
     # A weak touch of a side scores nothing, and the region counts only under the default rules.
     _, _, _, events = one_step(RULES, ["goal_back"], [0.0, rules.impulse_dv(299.0)])
     assert events["goal_box"] == 0
@@ -105,7 +106,7 @@ def test_cannon_arm_and_goal_side_hits():
 def test_no_flight_timeout():
     assert RULES.timeout_steps is None and "timeout" not in RULES.flight_ends
     assert RULES.flight_ends == ("target_wall", "neutral_wall", "goal_box")
-    ep, _, _, _ = rules.reset_episode(RULES, CONSTS, jax.random.key(0))
+    ep, _, _, _ = launch.reset_episode(RULES, CONSTS, jax.random.key(0))
     ep = ep.replace(flight_steps=jnp.int32(100_000))
     _, after, reset, events = one_step(RULES, [], [0.0, 0.0], episode_=ep)
     assert events["timeout"] == 0 and not bool(reset.relaunch)
@@ -140,7 +141,7 @@ def test_a_cannon_hit_goes_on_too():
 
 def test_the_fixed_cannon_and_whole_degree_launches():
     keys = jax.random.split(jax.random.key(3), 16)
-    ep, pool, _, placement = jax.vmap(lambda k: rules.reset_episode(RULES, CONSTS, k))(keys)
+    ep, pool, _, placement = jax.vmap(lambda k: launch.reset_episode(RULES, CONSTS, k))(keys)
     # Pixel (300, 325) of the original's window, firing right, in every episode.
     assert rules.original_pixel(300, 325) == (-4.5, 1.0)
     np.testing.assert_allclose(np.asarray(ep.cannon_pos), np.tile([-4.5, 1.0], (16, 1)), atol=1e-6)
@@ -153,12 +154,12 @@ def test_the_fixed_cannon_and_whole_degree_launches():
     assert speed.min() >= 7500 / 1200 and speed.max() <= 12500 / 1200
     # No aiming filter: many raw launches would miss the target wall in free flight.
     radius = CONSTS.shape_radius[pool.shape]
-    hits = jax.vmap(jax.vmap(lambda fr, gc, s, v, r: rules.free_flight_hits_target(
+    hits = jax.vmap(jax.vmap(lambda fr, gc, s, v, r: launch.free_flight_hits_target(
         CONSTS, fr, gc, s, v, r), in_axes=(None, None, 0, 0, 0)))(
         ep.fires_right, ep.goal_centre, pool.position, pool.velocity, radius)
     assert 0.1 < float(np.mean(hits)) < 0.7
     # The default rules draw over the reals and keep only launches that reach the target.
-    _, default_pool, _, _ = rules.reset_episode(rules.RulesConfig(), CONSTS, keys[0])
+    _, default_pool, _, _ = launch.reset_episode(rules.RulesConfig(), CONSTS, keys[0])
     default_degrees = np.rad2deg(np.asarray(default_pool.angle, np.float64))
     assert np.abs(default_degrees - np.round(default_degrees)).max() > 0.1
 
@@ -170,7 +171,7 @@ def kick(angle, vel, spin=0.0):
                       polygon_vel=jnp.asarray(vel, jnp.float32), polygon_angvel=jnp.float32(spin),
                       joint_angle=jnp.zeros(3), joint_vel=jnp.zeros(3),
                       touching=touching(), finite=jnp.bool_(True))
-    return np.asarray(rules.drag_kick(CONSTS, view))
+    return np.asarray(events_lib.drag_kick(CONSTS, view))
 
 
 def test_drag_is_the_originals_formula():

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from shaper import plots, rules
+from shaper import plots, rules, scoring
 from shaper.settings import RunConfig
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
@@ -78,7 +78,7 @@ def test_table_metric_recomputes_scores_from_counts(tmp_path):
     g, v = plots.metric_curve(run, "all")
     with open(run / "metrics.csv") as f:
         row = next(csv.DictReader(f))
-    points = sum(float(row[f"n_{e}"]) * rules.TABLES["all"].get(e, 0.0) for e in rules.EVENTS)
+    points = sum(float(row[f"n_{e}"]) * scoring.TABLES["all"].get(e, 0.0) for e in rules.EVENTS)
     assert g[0] == 1 and v[0] == pytest.approx(points / 8)
     # Runs of different lengths compare over the generations they share.
     short = fake_run(tmp_path / "short", 4, generations=20)
@@ -108,7 +108,7 @@ def test_metrics_without_a_newer_event_count_none_of_it(tmp_path):
         w.writeheader()
         w.writerows(rows)
     g, v = plots.metric_curve(run, "goal")
-    points = sum(float(rows[0][f"n_{e}"] or 0) * rules.TABLES["goal"].get(e, 0.0) for e in rules.EVENTS)
+    points = sum(float(rows[0][f"n_{e}"] or 0) * scoring.TABLES["goal"].get(e, 0.0) for e in rules.EVENTS)
     assert v[0] == pytest.approx(points / 8)
 
 

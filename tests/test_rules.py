@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from shaper import policy as policy_lib
-from shaper import rules, scene
+from shaper import events as events_lib, launch, observation as observation_lib, rules, scene
+from shaper import scoring
 from shaper.sim import cpu
 
 from helpers import FASTEST, Held, Spin, aimed, outcomes, polygon_xz
@@ -18,7 +19,7 @@ from helpers import FASTEST, Held, Spin, aimed, outcomes, polygon_xz
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
 import physics_check  # noqa: E402
 
-CONTACT = rules.table_weights("contact")
+CONTACT = scoring.table_weights("contact")
 # The largest ratio (with 1 m/s of slack) over the energy test's 200-odd contacts was 1.6, one contact; the
 # others were under 0.8 (before the per-joint servo gains: 16).
 BOUND_RATIO = 2.0
@@ -121,7 +122,7 @@ def _side_of_links(scn, qpos):
     along the link, (..., 3) each."""
     consts = rules.make_consts(scn)
     angle = qpos[..., scn.ids.arm_qpos]
-    _, _, starts, ends = jax.vmap(lambda a: rules.link_geometry(consts, a, a))(
+    _, _, starts, ends = jax.vmap(lambda a: observation_lib.link_geometry(consts, a, a))(
         jnp.asarray(angle.reshape(-1, 3)))
     starts, ends = np.asarray(starts), np.asarray(ends)
     p = polygon_xz(scn, qpos).reshape(-1, 1, 2)
@@ -201,7 +202,7 @@ def test_nan_in_one_simulation_stays_there():
     pol = policy_lib.make_policy(pc)
     clean, _ = run(rules.RulesConfig(), pol, params, episodes=2, steps=200, seed=3)
     dirty, _ = run(rules.RulesConfig(), pol, poisoned, episodes=2, steps=200, seed=3)
-    assert np.all(np.asarray(dirty.score(CONTACT)[1]) == rules.NAN_SCORE)
+    assert np.all(np.asarray(dirty.score(CONTACT)[1]) == scoring.NAN_SCORE)
     assert np.all(np.asarray(dirty.count("nan")[1]) == 1)
     for agent in (0, 2):
         np.testing.assert_array_equal(np.asarray(dirty.counts[agent]), np.asarray(clean.counts[agent]))
@@ -213,19 +214,19 @@ def test_observation_shape_and_scaling():
     consts = rules.make_consts(scn)
     for scaling in ("program", "metric"):
         config = rules.RulesConfig(obs_scaling=scaling, observation="paper")  # by index
-        ep, _, reset, _ = rules.reset_episode(config, consts, jax.random.key(0))
+        ep, _, reset, _ = launch.reset_episode(config, consts, jax.random.key(0))
         view = rules.View(polygon_pos=jnp.zeros(2), polygon_angle=jnp.float32(0.0),
                           polygon_vel=jnp.array([25.0, 0.0]), polygon_angvel=jnp.float32(0.0),
                           joint_angle=jnp.zeros(3), joint_vel=jnp.zeros(3),
                           touching=jnp.zeros(len(scene.OBJECTS), bool), finite=jnp.bool_(True))
-        obs = np.asarray(rules.observe(config, consts, ep, view))
+        obs = np.asarray(observation_lib.observe(config, consts, ep, view))
         assert obs.shape == (28,)
         if scaling == "program":
             # The arena's centre is pixel (750, 425) of a 1500 x 850 window; 25 m/s = 2500 px/s.
             np.testing.assert_allclose(obs[:2], [0.05, 0.05], atol=1e-6)
             np.testing.assert_allclose(obs[4], 0.1, atol=1e-6)
             # Inputs beyond the window's range clip: twice the speed reads the same.
-            fast = np.asarray(rules.observe(config, consts, ep, view.replace(
+            fast = np.asarray(observation_lib.observe(config, consts, ep, view.replace(
                 polygon_vel=jnp.array([50.0, 0.0]))))
             np.testing.assert_allclose(fast[4], 0.1, atol=1e-6)
             # The hanging arm's first link ends 1.75 m below the base.
@@ -245,7 +246,7 @@ def test_aimed_launches_reach_the_target_wall():
     scn = scene.load()
     consts = rules.make_consts(scn)
     config = rules.RulesConfig()
-    ep, pool, _, _ = jax.vmap(lambda k: rules.reset_episode(config, consts, k))(
+    ep, pool, _, _ = jax.vmap(lambda k: launch.reset_episode(config, consts, k))(
         jax.random.split(jax.random.key(0), 64))
     g, geo = float(consts.gravity), scn.geometry
     radius = np.asarray(consts.shape_radius)[np.asarray(pool.shape)]              # (64, L)
@@ -271,7 +272,7 @@ def test_bad_rules_config_named():
     with pytest.raises(ValueError, match="middle"):
         rules.RulesConfig(cannon_side="middle")
     with pytest.raises(ValueError, match="no_such_table"):
-        rules.table_weights("no_such_table")
+        scoring.table_weights("no_such_table")
 
 
 def test_arm_contacts_make_no_energy_and_nothing_leaves_the_arena():
@@ -343,20 +344,20 @@ def test_score_is_the_counts_points_or_the_nan_score():
     counts[..., rules.EVENTS.index("target_wall")] = 1
     counts[1, 2, rules.EVENTS.index("nan")] = 1      # this episode blew up after scoring
     for xs in (counts, jnp.asarray(counts)):
-        score = np.asarray(rules.score(xs, CONTACT))
+        score = np.asarray(scoring.score(xs, CONTACT))
         assert score.dtype == (np.float64 if isinstance(xs, np.ndarray) else np.float32)
         expected = np.full((2, 3), 10.0 * 4 - 250.0)
-        expected[1, 2] = rules.NAN_SCORE
+        expected[1, 2] = scoring.NAN_SCORE
         np.testing.assert_array_equal(score, expected)
         # Points have no NaN rule: pooled counts of many episodes.
-        assert float(rules.points(xs.sum(axis=(0, 1)), CONTACT)) == 6 * (10.0 * 4 - 250.0)
+        assert float(scoring.points(xs.sum(axis=(0, 1)), CONTACT)) == 6 * (10.0 * 4 - 250.0)
 
 
 def test_goal_approach_counts_each_level_once_a_flight_after_the_arm_touched():
     config = aimed(30.0, 9.5, 0.0)                      # a left cannon: the box on the right
     consts = rules.make_consts(ARROW)
-    episode, pool, _, _ = rules.reset_episode(config, consts, jax.random.key(0))
-    mouth = np.asarray(rules.goal_mouth(consts, episode))
+    episode, pool, _, _ = launch.reset_episode(config, consts, jax.random.key(0))
+    mouth = np.asarray(launch.goal_mouth(consts, episode))
     np.testing.assert_allclose(mouth, [4.5 - 0.95, 2.5])
     touch_arm = np.zeros(len(scene.OBJECTS), bool)
     touch_arm[scene.OBJECTS.index("link3")] = True
@@ -371,7 +372,7 @@ def test_goal_approach_counts_each_level_once_a_flight_after_the_arm_touched():
                        polygon_vel=free if vel is None else jnp.asarray(vel, jnp.float32),
                        joint_angle=jnp.zeros(3), joint_vel=jnp.zeros(3),
                        touching=jnp.asarray(touching), finite=jnp.bool_(True))
-        episode, _, events = rules.advance(config, consts, episode, v, pool)
+        episode, _, events = events_lib.advance(config, consts, episode, v, pool)
         return episode, int(events[rules.EVENTS.index("goal_approach")])
 
     episode, n = step(episode, 0.7)
@@ -391,8 +392,8 @@ def test_goal_approach_counts_each_level_once_a_flight_after_the_arm_touched():
     assert n == 0
     # The 'goal' table pays for each level; 'goal_plain' does not.
     counts = episode.counts
-    assert float(rules.points(counts, rules.table_weights("goal"))) - float(
-        rules.points(counts, rules.table_weights("goal_plain"))) == 3 * 50.0
+    assert float(scoring.points(counts, scoring.table_weights("goal"))) - float(
+        scoring.points(counts, scoring.table_weights("goal_plain"))) == 3 * 50.0
 
 
 def test_goal_approach_distances_are_checked():

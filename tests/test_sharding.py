@@ -10,7 +10,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 SCRIPT = r"""
 import json, jax, jax.numpy as jnp, numpy as np
-from shaper import policy as policy_lib, rules, scene
+from shaper import policy as policy_lib, rules, scene, scoring
 from shaper.sim import mjx as sim_mjx
 assert len(jax.devices()) == 4, jax.devices()
 scn = scene.load(shapes=("arrow",))
@@ -21,7 +21,7 @@ out = {}
 for n in (4, 1):
     backend = sim_mjx.MjxBackend(scn, rules.RulesConfig(), mesh=sim_mjx.population_mesh(jax.devices()[:n]))
     result = backend.run(policy_lib.make_policy(pc), genomes, keys, 60)
-    out[n] = {"score": np.asarray(result.score(rules.table_weights("contact"))).tolist(),
+    out[n] = {"score": np.asarray(result.score(scoring.table_weights("contact"))).tolist(),
               "counts": np.asarray(result.counts).tolist(),
               "devices": len(result.counts.sharding.device_set)}
 print(json.dumps(out))

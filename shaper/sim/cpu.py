@@ -33,7 +33,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from mujoco import batch as mj_batch
 
-from shaper import rules
+from shaper import launch as launch_lib, rules
 from shaper import scene as scene_lib
 from shaper.sim import episode as episode_lib
 from shaper.sim import native
@@ -103,7 +103,7 @@ class CpuBackend:
         # Seconds the last run spent in each part of its control steps: what scripts/bench.py
         # reports as where the time goes (see `_run_native` and `_run_batch`).
         self.timings = {}
-        episode, pool, _, _ = rules.reset_episode(config, self.consts, jax.random.key(0))
+        episode, pool, _, _ = launch_lib.reset_episode(config, self.consts, jax.random.key(0))
         _, self._unravel_episode = ravel_pytree(episode)
         _, self._unravel_launch = ravel_pytree(jax.tree.map(lambda x: x[0], pool))
         self._shape_rows = scene.shape_rows
@@ -165,7 +165,7 @@ class CpuBackend:
     def _start(self, policy, n_agents, shared, params, keys, qpos, qvel, sensordata):
         """Episode starts and every agent's first command. `shared`: keys (E,) are met by every
         agent; otherwise keys are (P, E), each agent's own."""
-        reset = lambda k: rules.reset_episode(self.config, self.consts, k)
+        reset = lambda k: launch_lib.reset_episode(self.config, self.consts, k)
         if shared:
             episode, pool, reset, placement = jax.vmap(reset)(keys)
             tile = lambda x: jnp.broadcast_to(x[None], (n_agents,) + x.shape)

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 
 from shaper import pytree
-from shaper import rules
+from shaper import events as events_lib, observation, rules, scoring
 
 # A policy (shaper.policy.Policy) is static: `prepare(params)` once per agent and call (the
 # backends vmap it), `apply(prepared, obs)` -> joint-rate commands (3,) in the control range.
@@ -22,8 +22,8 @@ class Result:
         return self.counts[..., rules.EVENTS.index(event)]
 
     def score(self, table):
-        """(P, E) scores under `table` (len(rules.EVENTS),): rules.score of the counts."""
-        return rules.score(self.counts, table)
+        """(P, E) scores under `table` (len(rules.EVENTS),): scoring.score of the counts."""
+        return scoring.score(self.counts, table)
 
 
 def check_keys(keys, n_agents: int):
@@ -40,23 +40,23 @@ def after_physics(config: rules.RulesConfig, consts: rules.Consts, episode: rule
 
     Returns (episode, reset, events (len(rules.EVENTS),), obs)."""
     view = rules.make_view(consts, qpos, qvel, sensordata)
-    episode, reset, events = rules.advance(config, consts, episode, view, pool)
-    obs = rules.observe(config, consts, episode, rules.with_reset(view, reset, consts))
+    episode, reset, events = events_lib.advance(config, consts, episode, view, pool)
+    obs = observation.observe(config, consts, episode, rules.with_reset(view, reset, consts))
     return episode, reset, events, obs
 
 
 def first_observation(config, consts, episode, qpos, qvel, sensordata, reset):
     """What the policy sees at an episode's start (after the start's `reset` is applied)."""
     view = rules.with_reset(rules.make_view(consts, qpos, qvel, sensordata), reset, consts)
-    return rules.observe(config, consts, episode, view)
+    return observation.observe(config, consts, episode, view)
 
 
 def checked_command(config: rules.RulesConfig, episode: rules.Episode, action):
     """The command (3,) the physics gets from the policy's `action` (joint rates in its frame,
-    rules.world_command): zero for a blown-up simulation. A non-finite command is a blow-up
+    observation.world_command): zero for a blown-up simulation. A non-finite command is a blow-up
     too (C MuJoCo would zero it, MJX would spread it: deciding here keeps both backends to one
     rule); the next step's view reports it. Returns (ctrl, episode)."""
-    ctrl = rules.world_command(config, episode, action)
+    ctrl = observation.world_command(config, episode, action)
     bad = ~jnp.isfinite(ctrl).all()
     ctrl = jnp.where(episode.alive & ~bad, ctrl, 0.0)
     return ctrl, episode.replace(command_ok=~bad)

@@ -10,7 +10,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import mjx
 
-from shaper import rules
+from shaper import launch, rules
 from shaper import scene as scene_lib
 from shaper.sim import collision
 from shaper.sim import episode as episode_lib
@@ -154,7 +154,7 @@ class MjxBackend:
         sensors). Tracing a forward here was about 40 % of the episodes' trace, the most of a
         warm start's wait (BENCHMARKS.md); `current` computes it for callers that show the
         state (shaper.env)."""
-        episode, pool, reset, placement = rules.reset_episode(self.config, self.consts, key)
+        episode, pool, reset, placement = launch.reset_episode(self.config, self.consts, key)
         data = self._data0
         ids = self.ids
         data = data.replace(
