@@ -31,18 +31,9 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 from shaper.usage import script, settings_checked  # noqa: E402
 
 
-def episode_steps(text: str) -> int:
-    """--episode-steps as argparse reads it (shaper.evaluate.parse_episode_steps)."""
-    from shaper.evaluate import parse_episode_steps
-    try:
-        return parse_episode_steps(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
 def parse_args(argv=None):
-    from shaper.evaluate import BACKENDS, PAPER_EPISODE_STEPS, EvalConfig
-    d = EvalConfig()
+    from shaper import evaluate
+    d = evaluate.EvalConfig()
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--checkpoint", help="run directory, champion.json or a checkpoint .json "
@@ -53,24 +44,16 @@ def parse_args(argv=None):
                         "(they must share its network, scene and rules)")
     p.add_argument("--genome", choices=("best", "mean"), default="best",
                    help="the checkpoint's best agent, or an evolution strategy's distribution mean")
-    p.add_argument("--flights", type=int, default=d.flights,
-                   help="completed flights aimed at per agent: sets the number of episodes")
-    p.add_argument("--episode-steps", type=episode_steps, default=d.episode_steps,
-                   help="control steps per episode: an integer, or 'paper' (the paper's 60 s, "
-                        f"{PAPER_EPISODE_STEPS}) (default: the checkpoint's training episodes)")
-    p.add_argument("--random-genomes", type=int, default=d.random_genomes,
-                   help="random-weight agents averaged into the random baseline")
-    p.add_argument("--seed", type=int, default=d.seed, help="picks the held-out flights")
+    evaluate.add_flags(p, "the checkpoint's")
     p.add_argument("--physics", choices=("own", "today"), default="own",
                    help="own: the checkpoint's physics; today: the step, solver and servo "
                         "settings of today's default physics in place of its own (a champion "
                         "trained before 2026-12-21 on the scene as it is now)")
     p.add_argument("--substeps", type=int, help="physics steps per control step "
                    "(default: the checkpoint's, or today's with --physics today)")
-    p.add_argument("--backend", choices=BACKENDS, default=d.backend)
+    p.add_argument("--backend", choices=evaluate.BACKENDS, default=d.backend)
     p.add_argument("--episodes-per-run", type=int, default=d.episodes_per_run,
                    help="episodes per backend call (bounds the per-step trace's memory)")
-    p.add_argument("--threads", type=int, help="cpu backend threads (default: all cores)")
     p.add_argument("--json", help="also write the report to this file")
     p.add_argument("--markdown", help="also write the report as markdown tables to this file")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -81,7 +64,7 @@ def against(args, config, log):
     """--checkpoint's champion ("champion") and every --against one (named by its path) on the
     same held-out flights, under --checkpoint's physics and episode length."""
     import dataclasses
-    from shaper import report, rundir, settings
+    from shaper import results, rundir, settings
     if args.checkpoint is None:
         raise settings.UsageError("--against needs --checkpoint: the champion it is tested against")
     names = ["champion", *map(str, args.against)]
@@ -90,10 +73,10 @@ def against(args, config, log):
                                   "checkpoint once, none named 'champion'")
     champions = {n: rundir.load_champion(p, args.genome)
                  for n, p in zip(names, [args.checkpoint, *args.against])}
-    report.check_one_batch(champions, today=args.physics == "today")
+    results.check_one_batch(champions, today=args.physics == "today")
     steps = champions["champion"].config.episode_steps
     config = dataclasses.replace(config, episode_steps=config.steps(steps))
-    result = report.evaluate_runs(champions, config, args.substeps, log=log,
+    result = results.evaluate_runs(champions, config, args.substeps, log=log,
                                   today=args.physics == "today")
     return dataclasses.replace(result, checkpoint=str(args.checkpoint))
 
@@ -103,7 +86,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
-    from shaper import evaluate
+    from shaper import evaluate, report
     with settings_checked():
         config = evaluate.EvalConfig(
             flights=args.flights, seed=args.seed, episode_steps=args.episode_steps,
@@ -119,19 +102,19 @@ def main(argv=None) -> int:
             result = evaluate.evaluate_checkpoint(args.checkpoint, config, args.substeps,
                                                   log=log, genome=args.genome,
                                                   today=args.physics == "today")
-    report = result.to_json()
+    out = report.to_json(result)
     if args.against:   # the policies named by their checkpoints (plot.py --curve reads them)
-        report["against"] = [str(path) for path in args.against]
-    report["wall_seconds"] = round(time.perf_counter() - t0, 1)
-    print(evaluate.format_table(report))
+        out["against"] = [str(path) for path in args.against]
+    out["wall_seconds"] = round(time.perf_counter() - t0, 1)
+    print(report.format_table(out))
     print()
-    print(evaluate.format_slices(report))
-    print(evaluate.format_comparisons(report))
-    print(evaluate.format_comparisons(report, "goal_box_comparisons"))
-    for gap in evaluate.missing_coverage(report):
+    print(report.format_slices(out))
+    print(report.format_comparisons(out))
+    print(report.format_comparisons(out, "goal_box_comparisons"))
+    for gap in report.missing_coverage(out):
         print(f"note: {gap}: give more --flights")
-    for name, text in ((args.json, lambda: json.dumps(report, indent=1)),
-                       (args.markdown, lambda: evaluate.markdown(report))):
+    for name, text in ((args.json, lambda: json.dumps(out, indent=1)),
+                       (args.markdown, lambda: report.markdown(out))):
         if name:
             path = pathlib.Path(name)
             path.parent.mkdir(parents=True, exist_ok=True)

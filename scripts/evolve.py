@@ -251,7 +251,7 @@ def main(argv=None) -> int:
               f"champion {o / 'champion.json'}, plot {o / 'scores.png'}")
     print(f"done in {time.perf_counter() - t0:.0f} s", flush=True)
     if args.final_flights:
-        from shaper import evaluate
+        from shaper import evaluate, report
         for o in outs:
             if not (o / "champion.json").exists():
                 continue
@@ -259,7 +259,7 @@ def main(argv=None) -> int:
                                          backend="mjx" if backend == "mjx" else "cpu",
                                          episodes_per_run=1000 if backend == "mjx" else 10)
             t1 = time.perf_counter()
-            stats = evaluate.evaluate_checkpoint(o, config).policy_stats("champion")
+            stats = report.policy_stats(evaluate.evaluate_checkpoint(o, config), "champion")
             if not stats["flights"]:
                 print(f"{o}: champion held out: no flight completed", flush=True)
                 continue

@@ -140,10 +140,10 @@ def main(argv=None) -> int:
         if args.sweep:
             if args.runs or args.compare:
                 raise ValueError("give --sweep alone, without run directories or --compare")
-            from shaper import report
+            from shaper import results
             groups = {}
-            for name, d in report.run_dirs([args.sweep]).items():
-                groups.setdefault(report.group_of(name), []).append(str(d))
+            for name, d in results.run_dirs([args.sweep]).items():
+                groups.setdefault(results.group_of(name), []).append(str(d))
             args.compare = [f"{g}:{','.join(r)}" for g, r in groups.items()]
         if bool(args.runs) == bool(args.compare):
             raise ValueError("give run directories, or --compare groups (not both)")

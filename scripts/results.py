@@ -30,39 +30,19 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 from shaper.usage import script  # noqa: E402
 
 
-def episode_steps(text: str) -> int:
-    """--episode-steps as argparse reads it (shaper.evaluate.parse_episode_steps)."""
-    from shaper.evaluate import parse_episode_steps
-    try:
-        return parse_episode_steps(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
 def parse_args(argv=None):
-    from shaper.evaluate import PAPER_EPISODE_STEPS, EvalConfig
-    from shaper.report import CHAMPION_FILES
-    d = EvalConfig()
+    from shaper import evaluate
+    from shaper.results import CHAMPION_FILES
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("dirs", nargs="+", help="sweep or run directories")
-    p.add_argument("--flights", type=int, default=d.flights,
-                   help="completed held-out flights aimed at per agent: sets the number of episodes")
-    p.add_argument("--episode-steps", type=episode_steps, default=d.episode_steps,
-                   help="control steps per episode: an integer, or 'paper' (the paper's 60 s, "
-                        f"{PAPER_EPISODE_STEPS}) (default: the runs' training episodes)")
-    p.add_argument("--seed", type=int, default=d.seed, help="picks the held-out flights")
+    evaluate.add_flags(p, "the runs'")
     p.add_argument("--fine-substeps", type=int,
                    help="physics steps per control step of the re-check (default: 4x training's; "
                         "0: no re-check)")
-    p.add_argument("--random-genomes", type=int, default=d.random_genomes,
-                   help="random-weight agents of the random baseline (0: none; the baselines "
-                        "fly the same flights for a given --seed and physics, so one report of "
-                        "them serves every sweep)")
     p.add_argument("--agents", choices=sorted(CHAMPION_FILES), default="champion",
                    help="each run's champion, or the best agent of its latest checkpoint (runs "
                         "cut short)")
-    p.add_argument("--threads", type=int, help="cpu backend threads (default: all cores)")
     p.add_argument("--json", help="also write every report to this file")
     p.add_argument("--markdown", help="also write the tables, every policy's intervals, slices "
                    "and paired tests to this markdown file")
@@ -75,15 +55,15 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
-    from shaper import evaluate, report
+    from shaper import evaluate, report, results
     from shaper.settings import UsageError
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     try:
         config = evaluate.EvalConfig(flights=args.flights, seed=args.seed, threads=args.threads,
                                      random_genomes=args.random_genomes,
                                      episode_steps=args.episode_steps)
-        runs = report.run_dirs(args.dirs)
-        champions = report.load_champions(runs, args.agents)
+        runs = results.run_dirs(args.dirs)
+        champions = results.load_champions(runs, args.agents)
         trained = next(iter(champions.values())).config.physics.substeps
         fine = 4 * trained if args.fine_substeps is None else args.fine_substeps
         if fine < 0:
@@ -94,15 +74,15 @@ def main(argv=None) -> int:
             label = f"{substeps} substeps"
             if log:
                 log(f"{len(runs)} champions at {label}")
-            reports[label] = report.evaluate_runs(champions, config, substeps, log=log).to_json()
+            reports[label] = report.to_json(results.evaluate_runs(champions, config, substeps, log=log))
             reports[label]["wall_seconds"] = round(time.perf_counter() - t0, 1)
     except (UsageError, ValueError) as e:
         print(f"results.py: error: {e}", file=sys.stderr)
         return 2
-    summary = report.summarise(runs, reports)
-    tables = report.markdown(summary, runs, reports)
+    summary = results.summarise(runs, reports)
+    tables = results.markdown(summary, runs, reports)
     print(tables)
-    shifts = report.largest_shifts(summary, reports) if len(reports) == 2 else None
+    shifts = results.largest_shifts(summary, reports) if len(reports) == 2 else None
     notes, shift_note = [], []
     if shifts and shifts["any_outcome"]["policy"]:
         g, r, o = shifts["group_mean"], shifts["single_run"], shifts["any_outcome"]
@@ -114,21 +94,21 @@ def main(argv=None) -> int:
             f"{100 * o['fine']:.1f} % [{interval(o['fine_interval'])}])")
         notes += shift_note
     for label, rep in reports.items():
-        notes.append("\n".join([f"{label}: " + evaluate.format_comparisons(rep)]
-                               + [f"{label}: note: {gap}" for gap in evaluate.missing_coverage(rep)]))
+        notes.append("\n".join([f"{label}: " + report.format_comparisons(rep)]
+                               + [f"{label}: note: {gap}" for gap in report.missing_coverage(rep)]))
     print("\n" + "\n\n".join(notes))
     if args.json:
         path = pathlib.Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
         out = {"runs": {n: str(d) for n, d in runs.items()}, "summary": summary, "reports": reports,
                "largest_shifts": shifts,
-               "training_seconds": {n: report.training_seconds(d) for n, d in runs.items()}}
+               "training_seconds": {n: results.training_seconds(d) for n, d in runs.items()}}
         path.write_text(json.dumps(out, indent=1) + "\n")
         print(f"wrote {path}")
     if args.markdown:
         path = pathlib.Path(args.markdown)
         path.parent.mkdir(parents=True, exist_ok=True)
-        sections = [tables] + shift_note + [f"## {label}\n\n{evaluate.markdown(rep)}"
+        sections = [tables] + shift_note + [f"## {label}\n\n{report.markdown(rep)}"
                                            for label, rep in reports.items()]
         path.write_text("\n\n".join(sections) + "\n")
         print(f"wrote {path}")

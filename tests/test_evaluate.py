@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from shaper import evaluate, launch, rules, scene, scoring
+from shaper import report as report_lib
 from shaper import policy as policy_lib
 from shaper import settings
 from shaper.settings import RunConfig
@@ -93,7 +94,7 @@ def test_script_report_and_json(checkpoint, tmp_path, capsys):
                     + 300 * o["goal_box"] + 250 * o["cannon"])
         assert p["mean_score"]["all"] == pytest.approx(expected)
         # The slices of each family partition the policy's flights, outcome by outcome.
-        assert set(p["slices"]) == set(evaluate.SLICE_FAMILIES)
+        assert set(p["slices"]) == set(report_lib.SLICE_FAMILIES)
         for family, rows in p["slices"].items():
             assert [r["slice"] for r in rows] == report["slices"][family]
             assert sum(r["flights"] for r in rows) == p["flights"]
@@ -119,7 +120,7 @@ def test_same_seed_same_numbers_and_same_flights_for_everyone(monkeypatch):
     genome = a_genome()
     first = evaluate.evaluate(evaluate.EvalConfig(**SMALL), genome)
     again = evaluate.evaluate(evaluate.EvalConfig(**SMALL), genome)
-    assert first.to_json() == again.to_json()
+    assert report_lib.to_json(first) == report_lib.to_json(again)
     assert first.agents == ["champion", "random", "random", "still"]
     # Half the episodes per cannon side; the episodes are whole, so agents complete
     # different numbers of flights of the same launches, and fare differently.
@@ -131,7 +132,7 @@ def test_same_seed_same_numbers_and_same_flights_for_everyone(monkeypatch):
     # Each flight's launch is checked against the trace: the check would catch a pool read
     # one flight off.
     real = launch.flight_launch
-    monkeypatch.setattr(rules, "flight_launch", lambda c, pool, f: real(c, pool, f + 1))
+    monkeypatch.setattr(launch, "flight_launch", lambda c, pool, f: real(c, pool, f + 1))
     with pytest.raises(RuntimeError, match="rules' pool"):
         evaluate.evaluate(evaluate.EvalConfig(**SMALL), genome)
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from shaper import evaluate, launch as launch_lib, observation as observation_lib
-from shaper import policy as policy_lib, rules, scene, settings
+from shaper import policy as policy_lib, report as report_lib, rules, scene, settings
 
 SCENE = scene.load()
 CONSTS = rules.make_consts(SCENE)
@@ -149,7 +149,7 @@ def test_interceptor_flies_beside_the_champion():
     result = evaluate.evaluate(evaluate.EvalConfig(flights=40, episode_steps=1200, random_genomes=1), None,
                                physics=rc.physics, rules_config=rc.rules,
                                policy_config=rc.policy_config())
-    report = result.to_json()["policies"]
+    report = report_lib.to_json(result)["policies"]
     assert set(report) == {"random", "still", "interceptor"}
     # It stands in the way: far fewer flights reach the target wall than past a still arm.
     assert report["interceptor"]["outcomes"]["target_wall"] < 0.6 * report["still"]["outcomes"]["target_wall"]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from shaper import evaluate, events as events_lib, launch, policy as policy_lib, rules, scene
-from shaper import scoring, settings, stats, sweeps
+from shaper import report as report_lib, scoring, settings, stats, sweeps
 from shaper.evolve import ga
 from shaper.sim import cpu, episode
 
@@ -387,10 +387,10 @@ def test_evaluation_flies_the_fixed_cannon_only(tmp_path):
     config = evaluate.EvalConfig(flights=20, episode_steps=600, random_genomes=1)
     result = evaluate.evaluate(config, champion=np.zeros(pc.n_genes, np.float32), physics=PHYSICS,
                                rules_config=RULES, policy_config=pc)
-    report = result.to_json()
+    report = report_lib.to_json(result)
     assert bool(np.all(result.fires_right)) and report["cannon_sides"] == ["left"]
     assert report["flight_ends"] == ["target_wall", "neutral_wall", "goal_box", "nan"]
-    assert not [g for g in evaluate.missing_coverage(report) if "cannon" in g]
+    assert not [g for g in report_lib.missing_coverage(report) if "cannon" in g]
     for p in report["policies"].values():
         assert p["outcomes"]["safe_wall"] == 0 and p["outcomes"]["timeout"] == 0
         assert set(p["hits"]) == {"safe_wall", "cannon"}

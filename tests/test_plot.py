@@ -167,13 +167,13 @@ def test_heldout_plot_refuses_what_is_not_a_report(tmp_path, capsys):
 
 def fake_eval_report(policies=("champion", "random", "still")):
     """An evaluate.py report's slices, from made-up per-flight outcomes."""
-    from shaper import evaluate
+    from shaper import report as report_lib
     rng = np.random.default_rng(0)
     families = {"cannon_side": ["left", "right"], "shape": ["arrow", "square"],
                 "flight_index": ["1", "2-5", "6-20", "21+"]}
     report = {"physics": {"substeps": 2}, "slices": families, "policies": {}}
     for name in policies:
-        slices = {f: [dict(slice=label, **evaluate.outcome_summary(
+        slices = {f: [dict(slice=label, **report_lib.outcome_summary(
                       rng.integers(0, 3, size=0 if label == "21+" else 40)))
                       for label in labels] for f, labels in families.items()}
         report["policies"][name] = {"slices": slices}

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from shaper import evaluate, report, scene, settings, sweeps, training
+from shaper import evaluate, results, scene, settings, sweeps, training
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 COARSE = scene.Physics().substeps     # the default physics step, against --fine-substeps 4
@@ -28,10 +28,10 @@ def sweep(tmp_path_factory):
 
 
 def test_group_is_the_name_without_its_seed():
-    assert report.group_of("curriculum=single-seed=3") == "curriculum=single"
-    assert report.group_of("fig8/strategy=ga-seed=10") == "fig8/strategy=ga"
-    assert report.group_of("seed=0") == "seeds"
-    assert report.group_of("bare") == "bare"
+    assert results.group_of("curriculum=single-seed=3") == "curriculum=single"
+    assert results.group_of("fig8/strategy=ga-seed=10") == "fig8/strategy=ga"
+    assert results.group_of("seed=0") == "seeds"
+    assert results.group_of("bare") == "bare"
 
 
 def test_results_of_a_sweep(sweep, tmp_path):
@@ -50,7 +50,7 @@ def test_results_of_a_sweep(sweep, tmp_path):
         names = [n for n in rep["policies"] if n not in evaluate.BASELINES]
         assert names == json.loads((sweep / "sweep.json").read_text())["runs"]
         for name in names:
-            shares = report.shares(rep["policies"][name])
+            shares = results.shares(rep["policies"][name])
             assert sum(shares.values()) == pytest.approx(1.0)
         # The summary's per-group values are the runs' own shares, seed by seed.
         got = data["summary"]["crossover=average"][label]["target"]
@@ -78,7 +78,7 @@ def test_results_of_a_sweep(sweep, tmp_path):
     assert "McNemar" in result.stdout and "episodes of 240 control steps" in md.read_text()
     # Each run's row: its flights and every share with its interval.
     p = data["reports"][f"{COARSE} substeps"]["policies"]["crossover=uniform-seed=0"]
-    lo, hi = report.share_intervals(p)["target"]
+    lo, hi = results.share_intervals(p)["target"]
     assert lo <= p["outcomes"]["target_wall"] <= hi
     assert (f"| crossover=uniform-seed=0 | {COARSE} substeps | {p['flights']} | "
             f"{100 * p['outcomes']['target_wall']:.1f} % [{100 * lo:.1f}-{100 * hi:.1f}]") in result.stdout
@@ -120,8 +120,8 @@ def test_a_champion_flies_the_same_flights_through_evaluate_and_results(sweep):
     """evaluate.py's path (one checkpoint) and results.py's (a sweep in one batch) fly the
     same held-out episodes: the same per-flight outcomes for the same champion."""
     config = evaluate.EvalConfig(flights=4, episode_steps=240, random_genomes=0)
-    runs = report.run_dirs([sweep])
-    together = report.evaluate_runs(report.load_champions(runs), config)
+    runs = results.run_dirs([sweep])
+    together = results.evaluate_runs(results.load_champions(runs), config)
     for name in list(runs)[:1]:
         alone = evaluate.evaluate_checkpoint(runs[name], config)
         a, b = alone.end[alone.agents.index("champion")], together.end[together.agents.index(name)]
@@ -132,9 +132,9 @@ def test_a_champion_flies_the_same_flights_through_evaluate_and_results(sweep):
         for field in ("fires_right", "cannon_height"):
             np.testing.assert_array_equal(getattr(alone, field), getattr(together, field))
     # Runs trained on different episode lengths need the held-out length given.
-    champions = report.load_champions(runs)
+    champions = results.load_champions(runs)
     first = next(iter(champions))
     champions[first] = dataclasses.replace(champions[first], config=dataclasses.replace(
         champions[first].config, episode_steps=120))
     with pytest.raises(settings.UsageError, match="--episode-steps"):
-        report.evaluate_runs(champions, evaluate.EvalConfig(flights=2))
+        results.evaluate_runs(champions, evaluate.EvalConfig(flights=2))
