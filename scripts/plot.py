@@ -30,7 +30,7 @@ from shaper.usage import script  # noqa: E402
 
 
 def parse_args(argv=None):
-    from shaper import plots, rules
+    from shaper import plots, scoring
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("runs", nargs="*", help="run directories (each holds metrics.csv)")
@@ -53,7 +53,7 @@ def parse_args(argv=None):
                    help="runs beside the paper's Figures 5-8, a colour per label: a milestone "
                         "run's windows go to Figures 5-7, a single-table run to Figure 8")
     p.add_argument("--metric", default="all",
-                   help="--compare: best, mean, a score table (" + ", ".join(rules.TABLES)
+                   help="--compare: best, mean, a score table (" + ", ".join(scoring.TABLES)
                         + ") or an outcome's share of the training flights ("
                         + ", ".join(plots.SHARE_METRICS) + ")")
     p.add_argument("--band", choices=("minmax", "std"), default="minmax", help="--compare spread")
@@ -140,10 +140,10 @@ def main(argv=None) -> int:
         if args.sweep:
             if args.runs or args.compare:
                 raise ValueError("give --sweep alone, without run directories or --compare")
-            from shaper import report
+            from shaper import results
             groups = {}
-            for name, d in report.run_dirs([args.sweep]).items():
-                groups.setdefault(report.group_of(name), []).append(str(d))
+            for name, d in results.run_dirs([args.sweep]).items():
+                groups.setdefault(results.group_of(name), []).append(str(d))
             args.compare = [f"{g}:{','.join(r)}" for g, r in groups.items()]
         if bool(args.runs) == bool(args.compare):
             raise ValueError("give run directories, or --compare groups (not both)")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from shaper import plots, rules
+from shaper import plots, rules, scoring
 from shaper.settings import RunConfig
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
@@ -78,7 +78,7 @@ def test_table_metric_recomputes_scores_from_counts(tmp_path):
     g, v = plots.metric_curve(run, "all")
     with open(run / "metrics.csv") as f:
         row = next(csv.DictReader(f))
-    points = sum(float(row[f"n_{e}"]) * rules.TABLES["all"].get(e, 0.0) for e in rules.EVENTS)
+    points = sum(float(row[f"n_{e}"]) * scoring.TABLES["all"].get(e, 0.0) for e in rules.EVENTS)
     assert g[0] == 1 and v[0] == pytest.approx(points / 8)
     # Runs of different lengths compare over the generations they share.
     short = fake_run(tmp_path / "short", 4, generations=20)
@@ -108,7 +108,7 @@ def test_metrics_without_a_newer_event_count_none_of_it(tmp_path):
         w.writeheader()
         w.writerows(rows)
     g, v = plots.metric_curve(run, "goal")
-    points = sum(float(rows[0].get(f"n_{e}", 0)) * rules.TABLES["goal"].get(e, 0.0) for e in rules.EVENTS)
+    points = sum(float(rows[0].get(f"n_{e}", 0)) * scoring.TABLES["goal"].get(e, 0.0) for e in rules.EVENTS)
     assert v[0] == pytest.approx(points / 8)
 
 
@@ -167,13 +167,13 @@ def test_heldout_plot_refuses_what_is_not_a_report(tmp_path, capsys):
 
 def fake_eval_report(policies=("champion", "random", "still")):
     """An evaluate.py report's slices, from made-up per-flight outcomes."""
-    from shaper import evaluate
+    from shaper import report as report_lib
     rng = np.random.default_rng(0)
     families = {"cannon_side": ["left", "right"], "shape": ["arrow", "square"],
                 "flight_index": ["1", "2-5", "6-20", "21+"]}
     report = {"physics": {"substeps": 2}, "slices": families, "policies": {}}
     for name in policies:
-        slices = {f: [dict(slice=label, **evaluate.outcome_summary(
+        slices = {f: [dict(slice=label, **report_lib.outcome_summary(
                       rng.integers(0, 3, size=0 if label == "21+" else 40)))
                       for label in labels] for f, labels in families.items()}
         report["policies"][name] = {"slices": slices}
