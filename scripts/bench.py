@@ -339,7 +339,7 @@ def ceiling_native(backend, population: int, steps: int, repeats: int):
     stepper = backend._stepper(population)
     d0 = backend._data0
     mocap = [np.broadcast_to(x, (population,) + x.shape) for x in (d0.mocap_pos, d0.mocap_quat)]
-    loop = _native_open_loop(population, stepper.state_width)
+    loop = _native_open_loop(population, stepper.state_width, stepper.state_slices["time"].start)
 
     def run():
         stepper.start(*mocap)
@@ -348,8 +348,9 @@ def ceiling_native(backend, population: int, steps: int, repeats: int):
 
 
 @functools.cache
-def _native_open_loop(population: int, width: int):
-    """jit(fori_loop of the native step with ctrl 0), compiled once per size: -> the clocks."""
+def _native_open_loop(population: int, width: int, clock: int):
+    """jit(fori_loop of the native step with ctrl 0), compiled once per size: -> the clocks
+    (column `clock` of the state rows)."""
     import jax
     import jax.numpy as jnp
     from shaper.sim import native
@@ -357,7 +358,7 @@ def _native_open_loop(population: int, width: int):
 
     @jax.jit
     def loop(handle, n):
-        body = lambda t, clock: native.step(handle, out, width)[:, -1]
+        body = lambda t, clock: native.step(handle, out, width)[:, clock]
         return jax.lax.fori_loop(0, n, body, jnp.zeros(population))
     return loop
 

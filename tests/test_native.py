@@ -4,6 +4,7 @@ call) gives bitwise the episodes of the Python loop over mujoco.batch."""
 import os
 import shutil
 import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -228,3 +229,75 @@ def test_native_cc_checks_the_layout_it_is_built_with(tmp_path, monkeypatch):
     monkeypatch.setattr(native, "OUT_WIDTH", at)
     with pytest.raises(native.NativeUnavailable, match="cannon_quat is a quaternion"):
         native.build()
+
+
+def test_the_state_row_is_one_list(monkeypatch):
+    # STATE_FIELDS gives the slices, in order and without gaps, for the model's sizes, and
+    # native.cc's X-macro; a field added to it moves the width and the macro with it.
+    m = SCENE.model
+    slices = native.state_slices(m)
+    assert list(slices) == [name for name, _ in native.STATE_FIELDS]
+    assert (slices["qpos"], slices["qvel"]) == (slice(0, m.nq), slice(m.nq, m.nq + m.nv))
+    assert slices["time"] == slice(native.state_width(m) - 1, native.state_width(m))
+    assert native.state_width(m) == m.nq + m.nv + m.nsensordata + 1
+    monkeypatch.setattr(native, "STATE_FIELDS", native.STATE_FIELDS + (("qacc", "nv"),))
+    width = m.nq + m.nv + m.nsensordata + 1
+    assert native.state_slices(m)["qacc"] == slice(width, width + m.nv)
+    assert native.state_width(m) == width + m.nv
+    assert native.layout_flags()[-1] == (
+        "-DSHAPER_STATE_FIELDS(ARRAY,SCALAR)=ARRAY(qpos,nq) ARRAY(qvel,nv) "
+        "ARRAY(sensordata,nsensordata) SCALAR(time) ARRAY(qacc,nv)")
+    monkeypatch.setattr(native, "STATE_FIELDS", (("qpos", "nq"), ("time", 2)))
+    with pytest.raises(ValueError, match="state field time: size 2"):
+        native.layout_flags()
+
+
+# A fresh process (the custom call is registered once a process) with one field added to
+# STATE_FIELDS and nothing else changed: the library is built anew, its rows carry the field as
+# MuJoCo computes it, and both loops still give the same episodes.
+ADDED_FIELD = """
+import json, sys
+import jax, mujoco, numpy as np
+from shaper.sim import native
+default = native.build().name
+native.STATE_FIELDS = native.STATE_FIELDS + (("qacc", "nv"),)
+from shaper import policy as policy_lib, rules, scene
+from shaper.sim import cpu
+scn = scene.load()
+m, ids = scn.model, scn.ids
+stepper = native.Stepper([m, *scn.shape_models], 1, 1, scn.physics.substeps,
+                         [*ids.polygon_qpos, *ids.polygon_dof, ids.cannon_mocap])
+d = mujoco.MjData(m)
+stepper.start(d.mocap_pos[None], d.mocap_quat[None])
+out = np.zeros((1, native.OUT_WIDTH), np.float32)
+row = np.asarray(jax.jit(lambda h, o: native.step(h, o, stepper.state_width))(
+    np.int32(stepper.id), out))[0]
+mujoco.mj_step(m, d, scn.physics.substeps)
+pc = policy_lib.PolicyConfig()
+params = policy_lib.init_population(pc, jax.random.key(1), 2)
+keys = jax.random.split(jax.random.key(2), 2)
+runs = {loop: cpu.CpuBackend(scn, loop=loop, threads=1).run(
+    policy_lib.make_policy(pc), params, keys, 200, record=True) for loop in ("batch", "native")}
+(rb, tb), (rn, tn) = runs["batch"], runs["native"]
+print(json.dumps({
+    "library": native.build().name, "default": default,
+    "width": stepper.state_width, "nv": m.nv,
+    "qacc": bool(np.array_equal(row[native.state_slices(m)["qacc"]], d.qacc.astype(np.float32))),
+    "moved": bool(np.abs(d.qacc).max() > 0),
+    "same": bool(np.array_equal(rb.counts, rn.counts) and np.array_equal(tb["qpos"], tn["qpos"])),
+}))
+"""
+
+
+@needs_native
+def test_a_field_added_to_the_state_row_is_one_edit(tmp_path):
+    import json
+    env = dict(os.environ, SHAPER_NATIVE_CACHE=str(tmp_path))
+    done = subprocess.run([sys.executable, "-c", ADDED_FIELD], capture_output=True,
+                          text=True, env=env, cwd=tmp_path, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    got = json.loads(done.stdout.splitlines()[-1])
+    assert got["library"] != got["default"]       # the cache is keyed by the layout
+    assert got["width"] == native.state_width(SCENE.model) + got["nv"]
+    assert got["qacc"] and got["moved"]            # the C++ row holds the new field, MuJoCo's
+    assert got["same"]                              # the batch loop reads the same field list

@@ -14,8 +14,8 @@ agents and episodes) decides events, relaunches and the next commands.
 
 `loop="auto"` (the default) is native where it builds, else batch. Both give bitwise the same
 episodes (tests/test_native.py). The episode state crosses the rules' call packed into one
-float array, the physics state (qpos, qvel, sensordata, clock) into another and the per-step
-outputs into a third: on a small CPU the cost of a jitted call grows with the number of
+float array, the physics state (native.STATE_FIELDS: qpos, qvel, sensordata, clock) into
+another and the per-step outputs into a third: on a small CPU the cost of a jitted call grows with the number of
 arrays it moves.
 """
 
@@ -96,6 +96,8 @@ class CpuBackend:
             loop = "native" if why is None else "batch"
         self.scene, self.config, self.threads, self.loop = scene, config, threads, loop
         self.consts = rules.make_consts(scene)
+        # Where each field of the physics state row is (native.STATE_FIELDS, both loops).
+        self.state_slices = native.state_slices(scene.model)
         self._batches = {}
         self._steppers = {}
         self._steps = {}
@@ -124,8 +126,8 @@ class CpuBackend:
         """One Batch per simulation count, made once and reused across generations."""
         if nsim not in self._batches:
             b = mj_batch.Batch(self.scene.model, nsim, nthread=self.threads, persistent=True)
-            arrays = {name: b.bind(name) for name in
-                      ("qpos", "qvel", "ctrl", "sensordata", "mocap_pos", "mocap_quat", "time")}
+            bound = ("ctrl", "mocap_pos", "mocap_quat", *(name for name, _ in native.STATE_FIELDS))
+            arrays = {name: b.bind(name) for name in dict.fromkeys(bound)}
             # The polygon's shape fields, per simulation: a relaunch copies its shape's rows.
             arrays.update({f: b.expand(f) for f in self._shape_rows})
             self._batches[nsim] = (b, arrays)
@@ -149,8 +151,9 @@ class CpuBackend:
         """The rules' view of qpos from state rows (..., width) after control step t (xp: numpy
         or jax.numpy): NaN where the clock marks a blow-up."""
         nan = xp.array(xp.nan, dtype=state.dtype)
-        blown = blown_up(state[..., -1:], t, self.scene.physics.timestep)
-        return xp.where(blown, nan, state[..., :self.scene.model.nq])
+        at = self.state_slices
+        blown = blown_up(state[..., at["time"]], t, self.scene.physics.timestep)
+        return xp.where(blown, nan, state[..., at["qpos"]])
 
     # ------------------------------------------------------------------ jitted rules
     def _pack_out(self, reset: rules.Reset, episode: rules.Episode, events, ctrl):
@@ -193,15 +196,15 @@ class CpuBackend:
         return self._steps[key]
 
     def _step(self, policy, shared, params, packed, pool, state, t):
-        """After control step t. state: (P, E, nq + nv + nsensordata + 1), the physics state
-        and the clock in one float32 array: each array a jitted call takes costs a
+        """After control step t. state: (P, E, native.state_width), the physics state rows
+        (native.STATE_FIELDS) in one float32 array: each array a jitted call takes costs a
         host-to-device copy of its own."""
-        m = self.scene.model
-        assert state.shape[-1] == native.state_width(m), state.shape
+        at = self.state_slices
+        assert state.shape[-1] == native.state_width(self.scene.model), state.shape
         # pool: (E, L, launch size) ((P, E, ...) unless shared). Unpacked into a Launch of (L,)
         # leaves per simulation, its slices fuse into the one gather of the current launch.
         def one(p, flat, st, pool_flat):
-            _, v, s, _ = jnp.split(st, [m.nq, m.nq + m.nv, m.nq + m.nv + m.nsensordata])
+            v, s = st[at["qvel"]], st[at["sensordata"]]
             # The rules see a blown-up simulation as the non-finite state it was.
             q = self._rules_qpos(jnp, st, t)
             episode = self._unravel_episode(flat)
@@ -367,14 +370,15 @@ class CpuBackend:
         rows = []
         step = self._step_fn(policy, shared)
         substeps = self.scene.physics.substeps
+        state_fields = native.STATE_FIELDS
         clock = time.perf_counter
         spent = {"physics": 0.0, "rules": 0.0, "write_back": 0.0}
         for t in range(steps):
             t0 = clock()
             b.step(nstep=substeps)
             t1 = clock()
-            state = np.concatenate([arrays["qpos"], arrays["qvel"], arrays["sensordata"],
-                                    arrays["time"][:, None]], axis=-1, dtype=np.float32)
+            state = np.concatenate([arrays[name].reshape(nsim, -1) for name, _ in state_fields],
+                                   axis=-1, dtype=np.float32)
             packed, out = step(params, packed, pool, state.reshape(shape + (-1,)), t)
             out = np.asarray(out).reshape(nsim, -1)
             t2 = clock()

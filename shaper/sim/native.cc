@@ -7,8 +7,8 @@
 // SHAPE_GEOM_FIELDS and SHAPE_DOF_FIELDS). One call of
 // `shaper_step` does, for every simulation, what shaper/sim/cpu.py's Batch loop does between
 // two calls of the rules: write the rules' packed output back (commands, revival, relaunch, the
-// polygon's drag), run the physics substeps, and return qpos, qvel, sensordata and the clock as
-// float32.
+// polygon's drag), run the physics substeps, and return each simulation's state row (the
+// fields of native.py's STATE_FIELDS) as float32.
 // Simulations are independent, so threads take them in any order: results do not depend on
 // the thread count.
 
@@ -53,6 +53,23 @@ static_assert(SHAPER_OUT_POLYGON_QPOS_WIDTH == 3 && SHAPER_OUT_POLYGON_QVEL_WIDT
 static_assert(SHAPER_OUT_CANNON_QUAT_WIDTH == 4, "cannon_quat is a quaternion");
 }  // namespace packed
 
+// One simulation's state row: native.py compiles this file with its STATE_FIELDS, the row's one
+// definition, as SHAPER_STATE_FIELDS(ARRAY, SCALAR): ARRAY(field, size) for mjData's array
+// `field` of the model's `size` floats, SCALAR(field) for one.
+#ifndef SHAPER_STATE_FIELDS
+#error "build through shaper/sim/native.py: it defines the state row (STATE_FIELDS)"
+#endif
+
+int StateWidth(const mjModel* m) {
+  int width = 0;
+#define SHAPER_ARRAY_WIDTH(field, size) width += m->size;
+#define SHAPER_SCALAR_WIDTH(field) width += 1;
+  SHAPER_STATE_FIELDS(SHAPER_ARRAY_WIDTH, SHAPER_SCALAR_WIDTH)
+#undef SHAPER_ARRAY_WIDTH
+#undef SHAPER_SCALAR_WIDTH
+  return width;
+}
+
 struct Context {
   std::vector<mjModel*> models;  // [0]: the scene as compiled; [1 + s]: shape s in play
   std::vector<mjData*> data;
@@ -60,7 +77,7 @@ struct Context {
   int substeps;
   int nthread;
   int polygon_qpos[3], polygon_dof[3], cannon_mocap;
-  int state_width;               // nq + nv + nsensordata + 1 (the clock)
+  int state_width;               // StateWidth of the scene
   double physics_seconds = 0;
   ~Context() {
     for (mjData* d : data) mj_deleteData(d);
@@ -110,10 +127,12 @@ void ReadState(const Context& c, int sim, float* row) {
   const mjModel* m = c.models[0];
   const mjData* d = c.data[sim];
   int at = 0;
-  for (int k = 0; k < m->nq; ++k) row[at++] = static_cast<float>(d->qpos[k]);
-  for (int k = 0; k < m->nv; ++k) row[at++] = static_cast<float>(d->qvel[k]);
-  for (int k = 0; k < m->nsensordata; ++k) row[at++] = static_cast<float>(d->sensordata[k]);
-  row[at] = static_cast<float>(d->time);
+#define SHAPER_READ_ARRAY(field, size) \
+  for (int k = 0; k < m->size; ++k) row[at++] = static_cast<float>(d->field[k]);
+#define SHAPER_READ_SCALAR(field) row[at++] = static_cast<float>(d->field);
+  SHAPER_STATE_FIELDS(SHAPER_READ_ARRAY, SHAPER_READ_SCALAR)
+#undef SHAPER_READ_ARRAY
+#undef SHAPER_READ_SCALAR
 }
 
 // One control step of every simulation, on XLA's own intra-op threads (the ones that run the
@@ -264,7 +283,7 @@ int shaper_create(const mjModel** models, int nmodel, int nsim, int nthread, int
     c->polygon_dof[k] = ids[3 + k];
   }
   c->cannon_mocap = ids[6];
-  c->state_width = m->nq + m->nv + m->nsensordata + 1;
+  c->state_width = StateWidth(m);
   std::lock_guard<std::mutex> lock(registry_mu);
   registry.push_back(std::move(c));
   return static_cast<int>(registry.size()) - 1;
@@ -298,6 +317,12 @@ int shaper_start(int id, const double* mocap_pos, const double* mocap_quat) {
 double shaper_physics_seconds(int id) {
   std::shared_ptr<Context> c = Find(id);
   return c == nullptr ? -1.0 : c->physics_seconds;
+}
+
+// Floats of one state row of the context: native.py checks them against its STATE_FIELDS.
+int shaper_state_width(int id) {
+  std::shared_ptr<Context> c = Find(id);
+  return c == nullptr ? -1 : c->state_width;
 }
 
 }  // extern "C"

@@ -57,13 +57,45 @@ def pack_out(fields: dict):
     return jnp.concatenate(parts)
 
 
+# One simulation's physics state after a control step, as one float32 row: mjData's fields in
+# order, each with its size, the name of an mjModel size (an array of that many floats) or 1 (a
+# scalar). This list is the row's one definition: native.cc is compiled with it as the X-macro
+# SHAPER_STATE_FIELDS (its ReadState and the row's width), the batch loop concatenates the same
+# fields of mujoco.batch's arrays, and the rules find them by state_slices.
+STATE_FIELDS = (("qpos", "nq"), ("qvel", "nv"), ("sensordata", "nsensordata"), ("time", 1))
+
+
+def state_slices(model) -> dict:
+    """{field: slice} of STATE_FIELDS in one simulation's state row of `model`."""
+    slices, at = {}, 0
+    for name, size in STATE_FIELDS:
+        n = getattr(model, size) if isinstance(size, str) else size
+        slices[name], at = slice(at, at + n), at + n
+    return slices
+
+
+def state_width(model) -> int:
+    """Floats of one simulation's state row of `model` (STATE_FIELDS)."""
+    return max([0, *(where.stop for where in state_slices(model).values())])
+
+
 def layout_flags() -> list:
-    """The compiler's -D flags that give native.cc the layout of OUT_FIELDS."""
+    """The compiler's -D flags that give native.cc the layouts of OUT_FIELDS (offsets and
+    widths) and STATE_FIELDS (SHAPER_STATE_FIELDS(ARRAY, SCALAR): ARRAY(field, model size) for
+    an array, SCALAR(field) for one float)."""
     flags = [f"-DSHAPER_OUT_WIDTH={OUT_WIDTH}"]
     for name, where in OUT_SLICES.items():
         flags += [f"-DSHAPER_OUT_{name.upper()}={where.start}",
                   f"-DSHAPER_OUT_{name.upper()}_WIDTH={where.stop - where.start}"]
-    return flags
+    state = []
+    for name, size in STATE_FIELDS:
+        if isinstance(size, str) and size.isidentifier():
+            state.append(f"ARRAY({name},{size})")
+        elif size == 1:
+            state.append(f"SCALAR({name})")
+        else:
+            raise ValueError(f"state field {name}: size {size!r}, need an mjModel size's name or 1")
+    return flags + [f"-DSHAPER_STATE_FIELDS(ARRAY,SCALAR)={' '.join(state)}"]
 
 
 class NativeUnavailable(RuntimeError):
@@ -164,14 +196,11 @@ def _load():
     lib.shaper_start.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
     lib.shaper_physics_seconds.restype = ctypes.c_double
     lib.shaper_physics_seconds.argtypes = [ctypes.c_int]
+    lib.shaper_state_width.restype = ctypes.c_int
+    lib.shaper_state_width.argtypes = [ctypes.c_int]
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.ShaperStep), platform="cpu")
     _loaded["lib"] = lib
     return lib
-
-
-def state_width(model) -> int:
-    """Floats of one simulation's state row: qpos, qvel, sensordata and the clock."""
-    return model.nq + model.nv + model.nsensordata + 1
 
 
 def available() -> str | None:
@@ -188,7 +217,8 @@ class Stepper:
 
     models: the scene as compiled, then the scene with each shape in play (a relaunch's shape
     s runs on models[1 + s]). ids: the polygon's qpos addresses (3) and dofs (3), and the
-    cannon's mocap id. Each step reads the rules' output rows as OUT_FIELDS lays them out.
+    cannon's mocap id. Each step reads the rules' output rows as OUT_FIELDS lays them out and
+    returns state rows as STATE_FIELDS does (`state_slices`, `state_width`).
     """
 
     def __init__(self, models, nsim: int, threads: int, substeps: int, ids):
@@ -196,6 +226,7 @@ class Stepper:
         self._lib = lib
         base = models[0]
         self.nsim, self.nmocap = nsim, base.nmocap
+        self.state_slices = state_slices(base)
         self.state_width = state_width(base)
         ptrs = (ctypes.c_void_p * len(models))(*[m._address for m in models])
         ids = (ctypes.c_int * 7)(*map(int, ids))
@@ -203,6 +234,10 @@ class Stepper:
         self.id = lib.shaper_create(ptrs, len(models), nsim, threads, substeps, ids, err, 256)
         if self.id < 0:
             raise NativeUnavailable(err.value.decode())
+        built = lib.shaper_state_width(self.id)
+        if built != self.state_width:
+            raise NativeUnavailable(f"the native library's state rows are {built} floats, "
+                                    f"STATE_FIELDS makes {self.state_width}")
 
     def __del__(self):
         if getattr(self, "id", -1) >= 0:
@@ -228,7 +263,7 @@ def step(handle, out, width: int):
     """Traceable: write the rules' output (nsim, OUT_WIDTH) back into the simulations of the
     stepper `handle` (its `id` as an int32 array: an argument of the program, not a constant of
     it, so one compiled program serves every stepper of its sizes), run one control step, and
-    return (nsim, width) float32: qpos, qvel, sensordata and the clock."""
+    return (nsim, width) float32 state rows, STATE_FIELDS of each simulation."""
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct((out.shape[0], width), jnp.float32),
                             has_side_effect=True)
     return call(jnp.reshape(handle, (1,)), out.astype(jnp.float32))
