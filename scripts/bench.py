@@ -336,8 +336,8 @@ def ceiling_native(backend, population: int, steps: int, repeats: int):
     `steps` control steps in one XLA loop, as the native episode runs them without its rules."""
     import jax.numpy as jnp
     import numpy as np
-    stepper = backend._stepper(population)
-    d0 = backend._data0
+    stepper = backend.stepper(population)
+    d0 = backend.default_data
     mocap = [np.broadcast_to(x, (population,) + x.shape) for x in (d0.mocap_pos, d0.mocap_quat)]
     loop = _native_open_loop(population, stepper.state_width, stepper.state_slices["time"].start)
 
@@ -388,7 +388,7 @@ def measure_cpu(scene, threads: int, population: int, args) -> list:
             jax.block_until_ready(backends[loop].run(policy, params, keys, min(args.steps, 10)))
             warmup[loop] = time.perf_counter() - t0
     any_backend = next(iter(backends.values()))
-    b, arrays = any_backend._batch(population)
+    b, arrays = any_backend.batch(population)
     native_backend = None
     if "native" in args.ceiling_paths:
         native_backend = backends.get("native") or CpuBackend(
@@ -636,7 +636,7 @@ def mjx_bare(scene, sims: int, args, variant: str = "as_is", picked: bool = Fals
             # rules read them; the sum itself is one small reduction.
             def control_step(carry, _):
                 d, touched = carry
-                d = backend._physics(shapes, d)
+                d = backend.batch_physics(shapes, d)
                 return (d, touched + d.sensordata.sum(axis=-1)), None
             del m
             (d, touched), _ = jax.lax.scan(control_step, (d, jnp.zeros(sims)), None,
@@ -695,7 +695,7 @@ def mjx_episode(scene, sims: int, args, physics: bool = True) -> dict:
     policy, params, keys = make_agents(sims // episodes, episodes, args.seed)
 
     class NoPhysics(MjxBackend):
-        def _physics(self, shape, data):
+        def batch_physics(self, shape, data):
             return data.replace(time=data.time + self.scene.physics.substeps * self.model.opt.timestep)
 
     backend_cls = MjxBackend if physics else NoPhysics

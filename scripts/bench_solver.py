@@ -86,7 +86,7 @@ def count(scene, sims: int, steps: int, tolerances, seed: int, solvers=None,
     solvers = solvers or [(physics.solver_iterations, physics.ls_iterations)]
     backend = MjxBackend(scene)
     starts, shapes = bench.flight_starts(backend, sims, seed)
-    rows = jax.vmap(backend._shape_rows_of)(shapes)
+    rows = jax.vmap(backend.shape_rows)(shapes)
     polygon_xz = np.asarray(scene.ids.polygon_qpos)[:2]
 
     records, first = [], None
@@ -100,7 +100,7 @@ def count(scene, sims: int, steps: int, tolerances, seed: int, solvers=None,
             backend.model = model0.tree_replace({"opt.tolerance": float(tolerance)})
 
             def run(data, backend=backend):  # defined anew each time: jax.jit caches by function
-                step_all = jax.vmap(lambda r, d: step(backend._with_shape(r), d))
+                step_all = jax.vmap(lambda r, d: step(backend.with_shape_rows(r), d))
 
                 def physics_step(d, _):
                     d = step_all(rows, d)

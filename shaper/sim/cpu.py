@@ -109,8 +109,8 @@ class CpuBackend:
         _, self._unravel_episode = ravel_pytree(episode)
         _, self._unravel_launch = ravel_pytree(jax.tree.map(lambda x: x[0], pool))
         self._shape_rows = scene.shape_rows
-        # The model's default state: where every simulation starts.
-        self._data0 = mujoco.MjData(scene.model)
+        # The model's default state: where every simulation starts (mocap bodies included).
+        self.default_data = mujoco.MjData(scene.model)
 
     @property
     def device(self):
@@ -122,8 +122,9 @@ class CpuBackend:
         """Where a generation's states live: with the results, on the host CPU."""
         return self.device
 
-    def _batch(self, nsim: int):
-        """One Batch per simulation count, made once and reused across generations."""
+    def batch(self, nsim: int):
+        """(mujoco.batch.Batch, {field: its live array}) for nsim simulations, made once and
+        reused across generations (the batch loop's; scripts/bench.py times its bare step)."""
         if nsim not in self._batches:
             b = mj_batch.Batch(self.scene.model, nsim, nthread=self.threads, persistent=True)
             bound = ("ctrl", "mocap_pos", "mocap_quat", *(name for name, _ in native.STATE_FIELDS))
@@ -138,8 +139,9 @@ class CpuBackend:
         """The scene as compiled, then the scene with each shape in play."""
         return [self.scene.model, *self.scene.shape_models]
 
-    def _stepper(self, nsim: int) -> native.Stepper:
-        """One native stepper per simulation count, made once and reused across generations."""
+    def stepper(self, nsim: int) -> native.Stepper:
+        """The native.Stepper of nsim simulations, made once and reused across generations
+        (the native loop's; scripts/bench.py times its bare step)."""
         if nsim not in self._steppers:
             ids = self.scene.ids
             ids_ = [*ids.polygon_qpos, *ids.polygon_dof, ids.cannon_mocap]
@@ -274,7 +276,7 @@ class CpuBackend:
         # part of the observation comes from the reset, the arm's from qpos0 (every
         # simulation's state before its start is the model's default).
         view = lambda x: np.broadcast_to(x, shape + x.shape)
-        d0 = self._data0
+        d0 = self.default_data
         packed, pool, out, placement = self._start(policy, n_agents, shared, params, keys,
                                                    view(d0.qpos), view(d0.qvel), view(d0.sensordata))
         if shared:
@@ -337,7 +339,7 @@ class CpuBackend:
                     steps, record):
         """Returns (packed episodes, trace or None, seconds spent: physics, the custom call with
         its write-back; rules, all the rest of the program)."""
-        stepper = self._stepper(out.shape[0])
+        stepper = self.stepper(out.shape[0])
         stepper.start(*mocap)
         episode = self._episode_fn(policy, shared, steps, record)
         t0 = time.perf_counter()
@@ -358,7 +360,7 @@ class CpuBackend:
         the jitted call with its inputs and outputs; write_back, into the batch and the
         trace)."""
         nsim = out.shape[0]
-        b, arrays = self._batch(nsim)
+        b, arrays = self.batch(nsim)
         b.reset(stage=0)
         arrays["time"][:] = 0.0
         for field in self._shape_rows:

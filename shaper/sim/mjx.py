@@ -102,8 +102,9 @@ class MjxBackend:
 
     # ------------------------------------------------------------------ one simulation
     # Public: shaper.env steps one simulation with shaped, apply_reset, start and
-    # physics_step, as `_run` steps a batch of them.
-    def _shape_rows_of(self, shape):
+    # physics_step, as `_run` steps a batch of them with batch_physics; the benches time the
+    # bare physics with batch_physics, shape_rows and with_shape_rows.
+    def shape_rows(self, shape):
         """What the polygon geom's shape `shape` (traced) changes in the model: the convex
         data of its mesh and its rows of the shape fields (empty for a one-shape scene)."""
         if len(self.scene.shapes) == 1:
@@ -112,8 +113,8 @@ class MjxBackend:
                 for f, (row, values) in self._shape_rows.items()}
         return {"convex": jax.tree.map(lambda x: x[shape], self._convex), **rows}
 
-    def _with_shape(self, rows):
-        """The model with a shape's rows (_shape_rows_of) in play."""
+    def with_shape_rows(self, rows):
+        """The model with a shape's rows (shape_rows) in play."""
         if not rows:
             return self.model
         rows = dict(rows)
@@ -123,7 +124,7 @@ class MjxBackend:
 
     def shaped(self, shape):
         """The model with shape index `shape` (traced) in play on the polygon geom."""
-        return self._with_shape(self._shape_rows_of(shape))
+        return self.with_shape_rows(self.shape_rows(shape))
 
     def apply_reset(self, data, reset: rules.Reset, shape):
         """Write the rules' `reset` into `data`: the relaunched polygon, the cannon's aim, a
@@ -171,13 +172,13 @@ class MjxBackend:
 
     def physics_step(self, data, shape, ctrl):
         """One control step's physics of one simulation: `ctrl` (3,) held for the scene's
-        substeps, with the polygon of shape index `shape` (the environment's step; `_physics`
+        substeps, with the polygon of shape index `shape` (the environment's step; `batch_physics`
         is the same for a (P, E) batch)."""
         m = self.shaped(shape)
         data = data.replace(ctrl=ctrl)
         return jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: step(m, d), data)
 
-    def _physics(self, shape, data):
+    def batch_physics(self, shape, data):
         """One control step's physics of every simulation (leading axes (P, E)): the scene's
         substeps of mjx.step, each simulation with its shape's model. The loop over substeps
         holds the vmaps (a loop inside them is batched again, at tracing time), and each
@@ -186,8 +187,8 @@ class MjxBackend:
         at tracing time, where two nested vmaps batched it twice."""
         batch, n = shape.shape, shape.size
         flat = lambda tree: jax.tree.map(lambda x: x.reshape((n,) + x.shape[len(batch):]), tree)
-        rows = jax.vmap(self._shape_rows_of)(flat(shape))
-        step_all = jax.vmap(lambda rows, d: step(self._with_shape(rows), d))
+        rows = jax.vmap(self.shape_rows)(flat(shape))
+        step_all = jax.vmap(lambda rows, d: step(self.with_shape_rows(rows), d))
         data = jax.lax.fori_loop(0, self.scene.physics.substeps, lambda _, d: step_all(rows, d),
                                  flat(data))
         return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), data)
@@ -239,7 +240,7 @@ class MjxBackend:
 
         def control_step(carry, _):
             data, shape, episode, ctrl = carry
-            data = self._physics(shape, data.replace(ctrl=ctrl))
+            data = self.batch_physics(shape, data.replace(ctrl=ctrl))
             return rules_step(params, pool, data, shape, episode)
 
         (_, _, episode, _), trace = jax.lax.scan(control_step, (data, shape, episode, ctrl), None,
