@@ -118,12 +118,14 @@ def main(argv=None) -> int:
     scene = scene_lib.load()
     convex = sim_mjx.shape_convex(scene)
     data = tuple(jnp.asarray(x) for x in placements(scene, args.placements, args.seed))
-    tests = {"mend": collision._capsule_convex, "mjx_own": collision_convex._capsule_convex}
+    tests = {"mend": collision.capsule_contacts, "mjx_own": collision_convex._capsule_convex}
     if args.against is not None:
         spec = importlib.util.spec_from_file_location("collision_against", args.against)
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
-        tests["against"] = module._capsule_convex
+        # A collision.py from before the mend's contacts were public names them _capsule_convex.
+        tests["against"] = (getattr(module, "capsule_contacts", None)
+                            or getattr(module, "_capsule_convex"))
     results = {}
     for name, fn in tests.items():
         seconds, out = timed(contacts_fn(fn, convex), data, args.repeats)

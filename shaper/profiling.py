@@ -78,7 +78,7 @@ def sources(hlo_text: str) -> dict:
         frame = frames.get(int(frame_id), {}) if frame_id is not None else {}
         loc = locations.get(int(frame.get("file_location_id", 0)), {})
         path = files.get(int(loc.get("file_name_id", 0)))
-        scope = _mjx_scope(op_name)
+        scope = mjx_scope(op_name)
         cat = category(path) if path is not None else None
         # mujoco.mjx's own frames are not recorded (JAX keeps user frames), its named scopes
         # are: an op inside mjx.step is charged to its scope, but for the mend's own code.
@@ -99,7 +99,7 @@ def sources(hlo_text: str) -> dict:
     return out
 
 
-def _mjx_scope(op_name: str) -> str | None:
+def mjx_scope(op_name: str) -> str | None:
     """'forward/fwd_position' of an op_name inside mujoco.mjx's `step` named scope: its first
     two named scopes (plain names; transforms and loops left out), or None outside it."""
     # A named scope under vmap reads vmap(name); a jitted function jit(name) is no scope.

@@ -85,7 +85,7 @@ def compared():
 
         def one(p, size):
             cap = GeomInfo(pos=p[:3], mat=p[3:].reshape(3, 3), size=size)
-            dist, _, n = collision._capsule_convex(cap, info)
+            dist, _, n = collision.capsule_contacts(cap, info)
             k = jnp.argmin(dist)
             return dist[k], n[k]
         return jax.vmap(one)(pose[:-1], size)
@@ -153,7 +153,7 @@ def test_a_corner_through_a_link_is_pushed_back_where_it_is(depth):
     square = _square_prism(np.radians(45), (corner_x, 0.0, 0.1 * np.sqrt(2) - depth))
     link = GeomInfo(pos=jnp.array([0.5, 0.0, 0.0]), size=jnp.array([0.05, 0.5, 0.0]),
                     mat=jnp.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]))
-    dist, pos, normal = map(np.asarray, collision._capsule_convex(link, square))
+    dist, pos, normal = map(np.asarray, collision.capsule_contacts(link, square))
     active = dist < 0
     assert active.sum() == 1
     k = int(np.argmax(active))

@@ -50,7 +50,7 @@ def test_categories_and_mjx_scopes():
     assert profiling.category("/x/site-packages/mujoco/mjx/_src/solver.py") == "mjx:solver"
     assert profiling.category("/work/main/shaper/sim/collision.py") == "shaper:sim/collision"
     assert profiling.category("/work/main/shaper/rules.py") == "shaper:rules"
-    scope = profiling._mjx_scope
+    scope = profiling.mjx_scope
     assert scope("jit(episodes)/jit(_run)/while/body/closed_call/vmap(step)/forward/"
                  "fwd_position/vmap()/mul") == "forward/fwd_position"
     assert scope("jit(step)/step/forward/solve/while/body/add") == "forward/solve"

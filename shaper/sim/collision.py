@@ -118,9 +118,10 @@ def _outside_contacts(vert, near, side, normal, offsets, a, b, radius):
     return jnp.where(jnp.isfinite(gap), gap - radius, 1.0), pos, normal_out
 
 
-def _capsule_convex(cap, convex):
+def capsule_contacts(cap, convex):
     """Contacts of a capsule and a convex prism along y, both cut by the plane y = 0: (2,)
-    dist, (2, 3) pos, (2, 3) normals from the capsule to the mesh, world frame."""
+    dist, (2, 3) pos, (2, 3) normals from the capsule to the mesh, world frame (what
+    `capsule_convex` hands MJX, with normals rather than contact frames)."""
     # The plane's coordinates, centred on the mesh (small numbers, as a mesh frame's).
     seg = cap.mat[:, 2] * cap.size[1]
     a = _PLANE @ (cap.pos - seg - convex.pos)
@@ -149,7 +150,7 @@ def _capsule_convex(cap, convex):
 @collision_convex.collider(ncon=2)
 def capsule_convex(cap, convex):
     """The contacts of a capsule and a convex mesh, for MJX's collision driver."""
-    dist, pos, n = _capsule_convex(cap, convex)
+    dist, pos, n = capsule_contacts(cap, convex)
     return dist, pos, jax.vmap(math.make_frame)(n)
 
 
