@@ -1,0 +1,116 @@
+"""No script or test reaches a private name of another module: what they need, the owning module
+offers under a public name. A static check over scripts/ and tests/: an attribute `x._name`
+(single underscore) read or written, or named as a string to getattr, setattr, hasattr,
+delattr or monkeypatch.setattr, is an offence unless `x` is self, cls or super() or `_name` is
+defined in the same file (a def, a class or an assignment of its own)."""
+
+import ast
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+FILES = sorted([*ROOT.glob("scripts/*.py"), *ROOT.glob("tests/*.py")])
+
+# Private names of the libraries this project builds on, reached on purpose where no public
+# name gives the same: each is MJX's or Brax's, none this project's (checked below).
+THIRD_PARTY = {
+    "_impl": "mujoco.mjx's Data and Model: the JAX implementation's fields (contacts, "
+             "solver_niter, mesh_convex) have no public accessor",
+    "_COLLISION_FUNC": "mujoco.mjx's collision table, which the mend patches and must leave "
+                       "as it was",
+    "_capsule_convex": "mujoco.mjx's own capsule-mesh contact, which the mend replaces and is "
+                       "timed against (also the mend's name in a collision.py from before "
+                       "capsule_contacts, which bench_contact.py --against may load)",
+    "_PMAP_AXIS_NAME": "Brax's pmap axis, on which the replicated state must be placed",
+}
+# Offences whose fix belongs to a module that another branch is reworking: (file, name).
+PENDING = {
+    ("tests/test_ppo.py", "_device_put_replicated"):
+        "shaper/ppo.py (reworked on branch i39-ppo) is to make it public",
+}
+
+ACCESSORS = {"getattr", "setattr", "hasattr", "delattr"}
+
+
+def private(name) -> bool:
+    return isinstance(name, str) and name.startswith("_") and not name.startswith("__")
+
+
+def own_names(tree) -> set:
+    """Names the file defines itself: defs, classes, assigned names and arguments, and
+    attributes it assigns on self."""
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            names.add(node.id)
+        elif isinstance(node, ast.arg):
+            names.add(node.arg)
+        elif (isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store)
+              and isinstance(node.value, ast.Name) and node.value.id == "self"):
+            names.add(node.attr)
+    return names
+
+
+def is_own_receiver(node) -> bool:
+    if isinstance(node, ast.Name):
+        return node.id in ("self", "cls")
+    return (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+            and node.func.id == "super")
+
+
+def reaches(source: str) -> list:
+    """[(line, name, what)] of every private name the source reaches on another module's
+    object."""
+    tree = ast.parse(source)
+    own = own_names(tree)
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and private(node.attr):
+            if node.attr not in own and not is_own_receiver(node.value):
+                found.append((node.lineno, node.attr, ast.unparse(node)))
+        elif isinstance(node, ast.Call) and len(node.args) >= 2:
+            func = node.func
+            called = func.id if isinstance(func, ast.Name) else (
+                func.attr if isinstance(func, ast.Attribute) else None)
+            name = node.args[1].value if isinstance(node.args[1], ast.Constant) else None
+            if called in ACCESSORS and private(name) and name not in own:
+                found.append((node.lineno, name, ast.unparse(node)[:80]))
+    return found
+
+
+def test_the_check_finds_what_it_is_for():
+    assert [n for _, n, _ in reaches("from shaper.sim import cpu\ncpu.CpuBackend(s)._batch(4)")] \
+        == ["_batch"]
+    assert [n for _, n, _ in reaches("import m\nmonkeypatch.setattr(m, '_cache', {})")] \
+        == ["_cache"]
+    assert [n for _, n, _ in reaches("x = getattr(obj, '_hidden', None)")] == ["_hidden"]
+    assert reaches("class A:\n    def _f(self):\n        return self._g\n"
+                   "    def h(self):\n        return A()._f()") == []
+    assert reaches("def _helper():\n    pass\nimport mod\nmod._helper = _helper") == []
+    assert reaches("x.__class__.__name__; super()._private") == []
+
+
+def test_no_script_or_test_reaches_a_private_name_of_another_module():
+    offences, used = [], set()
+    for path in FILES:
+        rel = path.relative_to(ROOT).as_posix()
+        for line, name, what in reaches(path.read_text()):
+            if name in THIRD_PARTY or (rel, name) in PENDING:
+                used.add(name if name in THIRD_PARTY else (rel, name))
+                continue
+            offences.append(f"{rel}:{line}: {what}")
+    assert offences == [], "private names reached (make them public in their module):\n" + \
+        "\n".join(offences)
+    # An allowance nothing needs any more is removed with the last use.
+    assert set(THIRD_PARTY) | set(PENDING) == used
+
+
+@pytest.mark.parametrize("name", sorted(THIRD_PARTY))
+def test_the_allowed_private_names_are_not_this_projects(name):
+    # A name of the project's own under an allowance would let a reach into it pass.
+    for path in sorted((ROOT / "shaper").rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        assert name not in own_names(tree), f"{path.relative_to(ROOT)} defines {name}"
