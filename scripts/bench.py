@@ -348,9 +348,9 @@ def ceiling_native(backend, population: int, steps: int, repeats: int):
 
 
 @functools.cache
-def _native_open_loop(population: int, width: int, clock: int):
+def _native_open_loop(population: int, width: int, clock_column: int):
     """jit(fori_loop of the native step with ctrl 0), compiled once per size: -> the clocks
-    (column `clock` of the state rows)."""
+    (column `clock_column` of the state rows)."""
     import jax
     import jax.numpy as jnp
     from shaper.sim import native
@@ -358,7 +358,7 @@ def _native_open_loop(population: int, width: int, clock: int):
 
     @jax.jit
     def loop(handle, n):
-        body = lambda t, clock: native.step(handle, out, width)[:, clock]
+        body = lambda t, clock: native.step(handle, out, width)[:, clock_column]
         return jax.lax.fori_loop(0, n, body, jnp.zeros(population))
     return loop
 
