@@ -86,7 +86,8 @@ def test_script_report_and_json(checkpoint, tmp_path, capsys):
         for e, share in p["outcomes"].items():     # every share with its interval
             lo, hi = p["intervals"][e]
             assert 0 <= lo <= share <= hi <= 1
-        assert p["arm_contacts_per_flight"] >= 0
+        contacts = p["arm_contacts_per_flight"] * p["flights"]    # a count over the flights
+        assert contacts == pytest.approx(round(contacts), abs=1e-6)
         assert set(p["mean_score"]) == set(rules.TABLES)
         o = p["outcomes"]
         expected = (10 * p["arm_contacts_per_flight"] - 250 * o["target_wall"] + 50 * o["safe_wall"]
@@ -105,6 +106,7 @@ def test_script_report_and_json(checkpoint, tmp_path, capsys):
     assert report["policies"]["random"]["agents"] == 2
     # The hanging arm deflects some flights; most still reach the target wall.
     assert report["policies"]["still"]["outcomes"]["target_wall"] > 0.5
+    assert max(p["arm_contacts_per_flight"] for p in report["policies"].values()) > 0
     assert report["policies"]["still"]["outcomes"]["cannon"] == 0.0
     assert 0 < report["launches"]["fires_right"] < 1        # both cannon sides
     pairs = {(c["a"], c["b"]) for c in report["comparisons"]}

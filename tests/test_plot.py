@@ -64,13 +64,19 @@ def test_compare_groups(tmp_path):
     cur = [fake_run(tmp_path / f"c{s}", s) for s in range(3)]
     single = [fake_run(tmp_path / f"s{s}", 10 + s, curriculum=False) for s in range(2)]
     spec = lambda label, runs: f"{label}:" + ",".join(map(str, runs))
+    pixels = {}
     for band in ("minmax", "std"):
         out = tmp_path / f"fig8_{band}.png"
         assert plot_script.main(["--compare", spec("curriculum", cur), spec("single", single),
                                  "--band", band, "--out", str(out)]) == 0
-        assert png_size(out)[0] > 0
+        assert png_size(out) == (800, 420)
+        pixels[band] = np.asarray(Image.open(out))
     assert plot_script.main(["--compare", spec("curriculum", cur), "--metric", "best",
                              "--out", str(tmp_path / "best.png")]) == 0
+    pixels["best"] = np.asarray(Image.open(tmp_path / "best.png"))
+    # Each choice draws its own figure: the spread and the metric are not ignored.
+    assert not np.array_equal(pixels["minmax"], pixels["std"])
+    assert not np.array_equal(pixels["minmax"][:, :, :3], pixels["best"][:, :, :3])
 
 
 def test_table_metric_recomputes_scores_from_counts(tmp_path):

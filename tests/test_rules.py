@@ -330,7 +330,15 @@ def test_physics_check_script_takes_the_physics_and_names_bad_values(tmp_path, c
     report = json.loads(out.read_text())
     assert (report["ls_iterations"], report["joint_gain"], report["substeps"]) == (4, 1.0, 2)
     assert report["solver_iterations"] == scene.Physics().solver_iterations
-    assert report["escapes"] == 0 and report["contacts"] >= 0
+    assert report["escapes"] == 0 and report["contacts"] > 0
+    # Every contact checked once, by the links it touched; none over the bound is more than
+    # were checked, and the worst is the largest ratio's.
+    links = report["one_link"]["contacts"] + report["two_or_more_links"]["contacts"]
+    assert links == report["contacts"]
+    assert report["over_1_with_1ms_slack"] <= report["over_1"] <= report["contacts"]
+    worst = report["worst"]
+    assert worst["outgoing"] / (worst["incoming"] + 2 * worst["link"]) == \
+        pytest.approx(report["largest_ratio"], rel=1e-4)
     with pytest.raises(SystemExit):
         physics_check.main(["--joint-gain", "0", "--json", str(tmp_path / "bad.json")])
     assert "joint_gain=0.0" in capsys.readouterr().err
