@@ -104,10 +104,20 @@ def read_json(path: pathlib.Path, what: str = "file"):
         raise UsageError(f"{what} {str(path)!r} is damaged: not JSON ({e})") from None
 
 
+# The "trainer" a PPO run's config.json names (shaper.ppo); an evolution run's names none.
+PPO_TRAINER = "ppo"
+
+
 def read_config(path: pathlib.Path, d: dict | None = None) -> RunConfig:
     """The RunConfig of a config.json (or of `d`, read from `path`'s run): a UsageError naming
     the file where it is damaged or holds what is not a run's settings."""
     d = read_json(path, "run config") if d is None else d
+    if isinstance(d, dict) and (d.get("trainer") == PPO_TRAINER or "num_envs" in d):
+        # ("num_envs": a PPO config.json from before it named its trainer)
+        raise UsageError(f"{str(path)!r} holds a PPO run's settings (scripts/ppo.py), not an "
+                         "evolution run's: a PPO run is not resumed (Brax's trainer keeps its "
+                         "optimizer state to itself); evaluate.py, render.py and view.py replay "
+                         "its champion and checkpoints")
     try:
         if not isinstance(d, dict):
             raise TypeError(f"a {type(d).__name__}, not settings by name")
@@ -159,6 +169,11 @@ def _npz_bytes(arrays: dict) -> bytes:
 CHECKPOINT_AGENTS = 16
 
 
+def checkpoint_name(generation: int) -> str:
+    """The numbered checkpoint of `generation` (checkpoints/<name>.{npz,json})."""
+    return f"gen_{int(generation):05d}"
+
+
 def save_checkpoint(path: pathlib.Path, trainer, state, info: dict, stats):
     """Write `path`.npz (every array of the state, and the generation's population and scores
     from `stats`, whatever the strategy keeps, so that any checkpoint names its best agent) and
@@ -195,15 +210,22 @@ def load_checkpoint(path: pathlib.Path, template):
     return _unflatten(template, arrays)
 
 
+def save_genome(path: pathlib.Path, config: RunConfig, genome, **meta):
+    """`path`.npz (one genome, (G,)) and `path`.json (`meta`, and the RunConfig `config` that
+    replays it: load_champion reads it back), the .json last: any trainer's champion, or a
+    checkpoint that holds one agent (a PPO run's)."""
+    meta = {**meta, "run": config.to_json(), "n_genes": int(np.size(genome)),
+            "npz": path.with_suffix(".npz").name}
+    atomic_write(path.with_suffix(".npz"), _npz_bytes({"genome": np.asarray(genome, np.float32)}))
+    atomic_write(path.with_suffix(".json"), json.dumps(meta, indent=1).encode())
+
+
 def save_champion(run_dir: pathlib.Path, trainer, genome, score: float, generation: int,
                   table: str):
     """champion.npz (the genome) and champion.json (everything that replays it). `score` is
     its mean episode score in the last generation, under `table`."""
-    meta = {"score": float(score), "generation": int(generation), "table": table,
-            "run": trainer.config.to_json(), "n_genes": int(np.size(genome)),
-            "engine": sim.engine(trainer.backend)}
-    atomic_write(run_dir / "champion.npz", _npz_bytes({"genome": np.asarray(genome, np.float32)}))
-    atomic_write(run_dir / "champion.json", json.dumps(meta, indent=1).encode())
+    save_genome(run_dir / "champion", trainer.config, genome, score=float(score),
+                generation=int(generation), table=table, engine=sim.engine(trainer.backend))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -295,6 +317,22 @@ def load_champion(path, genome: str = "best") -> Champion:
 
 
 # ---------------------------------------------------------------------------------- metrics
+
+def start_metrics(path: pathlib.Path, names):
+    """A new metrics.csv at `path`: its header of column `names` alone."""
+    buf = io.StringIO()
+    csv.DictWriter(buf, fieldnames=names).writeheader()
+    atomic_write(pathlib.Path(path), buf.getvalue().encode())
+
+
+def append_metrics(path: pathlib.Path, names, row: dict):
+    """Append `row` to metrics.csv at `path` and flush it to disk (a kill leaves at most one
+    torn row, which read_metrics leaves out)."""
+    with open(path, "a", newline="") as f:
+        csv.DictWriter(f, fieldnames=names).writerow(row)
+        f.flush()
+        os.fsync(f.fileno())
+
 
 def metric_names(trainer) -> list:
     rates = list(trainer.strategy.rates(trainer.init().strategy))
@@ -634,8 +672,7 @@ class RunDir:
             return state
         self.ckpt_dir.mkdir(parents=True, exist_ok=True)
         atomic_write(self.out / "config.json", json.dumps(self.config.to_json(), indent=1).encode())
-        with open(self.out / "metrics.csv", "w", newline="") as f:
-            csv.DictWriter(f, fieldnames=self.names).writeheader()
+        start_metrics(self.out / "metrics.csv", self.names)
         return self.trainer.init()
 
     def done(self, state) -> bool:
@@ -645,10 +682,7 @@ class RunDir:
         """The metrics row, then the checkpoints of this generation (in that order: a kill
         between them costs only the redone generation), then the champion after the last."""
         row = metric_row(self.trainer, before, state, stats, seconds, steps)
-        with open(self.out / "metrics.csv", "a", newline="") as f:
-            csv.DictWriter(f, fieldnames=self.names).writerow(row)
-            f.flush()
-            os.fsync(f.fileno())
+        append_metrics(self.out / "metrics.csv", self.names, row)
         if not np.asarray(stats["finite"]).any():
             return row   # nothing to keep: train_runs stops, and a resume would redo it
         g, trainer, config = int(state.generation), self.trainer, self.config
@@ -658,7 +692,7 @@ class RunDir:
             save_checkpoint(self.ckpt_dir / f"switch_{g:05d}", trainer, state, info, stats)
         if g % config.checkpoint_every == 0 or row["switched"] or g == config.generations:
             if g % config.checkpoint_every == 0:
-                save_checkpoint(self.ckpt_dir / f"gen_{g:05d}", trainer, state, info, stats)
+                save_checkpoint(self.ckpt_dir / checkpoint_name(g), trainer, state, info, stats)
             if self.refresh_plot is not None:
                 self.refresh_plot(self.out)
         if g == config.generations:
