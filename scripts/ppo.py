@@ -14,7 +14,6 @@ episode steps a generation). Bad settings print one line naming the value and ex
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import pathlib
 import sys
 import time
@@ -42,22 +41,33 @@ HELP = {
 }
 
 
+# The stage settings with a flag of their own (each by its short name, as evolve.py's); any
+# other physics, rules or policy setting is given with --set.
+STAGE_FLAGS = ("substeps", "gravity", "max_joint_rate", "observation", "frame", "obs_scaling",
+               "hidden", "activation")
+
+
 def parse_args(argv=None):
-    from shaper.ppo import PPOConfig
+    from shaper.ppo import OWN_SETTINGS, PPOConfig
+    default = PPOConfig()
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--preset", help="gpu or cpu (default: gpu if JAX sees one, else cpu)")
     # Every setting's flag defaults to None: only what is given overrides the preset.
-    for f in dataclasses.fields(PPOConfig):
-        p.add_argument("--" + f.name.replace("_", "-"), default=None, dest=f.name,
-                       help=HELP.get(f.name, f"(default {f.default!r} in the gpu preset)"))
+    for name in OWN_SETTINGS + STAGE_FLAGS:
+        p.add_argument("--" + name.replace("_", "-"), default=None, dest=name,
+                       help=HELP.get(name, f"(default {default.get(name)!r} in the gpu preset)"))
+    p.add_argument("--set", action="append", default=[], metavar="SETTING=VALUE",
+                   help="any physics, rules or policy setting, by its dotted name or its "
+                        "flag's (repeatable), e.g. physics.joint_gain=0.5 or rules.drag=0.02")
     p.add_argument("--out", help="run directory (default runs/ppo-<preset>-<time>)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
 
-def convert(name: str, text: str, default):
-    """A flag's text as the PPOConfig field's type (tuples as 32/32, booleans true/false)."""
+def convert(flag: str, text: str, default):
+    """A flag's text as the type of its setting's `default` (tuples as 32/32, of the type of
+    the default's items; booleans true/false; integers also as 1e8)."""
     from shaper.settings import UsageError
     try:
         if isinstance(default, bool):
@@ -65,13 +75,15 @@ def convert(name: str, text: str, default):
                 raise ValueError(text)
             return text.lower() in ("true", "1")
         if isinstance(default, tuple):
-            return tuple(int(h) for h in text.split("/"))
+            item = type(default[0]) if default else str
+            return tuple(item(h) for h in text.split("/") if h)
         if isinstance(default, int):
             return int(float(text)) if "e" in text.lower() else int(text)
+        if default is None:
+            raise ValueError(text)
         return type(default)(text)
     except ValueError:
-        raise UsageError(f"--{name.replace('_', '-')}={text!r}: not a valid value "
-                         f"(like {default!r})") from None
+        raise UsageError(f"{flag}={text!r}: not a valid value (like {default!r})") from None
 
 
 def build_config(args):
@@ -81,9 +93,18 @@ def build_config(args):
     preset = args.preset or ("gpu" if gpu_available() else "cpu")
     if preset not in ppo.PRESETS:
         raise UsageError(f"--preset={preset!r}: choose one of {tuple(ppo.PRESETS)}")
-    given = {f.name: convert(f.name, getattr(args, f.name), f.default)
-             for f in dataclasses.fields(ppo.PPOConfig) if getattr(args, f.name) is not None}
-    return preset, ppo.PPOConfig(**{**ppo.PRESETS[preset], **given})
+    default = ppo.PPOConfig()
+    given = {name: convert("--" + name.replace("_", "-"), getattr(args, name), default.get(name))
+             for name in ppo.OWN_SETTINGS + STAGE_FLAGS if getattr(args, name) is not None}
+    for spec in args.set:
+        name, sep, text = spec.partition("=")
+        if not sep:
+            raise UsageError(f"--set={spec!r}: write SETTING=VALUE, e.g. physics.joint_gain=0.5")
+        name = name.strip().replace("-", "_")
+        if ppo.setting_key(name) in {ppo.setting_key(g) for g in given}:
+            raise UsageError(f"--set={spec!r}: {name} is given twice")
+        given[name] = convert(f"--set={name}", text.strip(), default.get(name))
+    return preset, default.replace(**ppo.PRESETS[preset]).replace(**given)
 
 
 @script("ppo.py")
@@ -101,7 +122,7 @@ def main(argv=None) -> int:
     try:
         preset, config = build_config(args)
         out = pathlib.Path(args.out or f"runs/ppo-{preset}-{time.strftime('%Y%m%d-%H%M%S')}")
-        ppo.prepare(out, config)
+        ppo.prepare(out)
     except UsageError as e:
         print(f"ppo.py: error: {e}", file=sys.stderr)
         return 2

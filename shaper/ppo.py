@@ -1,23 +1,27 @@
 """PPO through Brax on the environment (shaper.env): the gradient baseline beside evolution.
 
-Needs the `rl` extra (`pip install -e '.[rl]'`: brax). A run directory, like evolve.py's:
-  config.json                     every setting (PPOConfig)
+Needs the `rl` extra (`pip install -e '.[rl]'`: brax). A run directory in rundir's format,
+written through its functions (PPORun), so that evaluate.py, render.py, view.py, results.py
+and plot.py read it as they read evolve.py's; each evaluation is one "generation":
+  config.json                     every setting (PPOConfig: its own, and the stages' nested;
+                                  "trainer": "ppo", so that evolve.py --resume refuses it)
   metrics.csv                     one row per evaluation (Brax's, on fresh episodes, with the
                                   deterministic policy): env steps, wall seconds, eval reward,
                                   flights, outcome shares, events per episode
   checkpoints/latest.{npz,json}   the policy at the last evaluation
-  checkpoints/eval_NNN.{npz,json} the policy at evaluation NNN
+  checkpoints/gen_NNNNN.{npz,json} the policy at evaluation NNNNN (runs before issue 39:
+                                  eval_NNN, which load the same)
   checkpoints/best.{npz,json}     the policy at the evaluation of the highest eval reward so far
                                   (Brax's own evaluation episodes, from training's keys: not
                                   the held-out flights, so choosing by it is fair)
   champion.{npz,json}             the policy at the end
-  run.lock                        held by the process writing the run
+  run.lock                        rundir.RunLock, held by the one process writing the run
 
-Every .json names a RunConfig whose network is "brax_ppo" (policy.NETWORKS) and every .npz the
-genome of that network (Brax's policy MLP and its observation normalizer, flattened), so
-`rundir.load_champion` and with it evaluate.py, render.py and results.py replay a PPO policy
-like an evolved champion. A run is not resumable (Brax's trainer keeps its optimizer state to
-itself).
+Every .json (rundir.save_genome) names a RunConfig whose network is "brax_ppo"
+(policy.NETWORKS) and every .npz one genome of that network (Brax's policy MLP and its
+observation normalizer, flattened), so `rundir.load_champion` replays any of them like an
+evolved champion. A run is not resumable (Brax's trainer keeps its optimizer state to itself):
+a directory that holds one is refused, by ppo.py and by evolve.py --resume alike.
 
 Steps: `steps` counts the control steps PPO's rollouts simulate (Brax's num_timesteps,
 rounded up to whole training epochs); the evaluations' episodes come on top (in metrics.csv,
@@ -27,10 +31,9 @@ generation (training.Trainer.steps_per_generation): the budget the two are compa
 
 from __future__ import annotations
 
-import csv
+import contextlib
 import dataclasses
 import functools
-import io
 import json
 import math
 import pathlib
@@ -39,29 +42,34 @@ import time
 import numpy as np
 
 from shaper import policy as policy_lib
-from shaper import rules
+from shaper import rundir
+from shaper import rules as rules_lib
 from shaper import scene as scene_lib
-from shaper.rundir import LOCK_NAME, RunLock, atomic_write
-from shaper.settings import RunConfig, UsageError, check_setting
+from shaper.rundir import PPO_TRAINER
+from shaper.settings import RunConfig, UsageError, check_setting, flags_named, setting_name
+
+
+# Brax's PPO policy MLP (its defaults: 32x4, swish), as the policy stage declares a network.
+PPO_POLICY = policy_lib.PolicySettings(hidden=(32, 32, 32, 32), activation="swish", biases=True,
+                                       network="brax_ppo")
+# The stages a PPO run shares with evolution's (settings.STAGES), nested in PPOConfig as in
+# RunConfig: each declares and checks its own settings.
+STAGES = {"physics": scene_lib.Physics, "rules": rules_lib.RulesConfig,
+          "policy": policy_lib.PolicySettings}
 
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    """Every setting of a PPO run. Defaults: the GPU size (see PRESETS)."""
+    """Every setting of a PPO run: its own (the budget, Brax's PPO's numbers, the evaluations)
+    and, nested, the stages' it shares with evolution's RunConfig: the scene's physics, the
+    episode rules and the policy network (Brax's MLP, network "brax_ppo"). Defaults: the GPU
+    size (see PRESETS)."""
 
     steps: int = 100_000_000          # control steps of training rollouts (the budget)
     num_envs: int = 4096
     episode_steps: int = 1200         # 10 s, as evolution's cpu preset and the held-out evaluation
     table: str = "defend"             # the reward's score table
-    observation: str = rules.RulesConfig.observation
-    frame: str = rules.RulesConfig.frame               # "cannon": every flight seen from the left
-    obs_scaling: str = rules.RulesConfig.obs_scaling   # "metric": inputs in [-1, 1]
-    substeps: int = scene_lib.Physics.substeps
-    gravity: float = scene_lib.Physics.gravity
-    max_joint_rate: float = scene_lib.Physics.max_joint_rate
-    hidden: tuple = (32, 32, 32, 32)  # the policy's hidden layers (Brax's default)
     value_hidden: tuple = (256, 256, 256, 256, 256)
-    activation: str = "swish"
     learning_rate: float = 3e-4
     entropy_cost: float = 1e-2
     discounting: float = 0.99
@@ -77,6 +85,9 @@ class PPOConfig:
     evals: int = 20                   # Brax's num_evals: evaluations, the first before training
     eval_envs: int = 256              # episodes per evaluation
     seed: int = 0
+    physics: scene_lib.Physics = scene_lib.Physics()
+    rules: rules_lib.RulesConfig = rules_lib.RulesConfig()
+    policy: policy_lib.PolicySettings = PPO_POLICY
 
     def __post_init__(self):
         need = functools.partial(check_setting, self, flag="")
@@ -86,29 +97,23 @@ class PPOConfig:
                  "must be an integer >= 1")
         need(isinstance(self.evals, int) and self.evals >= 2, "evals",
              "must be an integer >= 2 (one before training, one or more after)")
-        need(self.table in rules.TABLES, "table", f"choose one of {tuple(rules.TABLES)}")
-        need(self.observation in rules.OBSERVATIONS, "observation",
-             f"choose one of {tuple(rules.OBSERVATIONS)}")
-        need(self.activation in policy_lib.ACTIVATIONS, "activation",
-             f"choose one of {tuple(policy_lib.ACTIVATIONS)}")
+        need(self.table in rules_lib.TABLES, "table", f"choose one of {tuple(rules_lib.TABLES)}")
+        for stage, cls in STAGES.items():
+            if not isinstance(getattr(self, stage), cls):
+                raise UsageError(f"{stage}={getattr(self, stage)!r}: must be a "
+                                 f"{cls.__module__}.{cls.__name__}")
+        if self.policy.network != "brax_ppo":
+            raise UsageError(f"policy.network={self.policy.network!r}: PPO trains Brax's MLP, "
+                             "network 'brax_ppo'")
         need(self.batch_size * self.num_minibatches % self.num_envs == 0, "num_envs",
              f"must divide batch-size x num-minibatches ({self.batch_size * self.num_minibatches}): "
              "Brax's PPO splits the envs' rollouts into the minibatches")
-        need(all(int(h) >= 1 for h in self.hidden) and self.hidden, "hidden", "give layer sizes >= 1")
         need(all(int(h) >= 1 for h in self.value_hidden) and self.value_hidden, "value_hidden",
              "give layer sizes >= 1")
         try:
-            self.policy_run_config()   # the scene's, the rules' and the network's own checks
+            self.policy_run_config()   # the run's checks, and the links between the stages
         except ValueError as e:
             raise UsageError(str(e)) from None
-
-    @property
-    def physics(self) -> scene_lib.Physics:
-        return self.policy_run_config().physics
-
-    @property
-    def rules(self) -> rules.RulesConfig:
-        return self.policy_run_config().rules
 
     def env_config(self):
         from shaper.env import EnvConfig
@@ -116,31 +121,85 @@ class PPOConfig:
                          physics=self.physics, rules=self.rules)
 
     def policy_run_config(self) -> RunConfig:
-        """The settings that replay the trained policy (a champion's "run"): the scene, the
-        rules, the episode length and the network; the evolution-only settings keep their
-        defaults and mean nothing here."""
-        return RunConfig.of(episode_steps=self.episode_steps, substeps=self.substeps,
-                            gravity=self.gravity, max_joint_rate=self.max_joint_rate,
-                            observation=self.observation, frame=self.frame,
-                            obs_scaling=self.obs_scaling, hidden=tuple(self.hidden),
-                            activation=self.activation, biases=True, network="brax_ppo",
-                            curriculum="single", single_table=self.table, seed=self.seed)
+        """The settings that replay the trained policy (a champion's "run"): the stages, the
+        episode length and the seed; the evolution-only settings keep their defaults and mean
+        nothing here."""
+        run = RunConfig.of(episode_steps=self.episode_steps, curriculum="single",
+                           single_table=self.table, seed=self.seed)
+        return dataclasses.replace(run, physics=self.physics, rules=self.rules, policy=self.policy)
 
     @property
     def steps_per_update(self) -> int:
         """Control steps simulated per PPO update (Brax's env_step_per_training_step)."""
         return self.batch_size * self.unroll_length * self.num_minibatches
 
+    # ------------------------------------------------------------------ by name
+    def replace(self, **settings) -> "PPOConfig":
+        """This config with `settings` changed: its own by name, the stages' by their dotted
+        ('physics.substeps') or short ('substeps', as evolve.py's flags) names. UsageError
+        names a bad one."""
+        own, staged = {}, {}
+        for name, value in settings.items():
+            stage, field = setting_key(name)
+            if stage:
+                staged.setdefault(stage, {})[field] = value
+            else:
+                own[field] = value
+        stages = {}
+        for stage, fields in staged.items():
+            with flags_named(stage):
+                stages[stage] = dataclasses.replace(getattr(self, stage), **fields)
+        return dataclasses.replace(self, **own, **stages)
+
+    def get(self, name: str):
+        """A setting's value by name (as replace takes them)."""
+        stage, field = setting_key(name)
+        return getattr(getattr(self, stage), field) if stage else getattr(self, field)
+
+    # ------------------------------------------------------------------ config.json
     def to_json(self) -> dict:
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        return {"trainer": PPO_TRAINER, **json.loads(json.dumps(dataclasses.asdict(self)))}
 
     @classmethod
-    def from_json(cls, d: dict) -> "PPOConfig":
-        d = dict(d)
-        for name in ("hidden", "value_hidden"):
-            if name in d:
-                d[name] = tuple(d[name])
-        return cls(**d)
+    def from_json(cls, d: dict, replayed: RunConfig | None = None) -> "PPOConfig":
+        """A PPO config.json's settings: the stages nested (since issue 39), or flat as
+        before. A flat file names only the stage settings PPO had flags for; the rest ran with
+        the defaults of its day, which the run's champion or checkpoints recorded: `replayed`,
+        the RunConfig of one of them (read_config finds it), gives them, and without it a
+        flat file is refused."""
+        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k != "trainer"}
+        if any(isinstance(d.get(stage), dict) for stage in STAGES):
+            nested = {stage: d.pop(stage, {}) for stage in STAGES}
+            for stage, fields in nested.items():
+                d.update({f"{stage}.{k}": tuple(v) if isinstance(v, list) else v
+                          for k, v in fields.items()})
+            return cls().replace(**d)
+        if replayed is None:
+            raise UsageError("a PPO config.json from before its settings were nested by stage "
+                             "(physics, rules, policy) says too little of the physics it ran "
+                             "with: read it with shaper.ppo.read_config(run_dir), which takes "
+                             "the rest from the run's champion or latest checkpoint")
+        return cls(physics=replayed.physics, rules=replayed.rules,
+                   policy=replayed.policy).replace(**d)
+
+
+OWN_SETTINGS = tuple(f.name for f in dataclasses.fields(PPOConfig) if f.name not in STAGES)
+
+
+def setting_key(name: str) -> tuple:
+    """(stage, field) of a PPO setting's name; stage "" for PPO's own. UsageError if it is
+    not one."""
+    key = name.strip().replace("-", "_")
+    if key in OWN_SETTINGS:
+        return "", key
+    stage, field = "", ""
+    with contextlib.suppress(UsageError):
+        stage, _, field = setting_name(key).partition(".")
+    if stage not in STAGES:
+        raise UsageError(f"{name!r} is not a PPO setting: give one of {list(OWN_SETTINGS)} or a "
+                         "physics, rules or policy setting (physics.gravity, rules.frame, "
+                         "policy.hidden, or their short names)")
+    return stage, field
 
 
 PRESETS = {
@@ -191,9 +250,9 @@ def network_factory(config: PPOConfig):
     """Brax's PPO networks (tanh_normal policy) with this run's layers and activation."""
     from brax.training.agents.ppo import networks as ppo_networks
     return functools.partial(ppo_networks.make_ppo_networks,
-                             policy_hidden_layer_sizes=tuple(config.hidden),
+                             policy_hidden_layer_sizes=tuple(config.policy.hidden),
                              value_hidden_layer_sizes=tuple(config.value_hidden),
-                             activation=policy_lib.ACTIVATIONS[config.activation])
+                             activation=policy_lib.ACTIVATIONS[config.policy.activation])
 
 
 def genome_of(config: PPOConfig, params) -> np.ndarray:
@@ -214,29 +273,23 @@ def genome_of(config: PPOConfig, params) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- run directory
 
-def save_policy(path: pathlib.Path, config: PPOConfig, genome, info: dict):
-    """`path`.npz (the genome) and `path`.json (what replays it, the .json last)."""
-    buf = io.BytesIO()
-    np.savez(buf, genome=np.asarray(genome, np.float32))
-    atomic_write(path.with_suffix(".npz"), buf.getvalue())
-    meta = {"trainer": "ppo", "table": config.table, "run": config.policy_run_config().to_json(),
-            "n_genes": int(np.size(genome)), "npz": path.with_suffix(".npz").name, **info}
-    atomic_write(path.with_suffix(".json"), json.dumps(meta, indent=1).encode())
-
-
-METRICS = (["eval", "env_steps", "eval_steps", "wall_seconds", "elapsed_seconds", "eval_reward",
-            "eval_reward_std", "flights"] + [f"share_{e}" for e in rules.OUTCOMES + ("nan",)]
-           + [f"n_{e}" for e in rules.EVENTS] + ["training_sps", "eval_seconds"])
+METRICS = (["generation", "env_steps", "eval_steps", "wall_seconds", "elapsed_seconds",
+            "eval_reward", "eval_reward_std", "flights"]
+           + [f"share_{e}" for e in rules_lib.OUTCOMES + ("nan",)]
+           + [f"n_{e}" for e in rules_lib.EVENTS] + ["training_sps", "eval_seconds"])
+# What steps a PPO run's physics (sim.engine's record): shaper.env's episodes are MJX's.
+ENGINE = {"backend": "mjx"}
 
 
 def metric_row(index: int, step: int, metrics: dict, eval_steps: int, seconds: float,
                elapsed: float) -> dict:
-    """One metrics.csv row from Brax's evaluation metrics: events are per episode (means over
-    the evaluation's episodes), shares those of the flights the episodes completed."""
-    per_episode = {e: float(metrics.get(f"eval/episode_{e}", math.nan)) for e in rules.EVENTS}
-    ends = rules.OUTCOMES + ("nan",)
+    """One metrics.csv row (evaluation `index`: its "generation") from Brax's evaluation
+    metrics: events are per episode (means over the evaluation's episodes), shares those of
+    the flights the episodes completed."""
+    per_episode = {e: float(metrics.get(f"eval/episode_{e}", math.nan)) for e in rules_lib.EVENTS}
+    ends = rules_lib.OUTCOMES + ("nan",)
     flights = sum(per_episode[e] for e in ends)
-    row = {"eval": index, "env_steps": int(step), "eval_steps": int(eval_steps),
+    row = {"generation": index, "env_steps": int(step), "eval_steps": int(eval_steps),
            "wall_seconds": round(seconds, 3), "elapsed_seconds": round(elapsed, 3),
            "eval_reward": float(metrics.get("eval/episode_reward", math.nan)),
            "eval_reward_std": float(metrics.get("eval/episode_reward_std", math.nan)),
@@ -248,60 +301,135 @@ def metric_row(index: int, step: int, metrics: dict, eval_steps: int, seconds: f
     return row
 
 
-def prepare(out: pathlib.Path, config: PPOConfig):
-    """Refuse a directory that holds anything but a stale run.lock; nothing is written."""
-    if out.exists() and (not out.is_dir() or any(p.name != LOCK_NAME for p in out.iterdir())):
-        raise UsageError(f"--out {str(out)!r} exists and is not empty: choose a new directory "
-                         "(PPO runs are not resumed)")
+def prepare(out):
+    """Refuse `out` unless it is new, empty or holds only a stale run.lock (rundir's checks,
+    as for evolve.py): a PPO run is not resumed. Nothing is written."""
+    out = pathlib.Path(out)
+    if (out / "config.json").exists():
+        raise UsageError(f"--out {str(out)!r} already holds a run, and a PPO run is not resumed "
+                         "(Brax's trainer keeps its optimizer state to itself): choose a new --out")
+    rundir.prepare_run_dir(out, None, resume=False)
+
+
+def read_config(run_dir) -> PPOConfig:
+    """The PPOConfig of a PPO run directory's config.json, nested or flat (PPOConfig.from_json:
+    a flat one's stages come from the run's champion or latest checkpoint). UsageError naming
+    the file where it is not a PPO run's or is damaged."""
+    run_dir = pathlib.Path(run_dir)
+    path = run_dir / "config.json"
+    d = rundir.read_json(path, "run config")
+    if not isinstance(d, dict) or not (d.get("trainer") == PPO_TRAINER or "num_envs" in d):
+        raise UsageError(f"{str(path)!r} is not a PPO run's config (scripts/ppo.py)")
+    replayed = None
+    if not any(isinstance(d.get(stage), dict) for stage in STAGES):
+        for name in ("champion.json", "checkpoints/latest.json"):
+            if (run_dir / name).exists():
+                meta = rundir.read_json(run_dir / name, "checkpoint")
+                if isinstance(meta, dict) and "run" in meta:
+                    replayed = rundir.read_config(run_dir / name, meta["run"])
+                    break
+    try:
+        return PPOConfig.from_json(d, replayed)
+    except UsageError as e:
+        raise UsageError(f"{str(path)!r}: {e}") from None
+    except (TypeError, ValueError, KeyError, AttributeError) as e:
+        raise UsageError(f"{str(path)!r} is damaged: {e}") from None
+
+
+class PPORun:
+    """A PPO run's directory, in rundir's format (config.json, metrics.csv, checkpoints,
+    champion, run.lock) and through its writers: each evaluation is a "generation" whose
+    checkpoint (checkpoints/latest and gen_NNNNN, and best) holds the policy as one genome
+    with the RunConfig that replays it, as a champion does.
+
+    take() locks the directory (rundir.RunLock: a second writer, or a run already there, is
+    refused); open() writes the config and the metrics header; record() each evaluation;
+    finish() the champion; close() releases the lock."""
+
+    def __init__(self, out, config: PPOConfig):
+        self.out = pathlib.Path(out)
+        self.config = config
+        self.run_config = config.policy_run_config()
+        self.ckpt_dir = self.out / "checkpoints"
+        self.lock = rundir.RunLock(self.out)
+        self.rows = []
+        self.best = -math.inf
+        self.last = None   # (genome, info) of the last evaluation
+
+    def take(self):
+        self.lock.acquire()
+        try:
+            prepare(self.out)   # again under the lock: a run that ended since is not overwritten
+        except BaseException:
+            self.lock.abandon()
+            raise
+
+    def open(self):
+        self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+        rundir.atomic_write(self.out / "config.json",
+                            json.dumps(self.config.to_json(), indent=1).encode())
+        rundir.start_metrics(self.out / "metrics.csv", METRICS)
+
+    def save(self, path: pathlib.Path, genome, info: dict):
+        rundir.save_genome(path, self.run_config, genome, trainer=PPO_TRAINER,
+                           table=self.config.table, engine=ENGINE, **info)
+
+    def record(self, step: int, metrics: dict, genome, seconds: float, elapsed: float) -> dict:
+        """The metrics row of the evaluation at `step` (Brax's `metrics`), then its checkpoints
+        (in that order, as rundir.RunDir.record). genome: the policy evaluated (genome_of)."""
+        index = len(self.rows)
+        row = metric_row(index, step, metrics,
+                         self.config.eval_envs * self.config.episode_steps * (index + 1),
+                         seconds, elapsed)
+        rundir.append_metrics(self.out / "metrics.csv", METRICS, row)
+        self.rows.append(row)
+        info = {"generation": index, "env_steps": int(step), "score": row["eval_reward"]}
+        self.save(self.ckpt_dir / rundir.checkpoint_name(index), genome, info)
+        self.save(self.ckpt_dir / "latest", genome, info)
+        if row["eval_reward"] > self.best:       # NaN never is
+            self.best = row["eval_reward"]
+            self.save(self.ckpt_dir / "best", genome, info)
+        self.last = (genome, info)
+        return row
+
+    def finish(self):
+        """champion.{npz,json}: the policy of the last evaluation."""
+        genome, info = self.last
+        self.save(self.out / "champion", genome, info)
+
+    def close(self):
+        self.lock.release()
 
 
 def train(config: PPOConfig, out, progress: bool = True, log=None) -> dict:
-    """Train PPO into run directory `out`. Returns the last metrics row."""
-    import jax
-    from brax.training.agents.ppo import train as ppo_train
-
-    from shaper import env as env_lib
-
-    _brax_compat()
-    out = pathlib.Path(out)
-    prepare(out, config)
-    lock = RunLock(out)
-    lock.acquire()
+    """Train PPO into run directory `out` (PPORun). Returns the last metrics row."""
+    run = PPORun(out, config)
+    run.take()
     try:
-        (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-        atomic_write(out / "config.json", json.dumps(config.to_json(), indent=1).encode())
-        with open(out / "metrics.csv", "w", newline="") as f:
-            csv.DictWriter(f, fieldnames=METRICS).writeheader()
+        import jax
+        from brax.training.agents.ppo import train as ppo_train
+
+        from shaper import env as env_lib
+
+        _brax_compat()
+        run.open()
         env = env_lib.ShaperEnv(config.env_config())
         bar = None
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=config.steps, unit="step", unit_scale=True, dynamic_ncols=True)
         t0 = time.perf_counter()
-        state = {"last": t0, "rows": [], "params": {}, "metrics": {}, "best": -math.inf}
-        eval_steps = config.eval_envs * config.episode_steps
+        state = {"last": t0, "params": {}, "metrics": {}}
 
         def flush(step):
-            """Write the row and the checkpoint of the evaluation at `step` once Brax has
-            handed over both its metrics and its params (it does so in either order)."""
+            """Record the evaluation at `step` once Brax has handed over both its metrics and
+            its params (it does so in either order)."""
             if step not in state["params"] or step not in state["metrics"]:
                 return
             now = time.perf_counter()
-            index = len(state["rows"])
-            row = metric_row(index, step, state["metrics"].pop(step), eval_steps * (index + 1),
+            row = run.record(step, state["metrics"].pop(step), state["params"].pop(step),
                              now - state["last"], now - t0)
             state["last"] = now
-            state["rows"].append(row)
-            with open(out / "metrics.csv", "a", newline="") as f:
-                csv.DictWriter(f, fieldnames=METRICS).writerow(row)
-            genome = state["params"].pop(step)
-            info = {"generation": index, "env_steps": int(step), "score": row["eval_reward"]}
-            save_policy(out / "checkpoints" / f"eval_{index:03d}", config, genome, info)
-            save_policy(out / "checkpoints" / "latest", config, genome, info)
-            if row["eval_reward"] > state["best"]:       # NaN never is
-                state["best"] = row["eval_reward"]
-                save_policy(out / "checkpoints" / "best", config, genome, info)
-            state["genome"], state["info"] = genome, info
             if bar is not None:
                 bar.update(min(int(step), config.steps) - bar.n)
                 bar.set_postfix_str(f"reward {row['eval_reward']:.0f}, target wall "
@@ -334,7 +462,7 @@ def train(config: PPOConfig, out, progress: bool = True, log=None) -> dict:
             progress_fn=progress_fn, policy_params_fn=policy_params_fn)
         if bar is not None:
             bar.close()
-        save_policy(out / "champion", config, state["genome"], state["info"])
-        return state["rows"][-1]
+        run.finish()
+        return run.rows[-1]
     finally:
-        lock.release()
+        run.close()
