@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("brax.training.agents.ppo.train")
 
 from shaper import policy as policy_lib  # noqa: E402
-from shaper import ppo, rules, rundir  # noqa: E402
+from shaper import ppo, rules, rundir, scene  # noqa: E402
 from shaper.rundir import load_champion  # noqa: E402
 from shaper.settings import RunConfig, UsageError  # noqa: E402
 
@@ -111,7 +111,7 @@ def test_config_nests_the_stages_and_reads_flat_files(tmp_path):
     servos' gain) from the run's champion, and without one is refused saying why."""
     config = ppo.PPOConfig().replace(substeps=4, frame="cannon", hidden=(16, 8),
                                      **{"physics.joint_gain": 0.25})
-    assert config.physics == ppo.PPOConfig().physics.__class__(substeps=4, joint_gain=0.25)
+    assert config.physics == scene.Physics(substeps=4, joint_gain=0.25)
     assert (config.rules.frame, config.policy.hidden, config.policy.network) == \
         ("cannon", (16, 8), "brax_ppo")
     run = config.policy_run_config()
