@@ -59,7 +59,7 @@ def parse_args(argv=None):
                        help=HELP.get(name, f"(default {default.get(name)!r} in the gpu preset)"))
     p.add_argument("--set", action="append", default=[], metavar="SETTING=VALUE",
                    help="any physics, rules or policy setting, by its dotted name or its "
-                        "flag's (repeatable), e.g. physics.joint_gain=0.5 or rules.drag=0.02")
+                        "flag's (repeatable), e.g. physics.joint_gain=0.5 or rules.count_per_step=true")
     p.add_argument("--out", help="run directory (default runs/ppo-<preset>-<time>)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
