@@ -183,8 +183,9 @@ def score(counts, table):
 RULES_RANGES = {
     "cannon_x": Range(0, 7, open_high=True, unit="m", note="inside the walls"),
     "cannon_height": Range(-3.75, 3.75, unit="m"),
-    "elevation_right": Range(-90, 90, unit="degrees"),
-    "elevation_left": Range(-90, 90, unit="degrees"),
+    # Above the horizontal the cannon fires along; past 90 it fires back over itself.
+    "elevation_right": Range(-180, 180, unit="degrees"),
+    "elevation_left": Range(-180, 180, unit="degrees"),
     "speed": Range(0, 100, open_low=True, unit="m/s"),
     "launch_tries": Range(1, 10_000, integer=True),
     "launch_pool": Range(1, 100_000, integer=True),

@@ -255,7 +255,7 @@ def test_settings_by_dotted_name_and_help_shows_the_defaults_used():
     assert config.strategy.mutation == "swap" and config.rules.count_per_step
     assert config.strategy.population == 16
     shown = evolve_script("--help").stdout
-    assert "(default: presets paper 16, cpu 32, gpu 512, defend 64, original 16)" in " ".join(shown.split())
+    assert "(default: presets paper 16, cpu 32, gpu 512, defend 64, goal_cpu 64, original 16)" in " ".join(shown.split())
     assert "None" not in shown
 
 
