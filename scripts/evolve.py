@@ -16,6 +16,7 @@ change no file.
 from __future__ import annotations
 
 import argparse
+import math
 import pathlib
 import sys
 import time
@@ -245,9 +246,10 @@ def main(argv=None) -> int:
         rows = rundir.read_metrics(o / "metrics.csv")
         last = rows[-1] if rows else {}
         share = rundir.outcome_share(last) if last else float("nan")
+        target = (f"{share:.1%} of its flights to the target wall" if not math.isnan(share)
+                  else "no flight of its last generation completed")
         print(f"{o}: generation {last.get('generation')}, best {float(last.get('best', 'nan')):.1f}, "
-              f"mean {float(last.get('mean', 'nan')):.1f} ({last.get('milestone')}), "
-              f"{share:.1%} of its flights to the target wall; "
+              f"mean {float(last.get('mean', 'nan')):.1f} ({last.get('milestone')}), {target}; "
               f"champion {o / 'champion.json'}, plot {o / 'scores.png'}")
     print(f"done in {time.perf_counter() - t0:.0f} s", flush=True)
     if args.final_flights:
