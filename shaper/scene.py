@@ -77,10 +77,11 @@ class Physics:
     """Physics and scene settings. `substeps` physics steps make one 1/120 s control step."""
 
     # 3 physics steps per control step, Newton 6/6 and the velocity servos at half their full
-    # gains, all as models/shaper.xml says (since 2026-12-21; PHYSICS_BEFORE for what ran before): the physics under which no
-    # contact with one link gains energy on C MuJoCo or on MJX (of 512 random networks' pinches
-    # between links, one on C MuJoCo), nothing escapes, and every outcome share stays within
-    # 1.6 points of a 4x finer step (README, "Physics you can trust").
+    # gains, all as models/shaper.xml says (since 2026-12-21; PHYSICS_BEFORE for what ran
+    # before): the physics under which no contact with one link gains energy on C MuJoCo or on
+    # MJX (of 512 random networks' pinches between links, one on C MuJoCo), nothing escapes,
+    # and every outcome share stays within 1.6 points of a 4x finer step (README, "Physics you
+    # can trust").
     substeps: int = 3
     gravity: float = 5.0          # m/s^2 downwards; the original's 500 px/s^2. The paper: 10.
     max_joint_rate: float = 4.0   # rad/s, the velocity actuators' control range
