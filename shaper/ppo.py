@@ -46,7 +46,7 @@ from shaper import rundir, scoring
 from shaper import rules as rules_lib
 from shaper import scene as scene_lib
 from shaper.rundir import PPO_TRAINER
-from shaper.settings import RunConfig, UsageError, check_setting, flags_named, setting_name
+from shaper.settings import RunConfig, UsageError, check_setting, replace_staged, setting_name
 
 
 # Brax's PPO policy MLP (its defaults: 32x4, swish), as the policy stage declares a network.
@@ -138,18 +138,7 @@ class PPOConfig:
         """This config with `settings` changed: its own by name, the stages' by their dotted
         ('physics.substeps') or short ('substeps', as evolve.py's flags) names. UsageError
         names a bad one."""
-        own, staged = {}, {}
-        for name, value in settings.items():
-            stage, field = setting_key(name)
-            if stage:
-                staged.setdefault(stage, {})[field] = value
-            else:
-                own[field] = value
-        stages = {}
-        for stage, fields in staged.items():
-            with flags_named(stage):
-                stages[stage] = dataclasses.replace(getattr(self, stage), **fields)
-        return dataclasses.replace(self, **own, **stages)
+        return replace_staged(self, settings, setting_key)
 
     def get(self, name: str):
         """A setting's value by name (as replace takes them)."""

@@ -145,18 +145,10 @@ class RunConfig:
     def replace(self, **settings) -> "RunConfig":
         """This config with `settings` changed, by their dotted ('physics.substeps') or short
         ('substeps') names; UsageError names a bad one, as its flag."""
-        own, staged = {}, {}
-        for name, value in settings.items():
+        def key(name):
             stage, dot, field = setting_name(name).partition(".")
-            if dot:
-                staged.setdefault(stage, {})[field] = value
-            else:
-                own[stage] = value
-        stages = {}
-        for stage, fields in staged.items():
-            with flags_named(stage):
-                stages[stage] = dataclasses.replace(getattr(self, stage), **fields)
-        return dataclasses.replace(self, **own, **stages)
+            return (stage, field) if dot else ("", stage)
+        return replace_staged(self, settings, key)
 
     def get(self, name: str):
         """A setting's value by its dotted or short name."""
@@ -204,6 +196,24 @@ NAMES = (*RUN_SETTINGS, *(f"{stage}.{f.name}" for stage, cls in STAGES.items()
                           for f in dataclasses.fields(cls)))
 SHORT = {short_name(n): n for n in NAMES}
 assert len(SHORT) == len(NAMES), "two stages' settings share a short name"
+
+
+def replace_staged(config, settings: dict, key):
+    """`config` (a dataclass of stage configs and settings of its own) with `settings`
+    changed; key(name) gives (stage, field), stage "" for the config's own. Each stage is
+    rebuilt once, its errors named as its flags."""
+    own, staged = {}, {}
+    for name, value in settings.items():
+        stage, field = key(name)
+        if stage:
+            staged.setdefault(stage, {})[field] = value
+        else:
+            own[field] = value
+    stages = {}
+    for stage, fields in staged.items():
+        with flags_named(stage):
+            stages[stage] = dataclasses.replace(getattr(config, stage), **fields)
+    return dataclasses.replace(config, **own, **stages)
 
 
 @contextlib.contextmanager
