@@ -20,7 +20,8 @@ _LAUNCHES_ONE_HOT = np.eye(len(EVENTS), dtype=np.int32)[EVENTS.index("launches")
 
 
 def detect_events(config: RulesConfig, consts: Consts, episode: Episode, view: View):
-    """This step's events, (len(EVENTS),) int32, the arm latch, and whether the flight ended.
+    """This step's events, (len(EVENTS),) int32, what the flight carries to its next step
+    (Flight: the arm latch, the arm's touch, the approach level), and whether it ended.
 
     A contact event needs the polygon touching the object (a contact sensor) while its
     velocity changed by more than `contact_dv` beyond gravity in this step (grazing and
@@ -86,7 +87,6 @@ class Flight(NamedTuple):
     arm_latched: jax.Array   # bool: the current arm contact was already counted
     touched: jax.Array       # bool: the arm touched the polygon in this flight
     approach: jax.Array      # int32: the deepest goal_approach level reached
-
 
 
 def approach_level(config: RulesConfig, consts: Consts, episode: Episode, view: View):

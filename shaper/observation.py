@@ -46,7 +46,8 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
     "intercept" appends 5 inputs (see OBSERVATIONS): the angle scaled as the links' angles,
     the others in [-1, 1]; "program" clips and divides them by 10 too."""
     mirror = mirrors(config, episode)
-    view, launch_angle, cannon_pos = in_frame(mirror, view, episode)
+    view, launch_angle, to_frame = in_frame(mirror, view, episode)
+    cannon_pos = to_frame(episode.cannon_pos)
     angle, rate, starts, ends = link_geometry(consts, view.joint_angle, view.joint_vel)
     launch = episode.launch
     if config.obs_scaling == "program":
@@ -83,8 +84,7 @@ def observe(config: RulesConfig, consts: Consts, episode: Episode, view: View):
     if "elbow_sin" in names:
         parts.append(sincos(view.joint_angle[1:]).reshape(-1))
     if "goal_crossing_z" in names:
-        flip_x = jnp.stack([jnp.where(mirror, -1.0, 1.0), 1.0])
-        mouth = goal_mouth(consts, episode) * flip_x
+        mouth = to_frame(goal_mouth(consts, episode))
         approaching, _, z = crossing(consts, view, base=mouth)
         parts.append((mouth - view.polygon_pos) / jnp.array(ARENA_HALF))
         parts.append(jnp.stack([approaching.astype(jnp.float32),
@@ -101,8 +101,9 @@ def mirrors(config: RulesConfig, episode: Episode):
 
 
 def in_frame(mirror, view: View, episode: Episode):
-    """(view, launch angle, cannon position) in the policy's frame: mirrored left to right
-    where `mirror`, which turns x and every angle and rate about the y axis round."""
+    """(view, launch angle, to_frame) in the policy's frame: mirrored left to right where
+    `mirror`, which turns x and every angle and rate about the y axis round; to_frame(p)
+    takes a world point (2,) there (the cannon's, the goal box's mouth)."""
     sign = jnp.where(mirror, -1.0, 1.0)
     flip_x = jnp.stack([sign, jnp.ones_like(sign)])
     view = view.replace(polygon_pos=view.polygon_pos * flip_x, polygon_vel=view.polygon_vel * flip_x,
@@ -110,7 +111,7 @@ def in_frame(mirror, view: View, episode: Episode):
                         polygon_angvel=view.polygon_angvel * sign,
                         joint_angle=view.joint_angle * sign, joint_vel=view.joint_vel * sign)
     launch_angle = jnp.where(mirror, math.pi - episode.launch.angle, episode.launch.angle)
-    return view, launch_angle, episode.cannon_pos * flip_x
+    return view, launch_angle, lambda point: point * flip_x
 
 
 def world_command(config: RulesConfig, episode: Episode, ctrl):

@@ -9,7 +9,7 @@ import pathlib
 import numpy as np
 
 from shaper import rules, scoring
-from shaper.rundir import read_checkpoint, read_metrics, trained_so_far
+from shaper.rundir import outcome_share, read_checkpoint, read_metrics, trained_so_far
 from shaper.settings import RunConfig, UsageError
 
 MILESTONE_COLOURS = {"contact": "#fde9c9", "safe_wall": "#d9ecf7", "goal_box": "#dff3dc",
@@ -114,18 +114,17 @@ def metric_curve(run_dir, metric: str):
                          f"{METRICS + tuple(scoring.TABLES) + SHARE_METRICS}")
     run_dir = pathlib.Path(run_dir)
     rows = read_metrics(run_dir / "metrics.csv")
+    if metric in SHARE_METRICS:   # NaN where a generation completed no flight
+        outcome = metric.removesuffix("_share")
+        return c["generation"], np.array([outcome_share(r, outcome) for r in rows])
     try:
         config = RunConfig.from_json(json.loads((run_dir / "config.json").read_text()))
         episodes = config.strategy.population * config.episodes_per_agent
     except UsageError:   # not an evolution run's settings (a PPO run's): one episode a row
         episodes = 1
-    # An event newer than the run (goal_approach, 2026-12-24) counted none: its cell is missing or empty.
-    counts = np.array([[float(r.get(f"n_{e}") or 0) for e in rules.EVENTS] for r in rows]
+    # An event newer than the run (goal_approach, 2026-12-24) counted none: it has no column.
+    counts = np.array([[float(r.get(f"n_{e}", 0)) for e in rules.EVENTS] for r in rows]
                       ).reshape(-1, len(rules.EVENTS))
-    if metric in SHARE_METRICS:
-        flights = counts[:, [rules.EVENTS.index(o) for o in rules.OUTCOMES]].sum(axis=1)
-        ended = counts[:, rules.EVENTS.index(metric.removesuffix("_share"))]
-        return c["generation"], ended / np.maximum(flights, 1)
     # A generation's counts are pooled over its episodes: their points, not an episode's score.
     return c["generation"], scoring.points(counts, scoring.table_weights(metric)) / episodes
 

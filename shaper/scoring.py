@@ -28,14 +28,11 @@ TABLES = {
     # box ranks above one batted anywhere else. The target wall costs as under 'defend'.
     "goal": {"goal_box": 500.0, "goal_approach": 50.0, "safe_wall": 50.0, "cannon": 100.0,
              "target_wall": -500.0},
-    # The same without the approach levels: what the shaping adds.
-    "goal_plain": {"goal_box": 500.0, "safe_wall": 50.0, "cannon": 100.0, "target_wall": -500.0},
     # 'goal' with the target wall at four times the goal box: under 'goal' a champion traded
     # 36 % goal box for 11 % target wall (held out), a trade this table makes a loss.
     "goal_strict": {"goal_box": 500.0, "goal_approach": 50.0, "safe_wall": 50.0, "cannon": 100.0,
                     "target_wall": -2000.0},
 }
-MILESTONES = ("contact", "safe_wall", "goal_box")
 NAN_SCORE = -1.0e9  # the score of an episode whose physics blew up: worse than any real one
 _NAN = EVENTS.index("nan")
 

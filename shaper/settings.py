@@ -310,7 +310,8 @@ PRESETS = {
     # champion at 0.6 % (RESULTS.md section 2f).
     "gpu": dict(DEFEND, population=512, parents=32, checkpoint_every=10),
     "defend": DEFEND,
-    # The goal box on a small CPU: GOAL for as long as 2 cores give in about 30 minutes.
+    # The goal box on a small CPU: GOAL for 400 generations (its 150 took 1,019 s on 2 cores
+    # beside other work, RESULTS 2m; the whole preset's time is not yet measured).
     "goal_cpu": dict(GOAL, generations=400),
     # The original pymunk program's rules as read in its code (../shared/reference), at the
     # paper's size, with its GA and its scores all at once (one table, 'all'). Its arrow alone,

@@ -398,10 +398,11 @@ def test_goal_approach_counts_each_level_once_a_flight_after_the_arm_touched():
     assert int(episode.flight) == 1 and not bool(episode.touched) and int(episode.approach) == 0
     episode, n = step(episode, 0.3)
     assert n == 0
-    # The 'goal' table pays for each level; 'goal_plain' does not.
+    # The 'goal' table pays 50 for each level.
     counts = episode.counts
-    assert float(scoring.points(counts, scoring.table_weights("goal"))) - float(
-        scoring.points(counts, scoring.table_weights("goal_plain"))) == 3 * 50.0
+    unapproached = counts.at[rules.EVENTS.index("goal_approach")].set(0)
+    goal = scoring.table_weights("goal")
+    assert float(scoring.points(counts, goal)) - float(scoring.points(unapproached, goal)) == 3 * 50.0
 
 
 def test_goal_approach_distances_are_checked():
