@@ -205,9 +205,9 @@ def _champion_scores(stats) -> np.ndarray:
 def load_checkpoint(path: pathlib.Path, template):
     """The state saved at `path`, in the structure (and shapes) of `template`, a fresh state
     of the run's trainer."""
-    with np.load(path.with_suffix(".npz")) as z:
-        arrays = {k[len("state/"):]: z[k] for k in z.files if k.startswith("state/")}
-    return _unflatten(template, arrays)
+    arrays = read_npz(path.with_suffix(".npz"))
+    return _unflatten(template, {k[len("state/"):]: v for k, v in arrays.items()
+                                 if k.startswith("state/")})
 
 
 def save_genome(path: pathlib.Path, config: RunConfig, genome, **meta):
@@ -563,14 +563,11 @@ def _intact_state(path: pathlib.Path, template) -> tuple:
         return None, "no .json"
     except (OSError, ValueError, KeyError, TypeError) as e:
         return None, f".json: {type(e).__name__}: {e}"
-    npz = path.with_suffix(".npz")
-    if not npz.exists():
-        return None, "no .npz"
-    if not zipfile.is_zipfile(npz):   # np.load would take it for a pickle
-        return None, ".npz: not a zip archive (cut short or overwritten)"
     try:
         state = load_checkpoint(path, template)
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+    except UsageError as e:        # the .npz missing or damaged (read_npz says which)
+        return None, str(e)
+    except (OSError, ValueError, KeyError) as e:   # its arrays not the run's state
         return None, f".npz: {type(e).__name__}: {e}"
     if int(state.generation) != generation:
         return None, f".json says generation {generation}, .npz holds {int(state.generation)}"

@@ -230,8 +230,10 @@ def load(physics: Physics = Physics(), shapes=None) -> Scene:
     missing, does not parse or compile, or lacks an element the code names."""
     if not MODEL_PATH.is_file():
         raise UsageError(f"the model {str(MODEL_PATH)!r} does not exist: restore models/shaper.xml")
+    if shapes is not None:    # checked by Physics, outside the model's errors below
+        physics = dataclasses.replace(physics, shapes=shapes)
     try:
-        return _load(physics, shapes)
+        return _load(physics)
     except UsageError:
         raise
     except (ValueError, KeyError, AttributeError, IndexError) as e:
@@ -242,9 +244,7 @@ def load(physics: Physics = Physics(), shapes=None) -> Scene:
                          f"{type(e).__name__}: {why}") from None
 
 
-def _load(physics: Physics, shapes) -> Scene:
-    if shapes is not None:
-        physics = dataclasses.replace(physics, shapes=shapes)
+def _load(physics: Physics) -> Scene:
     shapes = physics.shapes
     shape_models = tuple(load_model(physics, s, MODEL_PATH) for s in shapes)
     model = shape_models[0]
