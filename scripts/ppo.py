@@ -66,22 +66,10 @@ def parse_args(argv=None):
 
 
 def convert(flag: str, text: str, default):
-    """A flag's text as the type of its setting's `default` (tuples as 32/32, of the type of
-    the default's items; booleans true/false; integers also as 1e8)."""
-    from shaper.settings import UsageError
+    """A flag's text as the type of its setting's `default` (settings.value_like)."""
+    from shaper.settings import UsageError, value_like
     try:
-        if isinstance(default, bool):
-            if text.lower() not in ("true", "false", "1", "0"):
-                raise ValueError(text)
-            return text.lower() in ("true", "1")
-        if isinstance(default, tuple):
-            item = type(default[0]) if default else str
-            return tuple(item(h) for h in text.split("/") if h)
-        if isinstance(default, int):
-            return int(float(text)) if "e" in text.lower() else int(text)
-        if default is None:
-            raise ValueError(text)
-        return type(default)(text)
+        return value_like(default, text, flag)
     except ValueError:
         raise UsageError(f"{flag}={text!r}: not a valid value (like {default!r})") from None
 

@@ -253,9 +253,14 @@ def default_of(name: str):
 
 
 def parse_value(name: str, text: str):
-    """A setting's value from text, of the type of its default (tuples split on '/':
-    'schedule=300/300/100', items of the default's items' type). ValueError if it is not one."""
-    default = default_of(name)
+    """A setting's value from text, of the type of its default (value_like)."""
+    return value_like(default_of(name), text, name)
+
+
+def value_like(default, text: str, name: str = "it"):
+    """`text` as a value of the type of `default`: tuples split on '/' ('schedule=300/300/100',
+    items of the default's items' type), booleans true/false/1/0, integers also as 1e8.
+    ValueError if it is not one."""
     if isinstance(default, bool):
         if text.lower() not in ("true", "false", "1", "0"):
             raise ValueError(text)
@@ -263,6 +268,11 @@ def parse_value(name: str, text: str):
     if isinstance(default, tuple):
         item = type(default[0]) if default else str
         return tuple(item(x) for x in text.split("/") if x)
+    if isinstance(default, int) and "e" in text.lower():
+        number = float(text)
+        if number != int(number):
+            raise ValueError(text)
+        return int(number)
     if default is None:
         raise ValueError(f"{name} cannot be given as text")
     return type(default)(text)
