@@ -134,6 +134,11 @@ def script(name: str):
                 line = str(e)
             except OSError as e:
                 line = os_error_line(e)
+            except KeyboardInterrupt:
+                # Ctrl-C (or SIGINT): what was written stays (a run resumes from its newest
+                # checkpoint); no traceback.
+                print(f"{name}: interrupted", file=sys.stderr, flush=True)
+                return 130
             print(f"{name}: error: {line}", file=sys.stderr, flush=True)
             return 2
         return run

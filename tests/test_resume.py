@@ -13,6 +13,7 @@ import pytest
 
 from shaper import plots, rundir, settings, training
 
+from helpers import script_module
 from run_helpers import (ROOT, SMALL, TINY, assert_same_final, evolve_module, evolve_script, final, garble,
                          rows, truncate)
 
@@ -298,3 +299,27 @@ def test_resume_keeps_rows_written_before_a_newer_event(tmp_path):
     kept = rundir.read_metrics(path)
     assert [int(r["generation"]) for r in kept] == [1, 2, 3]
     assert [r["n_goal_approach"] for r in kept[:2]] == ["0", "0"]
+
+
+def test_champion_script_keeps_a_checkpoints_mean_and_refuses_to_overwrite(tmp_path, capsys):
+    # scripts/champion.py: a cut run gets the champion it should have, the genome chosen.
+    champion_script = script_module("champion").main
+    config = settings.RunConfig.of(**{**TINY, "population": 6, "parents": 2, "generations": 2,
+                                      "curriculum": "single", "strategy": "openes"})
+    training.train(config, tmp_path / "run", progress=False)
+    kept = final(tmp_path / "run")
+    out = tmp_path / "kept"
+    gen1 = str(tmp_path / "run" / "checkpoints" / "latest.json")
+    assert champion_script(["--checkpoint", gen1, "--genome", "mean", "--out", str(out)]) == 0
+    mean = rundir.load_champion(out)
+    np.testing.assert_array_equal(mean.genome, kept[rundir.ES_MEAN])
+    assert (mean.generation, mean.config) == (2, config)
+    assert json.loads((out / "champion.json").read_text())["chosen"] == "mean"
+    before = (out / "champion.npz").read_bytes()
+    # Again without --replace: refused, the champion untouched; with it, the best agent.
+    assert champion_script(["--checkpoint", gen1, "--genome", "best", "--out", str(out)]) == 2
+    assert "--replace" in capsys.readouterr().err
+    assert (out / "champion.npz").read_bytes() == before
+    assert champion_script(["--checkpoint", str(tmp_path / "run"), "--genome", "best",
+                            "--out", str(out), "--replace"]) == 0
+    np.testing.assert_array_equal(rundir.load_champion(out).genome, kept["population"][0])
