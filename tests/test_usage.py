@@ -95,8 +95,8 @@ def test_readme_table_of_bad_input_names_tests_that_exist():
     import pathlib
     import re
     root = pathlib.Path(__file__).resolve().parent.parent
-    text = (root / "README.md").read_text()
-    table = text.split("### Bad input and damaged run directories", 1)[1].split("\n## ", 1)[0]
+    text = (root / "docs" / "training.md").read_text()
+    table = text.split("## Bad input and damaged run directories", 1)[1].split("\n## ", 1)[0]
     rows = [line for line in table.splitlines() if line.startswith("| ") and "`tests/" in line]
     assert len(rows) >= 12
     for row in rows:
