@@ -4,7 +4,7 @@
     python scripts/evaluate.py --checkpoint runs/x                   # ~5,000 flights each
     python scripts/evaluate.py --checkpoint runs/x --substeps 8 --json eval.json   # finer physics
     python scripts/evaluate.py --checkpoint runs/x --episode-steps paper   # 60 s episodes
-    python scripts/evaluate.py --checkpoint docs/champion --physics today  # an old champion, today's physics
+    python scripts/evaluate.py --checkpoint docs/champion-defend --physics today  # an old champion, today's physics
     python scripts/evaluate.py --flights 200 --markdown eval.md      # the baselines alone
     python scripts/evaluate.py --checkpoint runs/x --against docs/champion   # two champions, paired
 

@@ -183,7 +183,7 @@ def test_bad_settings_exit_2(tmp_path, capsys):
 
 
 def test_an_old_champion_flies_its_own_physics_or_todays(tmp_path):
-    # docs/champion trained before the physics defaults changed: it replays with its own
+    # docs/champion-defend trained before the physics defaults changed: it replays with its own
     # (scene.PHYSICS_BEFORE), and --physics today puts today's step, solver and servos in.
     before = scene.Physics(**scene.PHYSICS_BEFORE)
     kept = dataclasses.replace(before, gravity=7.0, shapes=("arrow",))
@@ -193,7 +193,7 @@ def test_an_old_champion_flies_its_own_physics_or_todays(tmp_path):
     assert evaluate.flown_physics(kept) == kept
     for physics, want in (("own", before), ("today", scene.Physics())):
         out = tmp_path / f"{physics}.json"
-        assert evaluate_script.main(["--checkpoint", "docs/champion", "--physics", physics,
+        assert evaluate_script.main(["--checkpoint", "docs/champion-defend", "--physics", physics,
                                      "--flights", "2", "--episode-steps", "120",
                                      "--random-genomes", "0", "--quiet", "--json", str(out)]) == 0
         flown = json.loads(out.read_text())["physics"]
@@ -202,12 +202,12 @@ def test_an_old_champion_flies_its_own_physics_or_todays(tmp_path):
     # A champion of today's physics and one of the former fly together only under today's.
     today_run = tmp_path / "today"
     today_run.mkdir()
-    old = json.loads(open("docs/champion/champion.json").read())
+    old = json.loads(open("docs/champion-defend/champion.json").read())
     old["run"] = settings.RunConfig.from_json(old["run"]).replace(
         **{f"physics.{f}": getattr(scene.Physics(), f) for f in scene.PHYSICS_BEFORE}).to_json()
     (today_run / "champion.json").write_text(json.dumps(old))
-    (today_run / "champion.npz").write_bytes(open("docs/champion/champion.npz", "rb").read())
-    pair = ["--checkpoint", "docs/champion", "--against", str(today_run), "--flights", "2",
+    (today_run / "champion.npz").write_bytes(open("docs/champion-defend/champion.npz", "rb").read())
+    pair = ["--checkpoint", "docs/champion-defend", "--against", str(today_run), "--flights", "2",
             "--episode-steps", "120", "--random-genomes", "0", "--quiet"]
     assert evaluate_script.main(pair) == 2
     assert evaluate_script.main([*pair, "--physics", "today"]) == 0
