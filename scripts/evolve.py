@@ -34,13 +34,27 @@ def default_used(name: str) -> str | None:
         dotted = settings.setting_name(name)
     except settings.UsageError:
         return None
-    show = lambda v: (",".join if dotted == "curriculum.schedule" else "/".join)(map(str, v)) \
-        if isinstance(v, tuple) else str(v)
+    def show(v):
+        if isinstance(v, tuple):
+            return (",".join if dotted == "curriculum.schedule" else "/".join)(map(str, v)) or "empty"
+        return "none" if v is None else str(v)
     values = {preset: show(settings.preset_config(preset).get(dotted))
               for preset in settings.PRESETS}
     if len(set(values.values())) == 1:
         return next(iter(values.values()))
     return "presets " + ", ".join(f"{preset} {v}" for preset, v in values.items())
+
+
+# Settings whose flags say more than the setting: --schedule (the mode too, and the
+# generations), --plateau and --single (the mode). Every other setting has its own flag,
+# made from its declaration (settings.flag_options).
+OWN_FLAGS = ("curriculum.mode", "curriculum.schedule")
+
+
+def setting_flags() -> dict:
+    """{dest: dotted name} of the flags made from the settings' declarations."""
+    from shaper import settings
+    return {settings.short_name(n): n for n in settings.NAMES if n not in OWN_FLAGS}
 
 
 def parse_args(argv=None):
@@ -49,29 +63,16 @@ def parse_args(argv=None):
 
     # Every flag defaults to None: only what is given overrides the preset (and, on --resume,
     # must agree with the run's own settings). Its help shows what is used when it is not given.
-    def add(name, **kw):
-        shown = default_used(name.lstrip("-").replace("-", "_"))
-        if shown is not None:
-            kw["help"] = f"{kw.get('help', '')} (default: {shown})".lstrip()
-        return p.add_argument(name, default=None, **kw)
-    add("--preset", choices=None, help="one of " + ", ".join(settings.PRESETS) + "; default: gpu "
-        "where the backend is mjx on a GPU, else defend")
-    add("--population", type=int, help="agents per generation")
-    add("--parents", type=int, help="agents kept each generation (truncation selection)")
-    add("--generations", type=int)
-    add("--episode-steps", type=int, help="control steps per episode (120 a second)")
-    add("--episodes-per-agent", type=int, help="episodes each agent's score averages over")
-    add("--crossover", help="uniform, single_point or average")
-    add("--strategy", help="ga, openes, cmaes or sep_cmaes")
-    add("--schedule", help="generations per milestone, e.g. 300,300,100 (fixed schedule)")
+    p.add_argument("--preset", help="one of " + ", ".join(settings.PRESETS) + "; default: gpu "
+                   "where the backend is mjx on a GPU, else defend")
+    p.add_argument("--schedule", help="generations per milestone, e.g. 300,300,100 (fixed "
+                   f"schedule; default: {default_used('schedule')})")
     p.add_argument("--plateau", action="store_true",
                    help="switch milestones when the mean score plateaus (the paper's rule); "
                         f"default: curriculum {default_used('curriculum')}")
-    p.add_argument("--single", action="store_true", help="one score table for the whole run")
-    add("--single-table", help="the table of --single: all, contact, safe_wall, goal_box or defend")
-    add("--window", type=int, help="the plateau rule's window in generations")
-    add("--seed", type=int)
-    add("--seeds", type=int, help="a sweep over this many seeds, from --seed on")
+    p.add_argument("--single", action="store_true", help="one score table for the whole run "
+                   "(--single-table)")
+    p.add_argument("--seeds", type=int, help="a sweep over this many seeds, from --seed on")
     p.add_argument("--vary", action="append", default=[], metavar="SETTING=V1,V2",
                    help="a sweep over these values of a setting (repeatable; every combination "
                         "runs, times --seeds), e.g. curriculum.mode=schedule,single or "
@@ -79,51 +80,36 @@ def parse_args(argv=None):
     p.add_argument("--set", action="append", default=[], metavar="SETTING=VALUE",
                    help="any setting, by its dotted name or its flag's (repeatable), e.g. "
                         "strategy.mutation=swap or rules.count_per_step=true")
-    add("--backend", help="auto, mjx or cpu")
-    add("--threads", type=int, help="cpu backend threads (0: all cores)")
-    add("--substeps", type=int, help="physics steps per 1/120 s control step")
-    add("--gravity", type=float, help="m/s^2 (the original 5, the paper 10)")
-    add("--max-joint-rate", type=float, help="rad/s")
-    add("--observation", help="the policy's inputs: sincos (the original's 28 with each angle "
-                              "as sine and cosine, 32), paper (the original's 28) or intercept "
-                              "(paper +5: where and when the flight crosses the arm's vertical, the direction where it "
-                              "comes within reach, its age) or sincos_intercept (sincos, the 5 "
-                              "predictions, the elbow's and wrist's joint angles)")
-    add("--obs-scaling", help="program (the original's: pixels over the window, clipped, then "
-                              "/10, so inputs lie in [-0.1, 0.1]) or metric (metres over the "
-                              "arena's half sizes, inputs in [-1, 1])")
-    add("--frame", help="world (the scene as it is) or cannon (mirrored when the cannon fires "
-                        "left, so every flight comes from the left; commands mirrored back)")
-    add("--biases", action="store_true", help="the network's layers have biases")
-    add("--sigma", type=float, help="openes / cmaes / sep_cmaes: the search distribution's spread")
-    add("--learning-rate", type=float, help="openes: Adam's step size")
-    add("--activation", help="hidden-layer activation: linear (the paper's), tanh or relu")
-    add("--hidden", help="hidden layer sizes, e.g. 100 or 64/64")
-    add("--base-policy", help="none (the network alone) or interceptor (the network's output "
-                              "adds to the scripted interceptor's: a residual policy)")
-    add("--output-scale", type=float, help="rad/s per unit of network output (0: the joint-rate limit)")
-    add("--checkpoint-every", type=int)
-    add("--out", help="run directory (default runs/<preset>-<time>)")
-    add("--resume", help="continue the run (or sweep) in this directory, from its newest intact "
-                         "checkpoint; with --generations, extend it")
+    p.add_argument("--out", help="run directory (default runs/<preset>-<time>)")
+    p.add_argument("--resume", help="continue the run (or sweep) in this directory, from its "
+                   "newest intact checkpoint; with --generations, extend it")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--final-flights", type=int, default=1000,
                    help="held-out flights the champion flies at the end, for the summary's "
                         "target-wall share (0: none; scripts/evaluate.py does the full evaluation)")
+    groups = {}
+    for dest, name in setting_flags().items():
+        stage = name.partition(".")[0] if "." in name else "run"
+        if stage not in groups:
+            groups[stage] = p.add_argument_group(f"{stage} settings")
+        groups[stage].add_argument(settings.flag_of(name), dest=dest, **settings.flag_options(
+            settings.declaration(name), default_used(name)))
     return p.parse_args(argv)
 
 
 def build_config(args):
     from shaper import settings
     given = {}   # by dotted name
-    for name in ("population", "parents", "generations", "episode_steps", "episodes_per_agent",
-                 "crossover", "strategy", "window", "seed", "backend", "threads", "substeps",
-                 "gravity", "max_joint_rate", "checkpoint_every", "single_table", "observation",
-                 "activation", "base_policy", "output_scale", "frame", "biases", "sigma", "obs_scaling",
-                 "learning_rate"):
-        value = getattr(args, name)
+    for dest, name in setting_flags().items():
+        value = getattr(args, dest)
+        if isinstance(value, str):
+            try:
+                value = settings.parse_value(name, value.strip())
+            except ValueError:
+                raise settings.UsageError(f"{settings.flag_of(name)}={value!r}: not a valid "
+                                          f"value (like {settings.default_of(name)!r})") from None
         if value is not None:
-            given[settings.setting_name(name)] = value
+            given[name] = value
     for spec in args.set:
         name, sep, text = spec.partition("=")
         if not sep:
@@ -135,11 +121,6 @@ def build_config(args):
             given[dotted] = settings.parse_value(dotted, text.strip())
         except ValueError:
             raise settings.UsageError(f"--set={spec!r}: {text!r} is not a valid {name}") from None
-    if args.hidden is not None:
-        try:
-            given["policy.hidden"] = tuple(int(h) for h in args.hidden.split("/"))
-        except ValueError:
-            raise settings.UsageError(f"--hidden={args.hidden!r}: give layer sizes like 100 or 64/64") from None
     modes = [m for m, on in (("schedule", args.schedule is not None), ("plateau", args.plateau),
                              ("single", args.single)) if on]
     if len(modes) > 1:

@@ -44,8 +44,8 @@ from shaper import launch as launch_lib, rules
 from shaper import scene as scene_lib
 from shaper import sim
 from shaper.rundir import load_champion
-from shaper.settings import RUN_RANGES, RunConfig
-from shaper.usage import Range, check_numbers
+from shaper.settings import RunConfig
+from shaper.usage import Range, check_settings, declared
 
 HELD_OUT_TAG = 0x48454C44  # "HELD"
 BACKENDS = ("cpu", "mjx")
@@ -67,6 +67,7 @@ SIDES = ("left", "right")
 
 # Every numeric setting of EvalConfig, checked by its __post_init__ (shaper.usage); the
 # bounds, far past any real evaluation, are the run's own where they are the same setting.
+RUN_RANGES = declared(RunConfig, "range")
 EVAL_RANGES = {
     "flights": Range(1, 10_000_000, integer=True),
     "episode_steps": dataclasses.replace(RUN_RANGES["episode_steps"], optional=True,
@@ -95,7 +96,7 @@ class EvalConfig:
     scripted: bool = True            # fly the scripted interceptor too, where the inputs allow
 
     def __post_init__(self):
-        check_numbers(self, EVAL_RANGES)
+        check_settings(self, EVAL_RANGES)
         if self.backend not in BACKENDS:
             raise ValueError(f"backend={self.backend!r}: choose one of {BACKENDS}")
 

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from shaper import observation as observation_lib, rules
-from shaper.usage import Range, check_numbers
+from shaper.usage import Range, check_settings, setting
 
 BASES = ("none", "interceptor")
 # What the network's outputs command: "rate", each joint's rate (the paper's); "world_angle",
@@ -58,51 +58,42 @@ N_INPUTS = len(rules.OBSERVATIONS[rules.RulesConfig.observation])
 N_OUTPUTS = 3
 
 
-# Every numeric setting of the policy (PolicySettings, and PolicyConfig's links), checked by
-# PolicySettings.__post_init__ (shaper.usage). A PolicyConfig's other numbers must be finite.
-POLICY_RANGES = {
-    "hidden": Range(1, 4096, integer=True, note="units of each hidden layer"),
-    "output_scale": Range(0, 100, unit="rad/s", note="0: the joint-rate limit"),
-    "max_rate": Range(0, 100, open_low=True, unit="rad/s"),
-    "inputs": Range(1, 10_000, integer=True),
-}
-
-
 @dataclasses.dataclass(frozen=True)
 class PolicySettings:
-    """The policy stage's settings, as a run declares them (RunConfig.policy); checked here.
-    A PolicyConfig adds what follows from the other stages (the inputs, the rate limit)."""
+    """The policy stage's settings, as a run declares them (RunConfig.policy), each declared
+    once (usage.setting) and checked here. A PolicyConfig adds what follows from the other
+    stages (the inputs, the rate limit)."""
 
-    hidden: tuple = (100,)
-    activation: str = "linear"
-    biases: bool = False
+    hidden: tuple = setting((100,), Range(1, 4096, integer=True, note="units of each hidden layer"),
+                            "hidden layer sizes, e.g. 100 or 64/64")
+    activation: str = setting("linear", choices=tuple(ACTIVATIONS),
+                              help="hidden-layer activation: linear (the paper's), tanh, relu or swish")
+    biases: bool = setting(False, help="the network's layers have biases")
     # "none": the network alone (the paper's). "interceptor": the network's output is added to
     # the scripted Interceptor's command (a residual policy), which reads its inputs under
     # `base_rules` (a rules.RulesConfig with the "intercept" observation).
-    base: str = "none"
-    output_scale: float = 0.0     # rad/s per unit of network output; 0: max_rate
+    base: str = setting("none", choices=BASES,
+                        help="none (the network alone) or interceptor (the network's output "
+                             "adds to the scripted interceptor's: a residual policy)")
+    output_scale: float = setting(0.0, Range(0, 100, unit="rad/s", note="0: the joint-rate limit"),
+                                  "rad/s per unit of network output (0: the joint-rate limit)")
     # command="world_angle", the original program's controller: output x angle_scale, clipped
     # to +-10 and then to +-pi, is link i's target world angle (pymunk's, clockwise on screen:
     # ours is its negative), and joint i's rate is angle_gain x (target - the link's world
     # angle), clipped to +-angle_rate. The world angles are read from the inputs under
     # `command_rules` (observation.input_world_angles), the rules config of the observation.
-    command: str = "rate"
-    network: str = "paper"        # see NETWORKS
+    command: str = setting("rate", choices=COMMANDS,
+                           help="rate (outputs are joint rates) or world_angle (the original's "
+                                "controller: outputs are links' target world angles)")
+    network: str = setting("paper", choices=NETWORKS,
+                           help="paper (the evolved MLP) or brax_ppo (Brax's, for PPO)")
 
     def __post_init__(self):
-        check_numbers(self, POLICY_RANGES)
-        if self.network not in NETWORKS:
-            raise ValueError(f"network={self.network!r}: choose one of {NETWORKS}")
+        check_settings(self)
         if self.network == "brax_ppo" and not (self.biases and self.base == "none"
                                                and self.command == "rate"):
             raise ValueError("network='brax_ppo' is Brax's MLP: it has biases, no base policy "
                              "and commands joint rates (command='rate')")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation={self.activation!r}: choose one of {tuple(ACTIVATIONS)}")
-        if self.base not in BASES:
-            raise ValueError(f"base={self.base!r}: choose one of {BASES}")
-        if self.command not in COMMANDS:
-            raise ValueError(f"command={self.command!r}: choose one of {COMMANDS}")
         if self.command == "world_angle" and self.base != "none":
             raise ValueError(f"command='world_angle' with base={self.base!r}: the world-angle "
                              "controller drives the network's output alone (base='none')")
@@ -113,8 +104,9 @@ class PolicyConfig(PolicySettings):
     """A policy's settings and what they take from the other stages: the joint-rate limit, the
     inputs, and the rules the base policy and the world-angle controller read."""
 
-    max_rate: float = 4.0         # rad/s: the scene's control range
-    inputs: int = N_INPUTS
+    max_rate: float = setting(4.0, Range(0, 100, open_low=True, unit="rad/s"),
+                              "rad/s: the scene's control range")
+    inputs: int = setting(N_INPUTS, Range(1, 10_000, integer=True), "the network's inputs")
     base_rules: object = None
     angle_scale: float = 1.1
     angle_gain: float = 1.9 - 0.5 + 0.0005     # 1/s, as the original wrote it

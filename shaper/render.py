@@ -19,7 +19,7 @@ import sys
 
 import numpy as np
 
-from shaper.usage import Range, check_numbers   # the standard library alone
+from shaper.usage import Range, check_settings   # the standard library alone
 
 # ----------------------------------------------------------------------------- OpenGL platform
 
@@ -106,7 +106,7 @@ class VideoConfig:
     overlay: bool = True
 
     def __post_init__(self):
-        check_numbers(self, VIDEO_RANGES)
+        check_settings(self, VIDEO_RANGES)
 
     @property
     def steps(self) -> int:

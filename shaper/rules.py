@@ -21,7 +21,6 @@ under a milestone's table afterwards, outside the physics loop.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +28,7 @@ import numpy as np
 from shaper import pytree
 
 from shaper import scene as scene_lib
-from shaper.usage import Range, check_numbers
+from shaper.usage import Range, check_settings, setting
 
 # Event counters of an episode, in this order.
 EVENTS = ("arm_contact", "target_wall", "safe_wall", "neutral_wall", "goal_box", "cannon",
@@ -129,83 +128,90 @@ def observation_names(config: "RulesConfig") -> tuple:
     return OBSERVATIONS[config.observation]
 
 
-# Every numeric setting of RulesConfig, checked by its __post_init__ (shaper.usage).
-RULES_RANGES = {
-    "cannon_x": Range(0, 7, open_high=True, unit="m", note="inside the walls"),
-    "cannon_height": Range(-3.75, 3.75, unit="m"),
-    # Above the horizontal the cannon fires along; past 90 it fires back over itself.
-    "elevation_right": Range(-180, 180, unit="degrees"),
-    "elevation_left": Range(-180, 180, unit="degrees"),
-    "speed": Range(0, 100, open_low=True, unit="m/s"),
-    "launch_tries": Range(1, 10_000, integer=True),
-    "launch_pool": Range(1, 100_000, integer=True),
-    "flight_timeout": Range(0, 3600, unit="s", note="0: none"),
-    "contact_dv": Range(0, 100, open_low=True, unit="m/s"),
-    "goal_approach": Range(0, 15, open_low=True, unit="m", note="from the goal box's mouth"),
-}
-
-
 @dataclasses.dataclass(frozen=True)
 class RulesConfig:
-    """Every tunable number of the episode rules. Defaults follow the original program."""
+    """Every tunable number of the episode rules, each declared once (usage.setting): its
+    default, range or choices, and help. Defaults follow the original program."""
 
-    cannon_side: str = "random"                # "left" (fires right), "right" (fires left) or "random"
-    cannon_x: float = 4.5                      # |x| of the cannon: px 300 or 1200
-    cannon_height: tuple = (-1.25, 1.25)       # z range: px y in [300, 550]
+    cannon_side: str = setting("random", choices=("random", "left", "right"),
+                               help="left (fires right), right (fires left) or random")
+    cannon_x: float = setting(4.5, Range(0, 7, open_high=True, unit="m", note="inside the walls"),
+                              "|x| of the cannon, m (px 300 or 1200)")
+    cannon_height: tuple = setting((-1.25, 1.25), Range(-3.75, 3.75, unit="m"),
+                                   "the cannon's z range, m (px y in [300, 550])")
     # Elevation above horizontal, degrees: the original's [-60, 20] firing right and
-    # [160, 220] firing left, in pygame's y-down angles.
-    elevation_right: tuple = (-20.0, 60.0)
-    elevation_left: tuple = (-20.0, 40.0)
-    speed: tuple = (7500.0 / 1200.0, 12500.0 / 1200.0)  # impulse / mass, px/s -> m/s
-    aim_at_target: bool = True                 # keep only launches whose free flight hits the target wall
+    # [160, 220] firing left, in pygame's y-down angles. Above the horizontal the cannon fires
+    # along; past 90 it fires back over itself.
+    elevation_right: tuple = setting((-20.0, 60.0), Range(-180, 180, unit="degrees"),
+                                     "elevation range firing right, degrees above horizontal")
+    elevation_left: tuple = setting((-20.0, 40.0), Range(-180, 180, unit="degrees"),
+                                    "elevation range firing left, degrees above horizontal")
+    speed: tuple = setting((7500.0 / 1200.0, 12500.0 / 1200.0),   # impulse / mass, px/s -> m/s
+                           Range(0, 100, open_low=True, unit="m/s"), "launch speed range, m/s")
+    aim_at_target: bool = setting(True, help="keep only launches whose free flight hits the "
+                                             "target wall")
     # Elevations uniform over the whole degrees of the range, ends included (the original's
     # randint), not over the reals.
-    whole_degrees: bool = False
-    launch_tries: int = 32
+    whole_degrees: bool = setting(False, help="elevations in whole degrees (the original's)")
+    launch_tries: int = setting(32, Range(1, 10_000, integer=True),
+                                "launches drawn to find one aimed at the target wall")
     # Launches drawn per episode up front; flight n takes launch n (mod the pool), so every agent
     # meets the same sequence of launches whatever its earlier flights did.
-    launch_pool: int = 256
-    flight_timeout: float = 10.0               # s; 0: none (the original's: only a wall or the goal box ends a flight)
+    launch_pool: int = setting(256, Range(1, 100_000, integer=True),
+                               "launches drawn per episode up front")
+    flight_timeout: float = setting(10.0, Range(0, 3600, unit="s", note="0: none"),
+                                    "s; 0: none (the original's: only a wall or the goal box "
+                                    "ends a flight)")
     # A contact counts when the polygon's velocity changed by more than this beyond gravity in
     # one control step: impulse_dv() of the original's threshold, 300 on mass 12.
-    contact_dv: float = 0.25                   # m/s
-    count_per_step: bool = False               # the original counted arm contact every step
+    contact_dv: float = setting(0.25, Range(0, 100, open_low=True, unit="m/s"),
+                                "m/s of velocity change (beyond gravity) that counts as a hit")
+    count_per_step: bool = setting(False, help="count arm contact at every control step (the "
+                                               "original's)")
     # Outcomes of CONTINUABLE that score at every control step with a strong hit and do not end
     # the flight (the original: both). The default: each ends the flight, scored once.
-    continuing: tuple = ()
+    continuing: tuple = setting((), help="outcomes that score without ending the flight, of "
+                                         "safe_wall/cannon")
     # "region": the goal box scores when the polygon's centre is inside its region. "sides":
     # when the polygon hits one of its three sides (a strong hit, from outside as well: the
     # original's). Either ends the flight.
-    goal: str = "region"
+    goal: str = setting("region", choices=GOAL_RULES,
+                        help="region (the centre inside the goal box) or sides (a hit on one "
+                             "of its sides, the original's)")
     # Distances (m, decreasing) from the goal box's mouth (the middle of its open side) that
     # count as levels of approach: after the arm touched the polygon in a flight, each level
     # the polygon's centre comes within counts one "goal_approach" event, once per flight (a
     # flight's count is the deepest level it reached). Only tables that pay for the event
     # ('goal') score it.
-    goal_approach: tuple = (2.0, 1.0, 0.5)
-    obs_scaling: str = "program"               # "program" (pixels, y down, clip, /10) or "metric"
+    goal_approach: tuple = setting((2.0, 1.0, 0.5),
+                                   Range(0, 15, open_low=True, unit="m",
+                                         note="from the goal box's mouth"),
+                                   "m from the goal box's mouth, decreasing: levels of approach")
+    obs_scaling: str = setting("program", choices=("program", "metric"),
+                               help="program (the original's: pixels over the window, clipped, "
+                                    "then /10, so inputs lie in [-0.1, 0.1]) or metric (metres "
+                                    "over the arena's half sizes, inputs in [-1, 1])")
     # "sincos" (the default of new runs): the original's inputs with angles as sine and
     # cosine, 32; "paper": the original's 28; "intercept" adds 5 predictions to "paper"
     # (see OBSERVATIONS).
-    observation: str = "sincos"
-    frame: str = "world"                       # see FRAMES
+    observation: str = setting(
+        "sincos", choices=tuple(OBSERVATIONS),
+        help="the policy's inputs: sincos (the original's 28 with each angle as sine and "
+             "cosine, 32), paper (the original's 28) or intercept (paper +5: where and when "
+             "the flight crosses the arm's vertical, the direction where it comes within "
+             "reach, its age) or sincos_intercept (sincos, the 5 predictions, the elbow's and "
+             "wrist's joint angles), sincos_goal (sincos_intercept and the goal box's place)")
+    frame: str = setting("world", choices=FRAMES,
+                         help="world (the scene as it is) or cannon (mirrored when the cannon "
+                              "fires left, so every flight comes from the left; commands "
+                              "mirrored back)")
 
     def __post_init__(self):
-        if self.cannon_side not in ("random", "left", "right"):
-            raise ValueError(f"cannon_side={self.cannon_side!r}: choose 'random', 'left' or 'right'")
-        if self.obs_scaling not in ("program", "metric"):
-            raise ValueError(f"obs_scaling={self.obs_scaling!r}: choose 'program' or 'metric'")
-        if self.observation not in OBSERVATIONS:
-            raise ValueError(f"observation={self.observation!r}: choose one of {tuple(OBSERVATIONS)}")
-        if self.frame not in FRAMES:
-            raise ValueError(f"frame={self.frame!r}: choose one of {FRAMES}")
-        check_numbers(self, RULES_RANGES)
+        check_settings(self)
         object.__setattr__(self, "continuing", tuple(self.continuing))
         bad = [e for e in self.continuing if e not in CONTINUABLE]
         if bad or len(set(self.continuing)) != len(self.continuing):
             raise ValueError(f"continuing={self.continuing!r}: each at most once, of {CONTINUABLE}")
-        if self.goal not in GOAL_RULES:
-            raise ValueError(f"goal={self.goal!r}: choose one of {GOAL_RULES}")
         levels = tuple(float(d) for d in self.goal_approach)
         object.__setattr__(self, "goal_approach", levels)
         if any(a <= b for a, b in zip(levels, levels[1:])):

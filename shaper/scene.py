@@ -12,7 +12,7 @@ import pathlib
 import mujoco
 import numpy as np
 
-from shaper.usage import Range, UsageError, check_numbers
+from shaper.usage import Range, UsageError, check_settings, setting
 
 MODEL_PATH = pathlib.Path(__file__).resolve().parent.parent / "models" / "shaper.xml"
 
@@ -55,26 +55,10 @@ def _check_shapes(shapes) -> tuple:
 ORIGINAL_ARROW_MOMENT = 0.0118
 
 
-# Every numeric setting of Physics, checked by its __post_init__ (shaper.usage).
-PHYSICS_RANGES = {
-    "substeps": Range(1, 100, integer=True),
-    # Finite, but no upper bound: tests/test_native.py blows the physics up on purpose at 1e12.
-    "gravity": Range(0, unit="m/s^2", note="its magnitude"),
-    "max_joint_rate": Range(0, MAX_JOINT_RATE, open_low=True, unit="rad/s",
-                            note="faster arms break the physics"),
-    "joint_gain": Range(0, 100, open_low=True, note="1: the servos' full gains"),
-    "solver_iterations": Range(1, 1000, integer=True),
-    "ls_iterations": Range(1, 1000, integer=True),
-    "drag": Range(0, 100, unit="per m", note="0: none"),
-    "drag_tail": Range(0, 10, unit="m"),
-    "drag_moment": Range(0, 100, open_low=True, unit="m^2"),
-    "spin_kept": Range(0, 1, open_low=True, note="1: no spin damping"),
-}
-
-
 @dataclasses.dataclass(frozen=True)
 class Physics:
-    """Physics and scene settings. `substeps` physics steps make one 1/120 s control step."""
+    """Physics and scene settings. `substeps` physics steps make one 1/120 s control step.
+    Each is declared once (usage.setting): its default, range and help."""
 
     # 3 physics steps per control step, Newton 6/6 and the velocity servos at half their full
     # gains, all as models/shaper.xml says (since 2026-12-21; PHYSICS_BEFORE for what ran
@@ -82,26 +66,43 @@ class Physics:
     # MJX (of 512 random networks' pinches between links, one on C MuJoCo), nothing escapes,
     # and every outcome share stays within 1.6 points of a 4x finer step (README, "Physics you
     # can trust").
-    substeps: int = 3
-    gravity: float = 5.0          # m/s^2 downwards; the original's 500 px/s^2. The paper: 10.
-    max_joint_rate: float = 4.0   # rad/s, the velocity actuators' control range
-    joint_gain: float = 0.5       # the velocity servos' kv as a share of their full gains (XML_JOINT_GAIN)
-    solver_iterations: int = 6    # Newton iterations
-    ls_iterations: int = 6        # and its line-search iterations
+    substeps: int = setting(3, Range(1, 100, integer=True),
+                            "physics steps per 1/120 s control step")
+    # Finite, but no upper bound: tests/test_native.py blows the physics up on purpose at 1e12.
+    # The original's 500 px/s^2.
+    gravity: float = setting(5.0, Range(0, unit="m/s^2", note="its magnitude"),
+                             "downwards, m/s^2 (the original 5, the paper 10)")
+    max_joint_rate: float = setting(
+        4.0, Range(0, MAX_JOINT_RATE, open_low=True, unit="rad/s",
+                   note="faster arms break the physics"),
+        "rad/s, the velocity actuators' control range")
+    joint_gain: float = setting(0.5, Range(0, 100, open_low=True, note="1: the servos' full gains"),
+                                "the velocity servos' kv as a share of their full gains "
+                                "(XML_JOINT_GAIN)")
+    solver_iterations: int = setting(6, Range(1, 1000, integer=True), "Newton iterations")
+    ls_iterations: int = setting(6, Range(1, 1000, integer=True),
+                                 "the Newton solver's line-search iterations")
     # The original program's drag on a flying polygon, once per control step (its frame, 1/120
     # s): an impulse of (1 - |d|) x speed^2 x drag x mass against the flight, at the point
     # `drag_tail` behind the centre along the polygon's heading (its local +x: the arrow's
     # nose), d the cosine between flight and heading; then the spin is scaled by `spin_kept`.
     # The rules compute it (events.drag_kick) and every backend adds it to the polygon's
     # velocity. The original's 0.0002 per px is 0.02 per m; 0: no drag (the default).
-    drag: float = 0.0                       # 1/m
-    drag_tail: float = 0.5                  # m: the original's 50 px
-    drag_moment: float = ORIGINAL_ARROW_MOMENT   # m^2 per kg: what the tail impulse turns
-    spin_kept: float = 1.0                  # share of the polygon's spin kept each control step (original 0.5)
-    shapes: tuple = SHAPES                  # the polygon shapes launches draw from
+    drag: float = setting(0.0, Range(0, 100, unit="per m", note="0: none"),
+                          "the original's drag on a flying polygon, per m (original 0.02)")
+    drag_tail: float = setting(0.5, Range(0, 10, unit="m"),
+                               "m behind the polygon's centre where the drag pushes (the "
+                               "original's 50 px)")
+    drag_moment: float = setting(ORIGINAL_ARROW_MOMENT, Range(0, 100, open_low=True, unit="m^2"),
+                                 "m^2 per kg: what the drag's tail impulse turns")
+    spin_kept: float = setting(1.0, Range(0, 1, open_low=True, note="1: no spin damping"),
+                               "share of the polygon's spin kept each control step "
+                               "(original 0.5)")
+    shapes: tuple = setting(SHAPES, help="the polygon shapes launches draw from, e.g. "
+                                         "arrow/square")
 
     def __post_init__(self):
-        check_numbers(self, PHYSICS_RANGES)
+        check_settings(self)
         object.__setattr__(self, "shapes", _check_shapes(self.shapes))
 
     @property

@@ -5,18 +5,19 @@ the trainer."""
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import dataclasses
 import functools
 import json
 
 from shaper import policy as policy_lib
-from shaper import rules, scoring
+from shaper import rules
 from shaper import scene as scene_lib
 from shaper import sim
 from shaper.evolve import curriculum as curriculum_lib
 from shaper.evolve import strategies as strategies_lib
-from shaper.usage import Range, UsageError, check_numbers
+from shaper.usage import Range, UsageError, check_settings, setting
 
 BACKENDS = sim.BACKENDS
 CURRICULA = curriculum_lib.MODES
@@ -38,19 +39,6 @@ SHORT_NAMES = {"strategy.name": "strategy", "curriculum.mode": "curriculum",
                "policy.base": "base_policy"}
 
 
-# The run's own numeric settings (each stage declares its own the same way). The upper
-# bounds are far past any real run: a typo or a unit slip (--episode-steps 1e9) is refused
-# instead of hanging or filling the disk.
-RUN_RANGES = {
-    "generations": Range(1, 10_000_000, integer=True),
-    "episode_steps": Range(1, 432_000, integer=True, note="control steps at 120 a second: up to an hour"),
-    "episodes_per_agent": Range(1, 10_000, integer=True),
-    "seed": Range(0, 2**31 - 1, integer=True),
-    "threads": Range(0, 4096, integer=True, note="0: all cores"),
-    "checkpoint_every": Range(1, integer=True),
-}
-
-
 MAX_GENES = 1_000_000             # weights of one network
 MAX_GENOME_BYTES = 16e9           # a population's genomes (float32)
 MAX_SIMULATIONS = 2**20           # population x episodes per agent
@@ -66,13 +54,20 @@ class RunConfig:
     at its size. Build one with `RunConfig.of(substeps=4, **{"strategy.eta0": 0.05})` or
     change one with `config.replace(...)`: settings by their dotted or short names."""
 
-    generations: int = 700
-    episode_steps: int = 7200
-    episodes_per_agent: int = 1
-    seed: int = 0
-    backend: str = "auto"
-    threads: int = 0                       # cpu backend; 0: all cores
-    checkpoint_every: int = 25
+    # The run's own settings, each declared once (usage.setting), as every stage declares its
+    # own. The upper bounds are far past any real run: a typo or a unit slip
+    # (--episode-steps 1e9) is refused instead of hanging or filling the disk.
+    generations: int = setting(700, Range(1, 10_000_000, integer=True), "generations to run")
+    episode_steps: int = setting(7200, Range(1, 432_000, integer=True,
+                                             note="control steps at 120 a second: up to an hour"),
+                                 "control steps per episode (120 a second)")
+    episodes_per_agent: int = setting(1, Range(1, 10_000, integer=True),
+                                      "episodes each agent's score averages over")
+    seed: int = setting(0, Range(0, 2**31 - 1, integer=True), "the run's random seed")
+    backend: str = setting("auto", choices=BACKENDS, help="auto, mjx or cpu")
+    threads: int = setting(0, Range(0, 4096, integer=True, note="0: all cores"),
+                           "cpu backend threads (0: all cores)")
+    checkpoint_every: int = setting(25, Range(1, integer=True), "generations between checkpoints")
     physics: scene_lib.Physics = scene_lib.Physics()
     rules: rules.RulesConfig = rules.RulesConfig()
     policy: policy_lib.PolicySettings = policy_lib.PolicySettings()
@@ -82,15 +77,10 @@ class RunConfig:
     def __post_init__(self):
         # The run's own settings, and the links between the stages', are checked here; every
         # other setting was checked by its stage's config when that was made.
-        need = functools.partial(check_setting, self)
-        check_numbers(self, RUN_RANGES, UsageError, flag="--")
-        need(self.backend in BACKENDS, "backend", f"choose one of {BACKENDS}")
+        check_settings(self, error=UsageError, flag="--")
         for stage, cls in STAGES.items():
             if not isinstance(getattr(self, stage), cls):
                 raise UsageError(f"{stage}={getattr(self, stage)!r}: must be a {cls.__module__}.{cls.__name__}")
-        if self.curriculum.single_table not in scoring.TABLES:
-            raise UsageError(f"--single-table={self.curriculum.single_table!r}: choose one of "
-                             f"{tuple(scoring.TABLES)}")
         if self.policy.base == "interceptor" and not policy_lib.interceptor_can_read(self.rules):
             raise UsageError(f"--base-policy={self.policy.base!r}: the interceptor reads the "
                              "predicted crossing: add --observation intercept (or sincos_intercept)")
@@ -190,6 +180,21 @@ def short_name(name: str) -> str:
     return SHORT_NAMES.get(name, name.partition(".")[2] or name)
 
 
+def flag_of(name: str) -> str:
+    """A setting's flag ('--max-joint-rate') from its dotted name."""
+    return "--" + short_name(name).replace("_", "-")
+
+
+def declaration(name: str, config=None) -> dataclasses.Field:
+    """A setting's one declaration (the field usage.setting made, in the stage that owns it),
+    by its dotted name in `config` (RunConfig, or another class of stages like it: PPOConfig)."""
+    fields = {f.name: f for f in dataclasses.fields(RunConfig if config is None else config)}
+    stage, dot, field = name.partition(".")
+    if dot:   # the stage's default config is of its class
+        fields = {f.name: f for f in dataclasses.fields(fields[stage].default)}
+    return fields[field or stage]
+
+
 RUN_SETTINGS = tuple(f.name for f in dataclasses.fields(RunConfig) if f.name not in STAGES)
 # Every setting's dotted name (the run's own: plain), and every short name's dotted one.
 NAMES = (*RUN_SETTINGS, *(f"{stage}.{f.name}" for stage, cls in STAGES.items()
@@ -253,8 +258,42 @@ def default_of(name: str):
 
 
 def parse_value(name: str, text: str):
-    """A setting's value from text, of the type of its default (value_like)."""
-    return value_like(default_of(name), text, name)
+    """A setting's value from text, of the type of its default (value_like); 'none' also
+    for one whose declared Range is optional."""
+    default, want = default_of(name), declaration(setting_name(name)).metadata.get("range")
+    if want is not None and want.optional:
+        if text.strip().lower() == "none":
+            return None
+        if default is None:
+            default = 0 if want.integer else 0.0
+    return value_like(default, text, name)
+
+
+def flag_options(field: dataclasses.Field, shown: str | None = None) -> dict:
+    """argparse's options of a setting's flag, read from its declaration (usage.setting): its
+    help, with `shown` (what is used where the flag is not given); a metavar of its choices or
+    its type; --x / --no-x for a boolean. The flag defaults to None (not given), its text
+    taken as it comes (the scripts convert it by the setting's type, parse_value)."""
+    meta, default = field.metadata, field.default
+    help = meta.get("help", "") + (f" (default: {shown})" if shown is not None else "")
+    options = {"default": None, "help": help.strip()}
+    if isinstance(default, bool):
+        return {**options, "action": argparse.BooleanOptionalAction}
+    want = meta.get("range")
+    if meta.get("choices"):
+        metavar = "{" + ",".join(meta["choices"]) + "}"
+    elif isinstance(default, tuple):
+        item = {int: "INT", float: "FLOAT"}.get(type(default[0]) if default else str, "NAME")
+        metavar = f"{item}/..."
+    elif isinstance(default, int) or (want is not None and want.integer):
+        metavar = "INT"
+    elif isinstance(default, float) or want is not None:
+        metavar = "FLOAT"
+    else:
+        metavar = "NAME"
+    if want is not None and want.optional:
+        metavar += "|none"
+    return {**options, "metavar": metavar}
 
 
 def value_like(default, text: str, name: str = "it"):

@@ -1,9 +1,10 @@
-"""Bad input, said in one line: UsageError, the one check of every numeric setting, and the
+"""Bad input, said in one line: UsageError, the one declaration of a setting (`setting`: its
+default, Range, choices and help), the one check of every setting against it, and the
 scripts' one way out (exit status 2).
 
 Imports nothing of shaper, so that every stage's config (scene.Physics, rules.RulesConfig,
-policy.PolicySettings, the strategies', the curriculum's) can check its numbers with
-`check_numbers` and every script can end with `script`."""
+policy.PolicySettings, the strategies', the curriculum's) can declare its settings with
+`setting` and check them with `check_settings`, and every script can end with `script`."""
 
 from __future__ import annotations
 
@@ -65,15 +66,39 @@ class Range:
 FINITE = Range()
 
 
-def check_numbers(config, ranges: dict, error=ValueError, flag: str = "") -> None:
-    """Check every numeric field of the dataclass `config` (numbers, and tuples of numbers;
-    not bools, not None) against its Range in `ranges` ({field: Range}; a field not named
-    must still be finite), and each field named in `ranges` that is not a number. Raises
-    `error`("field=value: must be ...") for the first that fails, in the fields' order: the
-    form shaper.settings turns into the flag's "--field=value: ..."; with `flag` ("--") in
-    that form at once."""
+def setting(default, range: Range | None = None, help: str = "", choices=()):
+    """A dataclass field that declares a setting, once: its default, its Range (a numeric
+    setting's), its choices (a named one's) and its help. check_settings reads the range and
+    the choices; scripts/evolve.py makes the setting's flag, its help and its metavar from
+    them; config.json names it by its field."""
+    return dataclasses.field(default=default, metadata={
+        "range": range, "choices": tuple(choices), "help": help})
+
+
+def declared(config, key: str) -> dict:
+    """{field: its declaration's `key`} ('range', 'choices', 'help') of the dataclass (or its
+    class) `config`, for the fields declared with `setting` that have one."""
+    return {f.name: f.metadata[key] for f in dataclasses.fields(config)
+            if f.metadata.get(key)}
+
+
+def check_settings(config, ranges: dict | None = None, error=ValueError, flag: str = "") -> None:
+    """Check every field of the dataclass `config` against its declaration (`setting`): each
+    numeric one (numbers, and tuples of numbers; not bools, not None) against its Range (one
+    with none must still be finite), each field with a Range that is not a number, and each
+    field with choices against them. `ranges` ({field: Range}) adds ranges of fields declared
+    without `setting`. Raises `error`("field=value: must be ...") or "field=value: choose one
+    of (...)" for the first that fails, in the fields' order: the form shaper.settings turns
+    into the flag's "--field=value: ..."; with `flag` ("--") in that form at once."""
+    ranges = {**declared(config, "range"), **(ranges or {})}
+    choices = declared(config, "choices")
     for field in dataclasses.fields(config):
         value = getattr(config, field.name)
+        name = flag + field.name.replace("_", "-") if flag else field.name
+        if field.name in choices:
+            if value not in choices[field.name]:
+                raise error(f"{name}={value!r}: choose one of {choices[field.name]}")
+            continue
         want = ranges.get(field.name)
         if want is None and not _numeric(value):
             continue
@@ -82,7 +107,6 @@ def check_numbers(config, ranges: dict, error=ValueError, flag: str = "") -> Non
         if value is None and want.optional:
             continue
         if value is None or not all(want.holds(v) for v in items):
-            name = flag + field.name.replace("_", "-") if flag else field.name
             each = "each " if isinstance(value, (tuple, list)) else ""
             raise error(f"{name}={value!r}: {each}{want}")
 

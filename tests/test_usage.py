@@ -23,14 +23,12 @@ NUMERIC = [n for n in settings.NAMES if _numeric(settings.default_of(n))]
 
 
 def test_every_numeric_setting_is_declared():
-    # Each numeric setting has a range, so that none is left checked for finiteness alone.
+    # Each setting is declared once, in its stage (usage.setting), with its help; each numeric
+    # one with a range, so that none is left checked for finiteness alone.
     assert len(NUMERIC) > 30
-    from shaper import policy, rules, scene
-    from shaper.evolve import curriculum, ga, strategies
-    declared = {**settings.RUN_RANGES, **scene.PHYSICS_RANGES, **rules.RULES_RANGES,
-                **policy.POLICY_RANGES, **ga.GA_RANGES, **strategies.ES_RANGES,
-                **curriculum.CURRICULUM_RANGES}
-    undeclared = [n for n in NUMERIC if n.rpartition(".")[2] not in declared
+    unhelped = [n for n in settings.NAMES if not settings.declaration(n).metadata.get("help")]
+    assert unhelped == []
+    undeclared = [n for n in NUMERIC if settings.declaration(n).metadata["range"] is None
                   and n != "curriculum.schedule"]   # its own check: whole numbers >= 1
     assert undeclared == []
 

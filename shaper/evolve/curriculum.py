@@ -26,8 +26,8 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-from shaper import pytree
-from shaper.usage import Range, check_numbers
+from shaper import pytree, scoring
+from shaper.usage import Range, check_settings, setting
 
 # Score tables, in the order the paper trains them (names of shaper.rules' tables).
 MILESTONES: tuple[str, ...] = ("contact", "safe_wall", "goal_box")
@@ -121,42 +121,39 @@ def parse_schedule(text: str) -> tuple[int, ...]:
     return tuple(counts)
 
 
-# The curriculum's numeric settings, checked by CurriculumConfig.__post_init__ (shaper.usage);
-# min_generations (None or an integer) and schedule are checked there as well.
-CURRICULUM_RANGES = {"window": Range(1, integer=True), "gain": Range(0)}
-
-
 @dataclasses.dataclass(frozen=True)
 class CurriculumConfig:
-    """Static curriculum settings (hashable, so it can be a static argument of jit).
+    """Static curriculum settings (hashable, so it can be a static argument of jit), each
+    declared once (usage.setting); schedule is checked in __post_init__ as well.
 
-    mode: "plateau" | "schedule" | "single".
-    milestones: score-table names in training order (plateau and schedule modes).
-    window, gain: the plateau rule (mean not up by `gain` over `window` generations).
-    min_generations: least generations per milestone in plateau mode; None means `window`.
-    schedule: generations per milestone in schedule mode, a tuple or a string "300,300,100";
-        one entry per milestone; the last entry is the last milestone's share of the run.
-    single_table: the table used for the whole run in single mode.
+    schedule may also be given as a string "300,300,100"; one entry per milestone; the last
+    entry is the last milestone's share of the run.
     """
 
-    mode: str = "plateau"
-    milestones: tuple[str, ...] = MILESTONES
-    window: int = 100
-    gain: float = 0.10
-    min_generations: int | None = None
-    schedule: tuple[int, ...] | str = (300, 300, 100)
-    single_table: str = "all"
+    mode: str = setting("plateau", choices=MODES,
+                        help="plateau (switch milestones when the mean score plateaus, the "
+                             "paper's rule), schedule (a fixed number of generations each) or "
+                             "single (one table for the whole run)")
+    milestones: tuple[str, ...] = setting(MILESTONES, help="score-table names in training "
+                                                           "order (plateau and schedule modes)")
+    window: int = setting(100, Range(1, integer=True),
+                          "the plateau rule's window in generations")
+    gain: float = setting(0.10, Range(0), "the plateau rule: the mean not up by this share over "
+                                          "the window")
+    min_generations: int | None = setting(None, Range(0, integer=True, optional=True,
+                                                      note="or none: the window"),
+                                          "least generations per milestone in plateau mode")
+    schedule: tuple[int, ...] | str = setting((300, 300, 100),
+                                              help="generations per milestone (schedule mode)")
+    single_table: str = setting("all", choices=tuple(scoring.TABLES),
+                                help="the score table of single mode")
 
     def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"mode={self.mode!r}: choose one of {MODES}")
         milestones = tuple(self.milestones)
         if not milestones or not all(isinstance(m, str) and m for m in milestones):
             raise ValueError(f"milestones must be non-empty table names, got {self.milestones!r}")
         object.__setattr__(self, "milestones", milestones)
-        check_numbers(self, CURRICULUM_RANGES)
-        if self.least_generations < 0:
-            raise ValueError(f"min_generations={self.min_generations!r}: must be >= 0")
+        check_settings(self)
         schedule = self.schedule
         if isinstance(schedule, str):
             schedule = parse_schedule(schedule)
@@ -169,8 +166,6 @@ class CurriculumConfig:
                 f"milestones {milestones!r}; give one count per milestone"
             )
         object.__setattr__(self, "schedule", schedule)
-        if self.mode == "single" and not (isinstance(self.single_table, str) and self.single_table):
-            raise ValueError(f"single_table={self.single_table!r}: must be a table name")
 
     @property
     def least_generations(self) -> int:

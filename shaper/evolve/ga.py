@@ -36,7 +36,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 from shaper import pytree
-from shaper.usage import Range, check_numbers
+from shaper.usage import Range, check_settings, setting
 
 from shaper.policy import uniform_genomes
 
@@ -211,60 +211,60 @@ def pick_pairs(key: jax.Array, n_children: int, n_parents: int) -> tuple[jax.Arr
 # --------------------------------------------------------------------------------------------
 
 
-# Every numeric setting of the GA, checked by GAConfig.__post_init__ (shaper.usage); the
-# run's strategy stage checks its settings against the same (strategies.StrategyConfig).
 # The population's bound is far past any real run.
 MAX_POPULATION = 100_000
-GA_RANGES = {
-    "population": Range(2, MAX_POPULATION, integer=True),
-    "parents": Range(1, MAX_POPULATION, integer=True),
-    "eta0": Range(0, 1), "eta_floor": Range(0, 1),
-    "eta_decay": Range(0, 1, open_low=True), "gamma_decay": Range(0, 1, open_low=True),
-    "gamma0": Range(0, 100), "gamma_floor": Range(0, 100), "plateau_gain": Range(0),
-    "plateau_window": Range(1, integer=True),
-}
 
 
 @dataclasses.dataclass(frozen=True)
-class GAConfig:
-    """Every tunable number of the GA, defaults from the original program and the paper.
+class Population:
+    """The setting every strategy has (GAConfig's and strategies.ESConfig's)."""
 
-    population, parents: P genomes, of which the best `parents` survive each generation.
-    crossover: "uniform" | "single_point" | "average".
-    mutation: "swap+uniform" (paper: swap over a fraction eta with nudges up to gamma, then
-        uniform noise up to gamma) | "swap" | "uniform" | "swap_up" (the original program's:
-        swap with nudges in [0, gamma) on the swapped genes only) | "none".
-    normalisation: "scale" | "clip" | "minmax" | "none" (see `normalise`).
-    eta0, eta_decay, eta_floor: fraction of genes swapped, decayed per breeding to a floor.
-    gamma0, gamma_decay, gamma_floor: mutation amplitude, likewise.
-    plateau_window, plateau_gain: the doubling rule (mean not up 10 % over 100 generations).
-    """
+    population: int = setting(16, Range(2, MAX_POPULATION, integer=True), "agents per generation")
 
-    population: int = 16
-    parents: int = 6
-    crossover: str = "uniform"
-    mutation: str = "swap+uniform"
-    normalisation: str = "scale"
-    eta0: float = 0.9
-    eta_decay: float = 0.95
-    eta_floor: float = 0.5
-    gamma0: float = 0.01
-    gamma_decay: float = 0.9
-    gamma_floor: float = 0.001
-    plateau_window: int = 100
-    plateau_gain: float = 0.10
+
+@dataclasses.dataclass(frozen=True)
+class GASettings(Population):
+    """The GA's settings as a run sets them (strategies.StrategyConfig has them as its own),
+    each declared once (usage.setting); defaults from the original program and the paper.
+    The mutation schedule: see the module's docstring."""
+
+    parents: int = setting(6, Range(1, MAX_POPULATION, integer=True),
+                           "agents kept each generation (truncation selection)")
+    crossover: str = setting("uniform", choices=tuple(CROSSOVERS),
+                             help="uniform, single_point or average")
+    mutation: str = setting("swap+uniform", choices=MUTATIONS,
+                            help="swap+uniform (the paper's: swap over a fraction eta with nudges "
+                                 "up to gamma, then uniform noise up to gamma), swap, uniform, "
+                                 "swap_up (the original program's: swap with nudges in [0, gamma) "
+                                 "on the swapped genes only) or none")
+    normalisation: str = setting("scale", choices=NORMALISATIONS,
+                                 help="how genomes are brought into [-1, 1] after mutation: "
+                                      "scale, clip, minmax or none (see ga.normalise)")
+    eta0: float = setting(0.9, Range(0, 1), "fraction of genes swapped at first")
+    eta_decay: float = setting(0.95, Range(0, 1, open_low=True),
+                               "eta's factor after each breeding")
+    eta_floor: float = setting(0.5, Range(0, 1), "eta's floor")
+    gamma0: float = setting(0.01, Range(0, 100), "mutation amplitude at first")
+    gamma_decay: float = setting(0.9, Range(0, 1, open_low=True),
+                                 "gamma's factor after each breeding")
+    gamma_floor: float = setting(0.001, Range(0, 100), "gamma's floor")
+
+
+@dataclasses.dataclass(frozen=True)
+class GAConfig(GASettings):
+    """Every tunable number of the GA: its settings and the doubling rule's plateau (the
+    mean not up 10 % over 100 generations), which a run links to its curriculum's window."""
+
+    plateau_window: int = setting(100, Range(1, integer=True),
+                                  "generations the doubling rule looks back")
+    plateau_gain: float = setting(0.10, Range(0), "the rise under which the rates double")
 
     def __post_init__(self):
         # Each message starts "name=value:", as the run's settings name them (shaper.settings).
-        check_numbers(self, GA_RANGES)
+        check_settings(self)
         if not 1 <= self.parents < self.population:
             raise ValueError(f"parents={self.parents!r}: must be an integer with 1 <= parents < "
                              f"population ({self.population})")
-        get_crossover(self.crossover)
-        if self.mutation not in MUTATIONS:
-            raise ValueError(f"mutation={self.mutation!r}: choose one of {MUTATIONS}")
-        if self.normalisation not in NORMALISATIONS:
-            raise ValueError(f"normalisation={self.normalisation!r}: choose one of {NORMALISATIONS}")
 
 
 @pytree.dataclass

@@ -35,8 +35,8 @@ import jax
 import jax.numpy as jnp
 from shaper import pytree
 
-from shaper.evolve.ga import GA, GA_RANGES, GAConfig
-from shaper.usage import Range, check_numbers
+from shaper.evolve.ga import GA, GAConfig, GASettings, Population
+from shaper.usage import Range, check_settings, setting
 
 STRATEGIES = ("ga", "openes", "cmaes", "sep_cmaes")
 
@@ -75,59 +75,39 @@ def to_evosax_fitness(fitness: jax.Array) -> jax.Array:
     return -jnp.where(finite, fitness, worst)
 
 
-# Every numeric setting of the evosax strategies, checked by ESConfig.__post_init__ and, with
-# the GA's, by the run's strategy stage (StrategyConfig).
-ES_RANGES = {
-    "population": GA_RANGES["population"],
-    "sigma": Range(0, 100, open_low=True),
-    "learning_rate": Range(0, 100, open_low=True),
-}
-
-
 @dataclasses.dataclass(frozen=True)
-class ESConfig:
-    """Settings of the evosax strategies.
+class ESConfig(Population):
+    """Settings of the evosax strategies, each declared once (usage.setting); population: P
+    (even for OpenES, which samples antithetic pairs)."""
 
-    population: P (even for OpenES, which samples antithetic pairs).
-    sigma: OpenES's constant noise std, CMA-ES's initial step size (genes live in [-1, 1], so
-        evosax's default of 1.0 would be too coarse).
-    learning_rate: Adam step for OpenES's mean (unused by CMA-ES).
-    """
-
-    population: int = 16
-    sigma: float = 0.1
-    learning_rate: float = 0.05
+    # Genes live in [-1, 1], so evosax's default step size of 1.0 would be too coarse.
+    sigma: float = setting(0.1, Range(0, 100, open_low=True),
+                           "openes / cmaes / sep_cmaes: the search distribution's spread "
+                           "(openes's constant noise std, cmaes's initial step size)")
+    learning_rate: float = setting(0.05, Range(0, 100, open_low=True),
+                                   "openes: Adam's step size for the mean (unused by cmaes)")
 
     def __post_init__(self):
-        check_numbers(self, ES_RANGES)
+        check_settings(self)
+
+
+def _values(config, cls) -> dict:
+    """{field: value} of `config` for the fields of the dataclass `cls`."""
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(cls)}
 
 
 @dataclasses.dataclass(frozen=True)
-class StrategyConfig:
+class StrategyConfig(ESConfig, GASettings):
     """The strategy stage's settings, as a run declares them (RunConfig.strategy): which
-    strategy (`name`) and the tunables of each; the chosen one's are checked by its own config,
+    strategy (`name`) and the tunables of each, declared by their own configs (GASettings,
+    ESConfig: this class has their fields); the chosen one's are checked by its own config,
     which `resolve` builds (GAConfig for the GA, ESConfig for evosax's). Defaults: the paper's
     GA at its size."""
 
-    name: str = "ga"
-    population: int = GAConfig.population
-    parents: int = GAConfig.parents                 # the GA's
-    crossover: str = GAConfig.crossover
-    mutation: str = GAConfig.mutation
-    normalisation: str = GAConfig.normalisation
-    eta0: float = GAConfig.eta0
-    eta_decay: float = GAConfig.eta_decay
-    eta_floor: float = GAConfig.eta_floor
-    gamma0: float = GAConfig.gamma0
-    gamma_decay: float = GAConfig.gamma_decay
-    gamma_floor: float = GAConfig.gamma_floor
-    sigma: float = ESConfig.sigma                   # evosax's
-    learning_rate: float = ESConfig.learning_rate
+    name: str = setting("ga", choices=STRATEGIES, help="ga, openes, cmaes or sep_cmaes")
 
     def __post_init__(self):
-        check_numbers(self, {**GA_RANGES, **ES_RANGES})
-        if self.name not in STRATEGIES:
-            raise ValueError(f"name={self.name!r}: choose one of {STRATEGIES}")
+        check_settings(self)
         if self.name == "openes" and isinstance(self.population, int) and self.population % 2:
             raise ValueError(f"population={self.population!r}: openes samples antithetic pairs: "
                              "use an even population")
@@ -137,14 +117,8 @@ class StrategyConfig:
         """The chosen strategy's config (make_strategy's), with the GA's plateau window (the
         curriculum's, which RunConfig links)."""
         if self.name == "ga":
-            return GAConfig(population=self.population, parents=self.parents,
-                            crossover=self.crossover, mutation=self.mutation,
-                            normalisation=self.normalisation, eta0=self.eta0,
-                            eta_decay=self.eta_decay, eta_floor=self.eta_floor,
-                            gamma0=self.gamma0, gamma_decay=self.gamma_decay,
-                            gamma_floor=self.gamma_floor, plateau_window=plateau_window)
-        return ESConfig(population=self.population, sigma=self.sigma,
-                        learning_rate=self.learning_rate)
+            return GAConfig(**_values(self, GASettings), plateau_window=plateau_window)
+        return ESConfig(**_values(self, ESConfig))
 
 
 @pytree.dataclass
