@@ -22,41 +22,38 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 from shaper.usage import script  # noqa: E402
 
-HELP = {
-    "steps": "control steps of PPO's training rollouts: the budget (Brax's num_timesteps)",
-    "num_envs": "environments stepped in parallel",
-    "episode_steps": "control steps per episode (120 a second)",
-    "table": "score table of the reward: defend, all, contact, safe_wall or goal_box",
-    "observation": "the policy's inputs: sincos, paper, intercept or sincos_intercept",
-    "frame": "world, or cannon (every flight seen from the left, commands mirrored back)",
-    "obs_scaling": "program (the original's, inputs in [-0.1, 0.1]) or metric (in [-1, 1])",
-    "hidden": "policy hidden layers, e.g. 32/32/32/32",
-    "value_hidden": "value network hidden layers",
-    "activation": "swish, tanh, relu or linear",
-    "reward_scaling": "reward multiplier inside PPO's loss",
-    "evals": "evaluations (Brax's num_evals; the first is before training): metrics.csv rows",
-    "eval_envs": "episodes per evaluation",
-    "num_updates_per_batch": "SGD passes over each batch",
-    "normalize_observations": "true or false",
-}
-
-
 # The stage settings with a flag of their own (each by its short name, as evolve.py's); any
-# other physics, rules or policy setting is given with --set.
+# other physics, rules or policy setting is given with --set. Every flag's help, metavar and
+# checks come from its setting's declaration (PPO's own in shaper.ppo.PPOConfig, the stages'
+# in theirs).
 STAGE_FLAGS = ("substeps", "gravity", "max_joint_rate", "observation", "frame", "obs_scaling",
                "hidden", "activation")
 
 
+def default_used(name: str) -> str:
+    """What a setting is when its flag is not given, per preset where they differ."""
+    from shaper.ppo import PPOConfig, PRESETS
+    show = lambda v: "/".join(map(str, v)) if isinstance(v, tuple) else str(v)
+    values = {preset: show(PPOConfig().replace(**changes).get(name))
+              for preset, changes in PRESETS.items()}
+    if len(set(values.values())) == 1:
+        return next(iter(values.values()))
+    return "presets " + ", ".join(f"{preset} {v}" for preset, v in values.items())
+
+
 def parse_args(argv=None):
-    from shaper.ppo import OWN_SETTINGS, PPOConfig
-    default = PPOConfig()
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    from shaper import ppo, settings
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", help="gpu or cpu (default: gpu if JAX sees one, else cpu)")
-    # Every setting's flag defaults to None: only what is given overrides the preset.
-    for name in OWN_SETTINGS + STAGE_FLAGS:
-        p.add_argument("--" + name.replace("_", "-"), default=None, dest=name,
-                       help=HELP.get(name, f"(default {default.get(name)!r} in the gpu preset)"))
+    # Every setting's flag defaults to None: only what is given overrides the preset. A
+    # boolean's flag takes true or false, as it always has here.
+    for name in ppo.OWN_SETTINGS + STAGE_FLAGS:
+        stage, field = ppo.setting_key(name)
+        options = settings.flag_options(settings.declaration(f"{stage}.{field}" if stage else field,
+                                                             ppo.PPOConfig), default_used(name))
+        if options.pop("action", None):
+            options["metavar"] = "{true,false}"
+        p.add_argument("--" + name.replace("_", "-"), dest=name, **options)
     p.add_argument("--set", action="append", default=[], metavar="SETTING=VALUE",
                    help="any physics, rules or policy setting, by its dotted name or its "
                         "flag's (repeatable), e.g. physics.joint_gain=0.5 or rules.count_per_step=true")

@@ -46,7 +46,9 @@ from shaper import rundir, scoring
 from shaper import rules as rules_lib
 from shaper import scene as scene_lib
 from shaper.rundir import PPO_TRAINER
-from shaper.settings import RunConfig, UsageError, check_setting, replace_staged, setting_name
+from shaper.settings import (RunConfig, UsageError, check_setting, declaration, replace_staged,
+                             setting_name)
+from shaper.usage import Range, check_settings, setting
 
 
 # Brax's PPO policy MLP (its defaults: 32x4, swish), as the policy stage declares a network.
@@ -65,39 +67,45 @@ class PPOConfig:
     episode rules and the policy network (Brax's MLP, network "brax_ppo"). Defaults: the GPU
     size (see PRESETS)."""
 
-    steps: int = 100_000_000          # control steps of training rollouts (the budget)
-    num_envs: int = 4096
-    episode_steps: int = 1200         # 10 s, as evolution's cpu preset and the held-out evaluation
-    table: str = "defend"             # the reward's score table
-    value_hidden: tuple = (256, 256, 256, 256, 256)
-    learning_rate: float = 3e-4
-    entropy_cost: float = 1e-2
-    discounting: float = 0.99
-    gae_lambda: float = 0.95
-    clipping_epsilon: float = 0.2
-    max_grad_norm: float = 1.0
-    unroll_length: int = 20
-    batch_size: int = 256
-    num_minibatches: int = 16
-    num_updates_per_batch: int = 4
-    reward_scaling: float = 1.0 / 500  # a target-wall flight under 'defend' is -1
-    normalize_observations: bool = True
-    evals: int = 20                   # Brax's num_evals: evaluations, the first before training
-    eval_envs: int = 256              # episodes per evaluation
-    seed: int = 0
+    # Each of PPO's own settings declared once (usage.setting), as the stages declare theirs.
+    steps: int = setting(100_000_000, Range(1, integer=True),
+                         "control steps of PPO's training rollouts: the budget (Brax's "
+                         "num_timesteps)")
+    num_envs: int = setting(4096, Range(1, integer=True), "environments stepped in parallel")
+    # 10 s, as evolution's cpu preset and the held-out evaluation
+    episode_steps: int = setting(1200, declaration("episode_steps").metadata["range"],
+                                 "control steps per episode (120 a second)")
+    table: str = setting("defend", choices=tuple(scoring.TABLES),
+                         help="score table of the reward")
+    value_hidden: tuple = setting((256, 256, 256, 256, 256), Range(1, integer=True),
+                                  "value network hidden layers, e.g. 256/256")
+    learning_rate: float = setting(3e-4, Range(0, open_low=True), "Adam's step size")
+    entropy_cost: float = setting(1e-2, Range(0), "weight of the entropy bonus")
+    discounting: float = setting(0.99, Range(0, 1), "the reward's discount per step")
+    gae_lambda: float = setting(0.95, Range(0, 1), "GAE's lambda")
+    clipping_epsilon: float = setting(0.2, Range(0), "PPO's ratio clipping")
+    max_grad_norm: float = setting(1.0, Range(0, open_low=True), "gradient norm clipping")
+    unroll_length: int = setting(20, Range(1, integer=True), "steps of each rollout")
+    batch_size: int = setting(256, Range(1, integer=True), "rollouts per minibatch")
+    num_minibatches: int = setting(16, Range(1, integer=True), "minibatches per update")
+    num_updates_per_batch: int = setting(4, Range(1, integer=True), "SGD passes over each batch")
+    # A target-wall flight under 'defend' is -1.
+    reward_scaling: float = setting(1.0 / 500, Range(0, open_low=True),
+                                    "reward multiplier inside PPO's loss")
+    normalize_observations: bool = setting(True, help="normalise the observations by their "
+                                                      "running mean and std")
+    evals: int = setting(20, Range(2, integer=True, note="one before training, one or more after"),
+                         "evaluations (Brax's num_evals; the first is before training): "
+                         "metrics.csv rows")
+    eval_envs: int = setting(256, Range(1, integer=True), "episodes per evaluation")
+    seed: int = setting(0, declaration("seed").metadata["range"], "the run's random seed")
     physics: scene_lib.Physics = scene_lib.Physics()
     rules: rules_lib.RulesConfig = rules_lib.RulesConfig()
     policy: policy_lib.PolicySettings = PPO_POLICY
 
     def __post_init__(self):
         need = functools.partial(check_setting, self, flag="")
-        for name in ("steps", "num_envs", "episode_steps", "unroll_length", "batch_size",
-                     "num_minibatches", "num_updates_per_batch", "eval_envs"):
-            need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name,
-                 "must be an integer >= 1")
-        need(isinstance(self.evals, int) and self.evals >= 2, "evals",
-             "must be an integer >= 2 (one before training, one or more after)")
-        need(self.table in scoring.TABLES, "table", f"choose one of {tuple(scoring.TABLES)}")
+        check_settings(self, error=UsageError)
         for stage, cls in STAGES.items():
             if not isinstance(getattr(self, stage), cls):
                 raise UsageError(f"{stage}={getattr(self, stage)!r}: must be a "
@@ -108,8 +116,7 @@ class PPOConfig:
         need(self.batch_size * self.num_minibatches % self.num_envs == 0, "num_envs",
              f"must divide batch-size x num-minibatches ({self.batch_size * self.num_minibatches}): "
              "Brax's PPO splits the envs' rollouts into the minibatches")
-        need(all(int(h) >= 1 for h in self.value_hidden) and self.value_hidden, "value_hidden",
-             "give layer sizes >= 1")
+        need(bool(self.value_hidden), "value_hidden", "give layer sizes >= 1")
         try:
             self.policy_run_config()   # the run's checks, and the links between the stages
         except ValueError as e:
