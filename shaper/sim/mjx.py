@@ -53,9 +53,12 @@ def shape_convex(scene: scene_lib.Scene):
     return jax.tree.map(lambda *x: jnp.stack(x), *[_pad_convex(c, size) for c in convex])
 
 
-# The fields of mjx.Data that mjx.step reads as state (the rest it computes from them).
-_STATE_FIELDS = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat",
-                 "time")
+# The fields of mjx.Data that mjx.step reads as state (the rest it computes from them): what a
+# revived simulation takes back from the model's. Not native.STATE_FIELDS, the row the CPU
+# loops report to the rules (qpos, qvel, sensordata, time: sensordata is computed, and the
+# actuators, controls, warm start and mocap are not reported).
+_REVIVED_FIELDS = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat",
+                   "time")
 
 
 def population_mesh(devices=None) -> Mesh:
@@ -134,7 +137,7 @@ class MjxBackend:
         # as state (it derives all else from them). Selecting only these instead of all of
         # Data changed no measured rate (BENCHMARKS.md), but keeps the select small.
         data = data.replace(**{f: jnp.where(reset.revive, getattr(self._data0, f), getattr(data, f))
-                               for f in _STATE_FIELDS})
+                               for f in _REVIVED_FIELDS})
         pq = jnp.asarray(ids.polygon_qpos)
         pd = jnp.asarray(ids.polygon_dof)
         qpos = data.qpos.at[pq].set(jnp.where(reset.relaunch, reset.polygon_qpos, data.qpos[pq]))
