@@ -106,8 +106,10 @@ def build_config(args):
             try:
                 value = settings.parse_value(name, value.strip())
             except ValueError:
+                like = settings.default_of(name)
+                like = "/".join(map(str, like)) if isinstance(like, tuple) else like
                 raise settings.UsageError(f"{settings.flag_of(name)}={value!r}: not a valid "
-                                          f"value (like {settings.default_of(name)!r})") from None
+                                          f"value (like {like!r})") from None
         if value is not None:
             given[name] = value
     for spec in args.set:

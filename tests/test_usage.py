@@ -1,5 +1,5 @@
 """Bad input said in one line: every numeric setting checked for finiteness and its range in
-one place (shaper.usage.check_numbers, called by each stage's config), and the scripts' one
+one place (shaper.usage.check_settings, called by each stage's config), and the scripts' one
 way out."""
 
 import errno
