@@ -40,7 +40,7 @@ COLUMNS = ("target_wall", "goal_box", "cannon", "safe_wall")
 KEPT = {
     "champion": dict(
         what="goal box: OpenAI-ES, 512 x 8, tanh 32, `sincos_goal`, `goal` table; the mean at generation 240",
-        trained="1,403 s of generations, one GPU (H200 for 1-93, H100 for 94-244; 3 calls)",
+        trained="1,389 s of generations to generation 240, one GPU (H200 for 1-93, H100 for 94-240; 3 calls)",
         command="`python scripts/evolve.py --preset gpu --observation sincos_goal --single-table goal --generations 300`, "
                 "then `python scripts/champion.py --checkpoint RUN/checkpoints/gen_00240.json --out RUN`"),
     "champion-gpu": dict(
