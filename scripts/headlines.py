@@ -94,7 +94,7 @@ def share(policy: dict, outcome: str) -> str:
 
 def table(paths) -> str:
     """The markdown headline table of these reports: one row per champion, named by its
-    directory (KEPT says how it was trained)."""
+    directory (for a kept champion's, KEPT says how it was trained)."""
     head = ["champion", "target wall", "goal box", "cannon", "safe wall", "flights", "what",
             "trained", "command"]
     lines = ["| " + " | ".join(head) + " |",
@@ -103,8 +103,11 @@ def table(paths) -> str:
         path = pathlib.Path(path)
         report, name = read_report(path), path.parent.name
         champion = report["policies"]["champion"]
-        kept = KEPT.get(name, dict(what="", trained="", command=""))
-        cells = [f"`docs/{name}`", *(share(champion, o) for o in COLUMNS),
+        kept_here = path.parent.parent.resolve() == (ROOT / "docs").resolve()
+        kept = KEPT.get(name) if kept_here else None
+        kept = kept or dict(what="", trained="", command="")
+        cells = [f"`docs/{name}`" if kept_here else f"`{path.parent}`",
+                 *(share(champion, o) for o in COLUMNS),
                  f"{champion['flights']:,}", kept["what"], kept["trained"], kept["command"]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -37,7 +37,7 @@ def test_check_says_match_and_mismatch(tmp_path, capsys):
     assert headlines.main(["--check", "--quiet", "--reports", str(stored)]) == 0
     out = capsys.readouterr().out
     assert f"{stored}: match" in out
-    assert "| `docs/tiny` |" in out            # the table of the report is printed first
+    assert f"| `{stored.parent}` |" in out     # the table of the report is printed first
 
     report = json.loads(stored.read_text())
     champion = report["policies"]["champion"]
