@@ -362,6 +362,11 @@ PRESETS = {
     # The goal box on a small CPU: GOAL for 400 generations (its 150 took 1,019 s on 2 cores
     # beside other work, RESULTS 2m; the whole preset's time is not yet measured).
     "goal_cpu": dict(GOAL, generations=400),
+    # The goal box on one GPU: docs/champion's recipe (GOAL at the gpu preset's 512 agents),
+    # 240 generations, about 15 minutes alone on one H100 at its 3.64 s a generation. Its
+    # champion file is the last generation's best agent; docs/champion is the distribution's
+    # mean (scripts/champion.py --genome mean), which flew better on validation flights.
+    "goal_gpu": dict(GOAL, population=512, parents=32, checkpoint_every=10, generations=240),
     # The original pymunk program's rules as read in its code (../shared/reference), at the
     # paper's size, with its GA and its scores all at once (one table, 'all'). Its arrow alone,
     # from a cannon fixed at pixel (300, 325) firing right; whole-degree elevations with no

@@ -9,7 +9,7 @@ import pytest
 from shaper import rules, rundir, scene, settings, sweeps, training
 
 from helpers import lowerings
-from run_helpers import TINY, evolve_module, evolve_script, final, rows
+from run_helpers import ROOT, TINY, evolve_module, evolve_script, final, rows
 
 
 def test_same_seed_same_run(tmp_path):
@@ -255,7 +255,7 @@ def test_settings_by_dotted_name_and_help_shows_the_defaults_used():
     assert config.strategy.mutation == "swap" and config.rules.count_per_step
     assert config.strategy.population == 16
     shown = evolve_script("--help").stdout
-    assert "(default: presets paper 16, cpu 32, gpu 512, defend 64, goal_cpu 64, original 16)" in " ".join(shown.split())
+    assert "(default: presets paper 16, cpu 32, gpu 512, defend 64, goal_cpu 64, goal_gpu 512, original 16)" in " ".join(shown.split())
     assert "None" not in shown
 
 
@@ -296,3 +296,14 @@ def test_unwritable_out_is_one_line(tmp_path, capsys):
         assert evolve_module().main(["--population", "4", "--no-progress", "--out", str(out)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and named in err[0], err
+
+
+def test_goal_gpu_preset_is_docs_champions_recipe():
+    # Every setting that shapes learning is docs/champion's run's (its config.json); only how
+    # long it runs and settings its single table leaves unused may differ.
+    kept = rundir.read_config(ROOT / "docs" / "champion" / "config.json")
+    preset = settings.preset_config("goal_gpu")
+    unused = {"generations", "curriculum.milestones"}
+    differ = [n for n in settings.NAMES if n not in unused and preset.get(n) != kept.get(n)]
+    assert differ == []
+    assert preset.generations == 240 <= kept.generations
