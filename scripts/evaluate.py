@@ -64,14 +64,14 @@ def against(args, config, log):
     """--checkpoint's champion ("champion") and every --against one (named by its path) on the
     same held-out flights, under --checkpoint's physics and episode length."""
     import dataclasses
-    from shaper import results, rundir, settings
+    from shaper import checkpoints, results, settings
     if args.checkpoint is None:
         raise settings.UsageError("--against needs --checkpoint: the champion it is tested against")
     names = ["champion", *map(str, args.against)]
     if len(set(names)) < len(names):
         raise settings.UsageError(f"--against {' '.join(map(str, args.against))}: give each "
                                   "checkpoint once, none named 'champion'")
-    champions = {n: rundir.load_champion(p, args.genome)
+    champions = {n: checkpoints.load_champion(p, args.genome)
                  for n, p in zip(names, [args.checkpoint, *args.against])}
     results.check_one_batch(champions, today=args.physics == "today")
     steps = champions["champion"].config.episode_steps

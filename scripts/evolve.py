@@ -184,7 +184,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
-    from shaper import rundir, settings, sim, sweeps, training
+    from shaper import metrics, settings, sim, sweeps, training
     if args.final_flights < 0:
         raise settings.UsageError(f"--final-flights={args.final_flights}: must be >= 0 (0: none)")
     preset, config = build_config(args)
@@ -243,9 +243,9 @@ def main(argv=None) -> int:
         print(f"evolve.py: error: {e}", file=sys.stderr)
         return 1
     for o in outs:
-        rows = rundir.read_metrics(o / "metrics.csv")
+        rows = metrics.read_metrics(o / "metrics.csv")
         last = rows[-1] if rows else {}
-        share = rundir.outcome_share(last) if last else float("nan")
+        share = metrics.outcome_share(last) if last else float("nan")
         target = (f"{share:.1%} of its flights to the target wall" if not math.isnan(share)
                   else "no flight of its last generation completed")
         print(f"{o}: generation {last.get('generation')}, best {float(last.get('best', 'nan')):.1f}, "

@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     from shaper.cache import enable_compilation_cache
     enable_compilation_cache()
     from shaper import ppo
-    from shaper.rundir import read_checkpoint
+    from shaper.checkpoints import read_checkpoint
     from shaper.settings import UsageError
     why = ppo.missing_brax()
     if why:

@@ -43,7 +43,7 @@ from shaper import policy as policy_lib
 from shaper import launch as launch_lib, rules
 from shaper import scene as scene_lib
 from shaper import sim
-from shaper.rundir import load_champion
+from shaper.checkpoints import load_champion
 from shaper.settings import RUN_RANGES, RunConfig
 from shaper.usage import Range, check_numbers
 
@@ -422,7 +422,7 @@ def evaluate_checkpoint(checkpoint, config: EvalConfig = EvalConfig(), substeps:
     """Evaluate a checkpoint's champion (None: only the baselines) under its own RunConfig's
     physics, rules, network and episode length; `substeps` and `today` change the physics
     (flown_physics), config.episode_steps the episode length. genome: "best" (the champion)
-    or "mean" (an evolution strategy's distribution mean; rundir.load_champion)."""
+    or "mean" (an evolution strategy's distribution mean; checkpoints.load_champion)."""
     champion, run_config = None, RunConfig()
     if checkpoint is not None:
         loaded = load_champion(checkpoint, genome)

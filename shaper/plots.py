@@ -9,7 +9,8 @@ import pathlib
 import numpy as np
 
 from shaper import rules, scoring
-from shaper.rundir import outcome_share, read_checkpoint, read_metrics, trained_so_far
+from shaper.checkpoints import read_checkpoint, trained_so_far
+from shaper.metrics import outcome_share, read_metrics
 from shaper.settings import RunConfig, UsageError
 
 MILESTONE_COLOURS = {"contact": "#fde9c9", "safe_wall": "#d9ecf7", "goal_box": "#dff3dc",
@@ -233,7 +234,7 @@ def curve_points(reports, outcome: str = "target_wall") -> dict:
     """{run directory: [(steps, share, low, high)] in order of steps} from evaluate.py reports
     of checkpoints (each report's "checkpoint", its "champion" policy, and the checkpoints it
     flew --against, policies named by their paths: each one's share of `outcome` with the 95 %
-    interval), with the steps each checkpoint had trained (rundir.trained_so_far)."""
+    interval), with the steps each checkpoint had trained (checkpoints.trained_so_far)."""
     runs = {}
     for data in reports:
         policies = data.get("policies", {})

@@ -17,9 +17,9 @@ and plot.py read it as they read evolve.py's; each evaluation is one "generation
   champion.{npz,json}             the policy at the end
   run.lock                        rundir.RunLock, held by the one process writing the run
 
-Every .json (rundir.save_genome) names a RunConfig whose network is "brax_ppo"
+Every .json (checkpoints.save_genome) names a RunConfig whose network is "brax_ppo"
 (policy.NETWORKS) and every .npz one genome of that network (Brax's policy MLP and its
-observation normalizer, flattened), so `rundir.load_champion` replays any of them like an
+observation normalizer, flattened), so `checkpoints.load_champion` replays any of them like an
 evolved champion. A run is not resumable (Brax's trainer keeps its optimizer state to itself):
 a directory that holds one is refused, by ppo.py and by evolve.py --resume alike.
 
@@ -42,10 +42,11 @@ import time
 import numpy as np
 
 from shaper import policy as policy_lib
-from shaper import rundir, scoring
+from shaper import checkpoints, files, rundir, scoring
 from shaper import rules as rules_lib
 from shaper import scene as scene_lib
-from shaper.rundir import PPO_TRAINER
+from shaper.files import PPO_TRAINER
+from shaper.metrics import append_metrics, start_metrics
 from shaper.settings import RunConfig, UsageError, check_setting, replace_staged, setting_name
 
 
@@ -306,16 +307,16 @@ def read_config(run_dir) -> PPOConfig:
     the file where it is not a PPO run's or is damaged."""
     run_dir = pathlib.Path(run_dir)
     path = run_dir / "config.json"
-    d = rundir.read_json(path, "run config")
+    d = files.read_json(path, "run config")
     if not isinstance(d, dict) or not (d.get("trainer") == PPO_TRAINER or "num_envs" in d):
         raise UsageError(f"{str(path)!r} is not a PPO run's config (scripts/ppo.py)")
     replayed = None
     if not any(isinstance(d.get(stage), dict) for stage in STAGES):
         for name in ("champion.json", "checkpoints/latest.json"):
             if (run_dir / name).exists():
-                meta = rundir.read_json(run_dir / name, "checkpoint")
+                meta = files.read_json(run_dir / name, "checkpoint")
                 if isinstance(meta, dict) and "run" in meta:
-                    replayed = rundir.read_config(run_dir / name, meta["run"])
+                    replayed = files.read_config(run_dir / name, meta["run"])
                     break
     try:
         return PPOConfig.from_json(d, replayed)
@@ -355,13 +356,13 @@ class PPORun:
 
     def open(self):
         self.ckpt_dir.mkdir(parents=True, exist_ok=True)
-        rundir.atomic_write(self.out / "config.json",
-                            json.dumps(self.config.to_json(), indent=1).encode())
-        rundir.start_metrics(self.out / "metrics.csv", METRICS)
+        files.atomic_write(self.out / "config.json",
+                           json.dumps(self.config.to_json(), indent=1).encode())
+        start_metrics(self.out / "metrics.csv", METRICS)
 
     def save(self, path: pathlib.Path, genome, info: dict):
-        rundir.save_genome(path, self.run_config, genome, trainer=PPO_TRAINER,
-                           table=self.config.table, engine=ENGINE, **info)
+        checkpoints.save_genome(path, self.run_config, genome, trainer=PPO_TRAINER,
+                                table=self.config.table, engine=ENGINE, **info)
 
     def record(self, step: int, metrics: dict, genome, seconds: float, elapsed: float) -> dict:
         """The metrics row of the evaluation at `step` (Brax's `metrics`), then its checkpoints
@@ -370,10 +371,10 @@ class PPORun:
         row = metric_row(index, step, metrics,
                          self.config.eval_envs * self.config.episode_steps * (index + 1),
                          seconds, elapsed)
-        rundir.append_metrics(self.out / "metrics.csv", METRICS, row)
+        append_metrics(self.out / "metrics.csv", METRICS, row)
         self.rows.append(row)
         info = {"generation": index, "env_steps": int(step), "score": row["eval_reward"]}
-        self.save(self.ckpt_dir / rundir.checkpoint_name(index), genome, info)
+        self.save(self.ckpt_dir / checkpoints.checkpoint_name(index), genome, info)
         self.save(self.ckpt_dir / "latest", genome, info)
         if row["eval_reward"] > self.best:       # NaN never is
             self.best = row["eval_reward"]

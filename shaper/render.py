@@ -158,7 +158,8 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
     from shaper import scoring
     from shaper.evaluate import cached_policy
     from shaper.policy import Still, init_population
-    from shaper.rundir import check_genomes, load_champion, read_npz
+    from shaper.checkpoints import check_genomes, load_champion
+    from shaper.files import read_npz
     from shaper.settings import RunConfig, UsageError
 
     policy = policy or ("champion" if checkpoint else "random")

@@ -15,8 +15,9 @@ import re
 
 import numpy as np
 
+from shaper import checkpoints
 from shaper import evaluate as evaluate_lib
-from shaper import rundir, settings, sweeps
+from shaper import metrics, settings, sweeps
 from shaper import scene as scene_lib
 from shaper import stats
 
@@ -62,7 +63,7 @@ def load_champions(runs: dict, which: str = "champion") -> dict:
     if missing:
         hint = " (unfinished? --agents latest takes their latest checkpoints)" if which == "champion" else ""
         raise settings.UsageError(f"runs without {CHAMPION_FILES[which]}{hint}: {missing}")
-    champions = {name: rundir.load_champion(f) for name, f in files.items()}
+    champions = {name: checkpoints.load_champion(f) for name, f in files.items()}
     check_one_batch(champions, "runs")
     return champions
 
@@ -119,7 +120,7 @@ def share_intervals(policy: dict) -> dict:
 
 def training_seconds(run_dir) -> float:
     """Wall-clock seconds of a run's generations (in a sweep: of the batch it was stepped in)."""
-    rows = rundir.read_metrics(pathlib.Path(run_dir) / "metrics.csv")
+    rows = metrics.read_metrics(pathlib.Path(run_dir) / "metrics.csv")
     return float(sum(float(r["wall_seconds"]) for r in rows))
 
 

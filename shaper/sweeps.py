@@ -9,7 +9,7 @@ import itertools
 import json
 import pathlib
 
-from shaper.rundir import atomic_write, read_json
+from shaper.files import atomic_write, read_json
 from shaper.settings import RunConfig, UsageError, default_of, first_difference, parse_value, setting_name
 
 

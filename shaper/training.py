@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from shaper import metrics
 from shaper import policy as policy_lib
 from shaper import pytree
 from shaper import scoring
@@ -25,7 +26,6 @@ from shaper import scene as scene_lib
 from shaper import sim
 from shaper.evolve import curriculum as curriculum_lib
 from shaper.evolve import strategies as strategies_lib
-from shaper import rundir
 from shaper.rundir import RunDir, RunLock, prepare_run_dir
 from shaper.settings import RunConfig
 from shaper.sweeps import check_shared
@@ -262,9 +262,9 @@ def _progress_text(trainer, state, rows, n_runs: int) -> str:
     speed = f"{row['steps_per_second'] / 1e3:.0f}k steps/s"
     if n_runs > 1:
         best = np.median([r["best"] for r in rows])
-        target = np.median([rundir.outcome_share(r) for r in rows])
+        target = np.median([metrics.outcome_share(r) for r in rows])
         return f"{n_runs} runs, median best={best:.0f} target={target:.1%} {speed}"
     rate = ", ".join(f"{k}={row[k]:.3g}" for k in trainer.strategy.rates(state.strategy)
                      if k in ("eta", "gamma", "std"))
     return (f"{row['milestone']} best={row['best']:.0f} mean={row['mean']:.0f} "
-            f"target={rundir.outcome_share(row):.1%} {rate} {speed}")
+            f"target={metrics.outcome_share(row):.1%} {rate} {speed}")

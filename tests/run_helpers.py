@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from shaper import rundir
+from shaper import metrics
 from helpers import script_module
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -21,7 +21,7 @@ SMALL = dict(population=4, parents=2, generations=5, episode_steps=40, curriculu
 def rows(path):
     """metrics.csv rows without the wall-clock columns."""
     skip = {"wall_seconds", "steps_per_second", "physics_steps_per_second"}
-    return [{k: v for k, v in r.items() if k not in skip} for r in rundir.read_metrics(path / "metrics.csv")]
+    return [{k: v for k, v in r.items() if k not in skip} for r in metrics.read_metrics(path / "metrics.csv")]
 
 
 def final(path):

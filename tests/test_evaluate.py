@@ -30,7 +30,7 @@ def a_genome():
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    """champion.{json,npz} as shaper.rundir.save_champion writes them."""
+    """champion.{json,npz} as shaper.checkpoints.save_champion writes them."""
     run_dir = tmp_path_factory.mktemp("run")
     meta = {"score": 0.0, "generation": 7, "table": "contact", "run": RunConfig().to_json(),
             "n_genes": RunConfig().policy_config().n_genes}

@@ -232,7 +232,7 @@ def checkpoint_report(checkpoint, share):
 
 
 def test_curve_of_checkpoints_against_their_steps(tmp_path, capsys):
-    from shaper.rundir import trained_so_far
+    from shaper.checkpoints import trained_so_far
     es = fake_run(tmp_path / "es", 0, curriculum=False, generations=6, population=8)
     rows = list(csv.DictReader(open(es / "metrics.csv")))
     with open(es / "metrics.csv", "w", newline="") as f:   # with the generations' wall clock

@@ -14,8 +14,8 @@ import pytest
 pytest.importorskip("brax.training.agents.ppo.train")
 
 from shaper import policy as policy_lib  # noqa: E402
-from shaper import ppo, rules, rundir, scene  # noqa: E402
-from shaper.rundir import load_champion  # noqa: E402
+from shaper import checkpoints, metrics, ppo, rules, rundir, scene  # noqa: E402
+from shaper.checkpoints import load_champion  # noqa: E402
 from shaper.settings import RunConfig, UsageError  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "scripts"))
@@ -153,12 +153,12 @@ def fake_ppo_run(out, config) -> ppo.PPORun:
 
 
 def es_run(out) -> RunConfig:
-    """An evolution run's champion as rundir.save_champion writes it (a random genome)."""
+    """An evolution run's champion as checkpoints.save_champion writes it (a random genome)."""
     out.mkdir()
     config = RunConfig.of(episode_steps=240)
     trainer = type("T", (), {"config": config, "backend": type("B", (), {"name": "cpu"})()})
     genome = policy_lib.init_population(config.policy_config(), jax.random.key(1), 1)[0]
-    rundir.save_champion(out, trainer, genome, -2.0, 3, "defend")
+    checkpoints.save_champion(out, trainer, genome, -2.0, 3, "defend")
     return config
 
 
@@ -175,10 +175,10 @@ def test_a_ppo_run_directory_is_an_evolution_runs(tmp_path):
     files = {str(f.relative_to(out)) for f in out.rglob("*")}
     assert files >= {"config.json", "metrics.csv", "run.lock", "champion.json", "champion.npz",
                      "checkpoints", "checkpoints/latest.json", "checkpoints/latest.npz",
-                     f"checkpoints/{rundir.checkpoint_name(1)}.json", "checkpoints/best.json"}
+                     f"checkpoints/{checkpoints.checkpoint_name(1)}.json", "checkpoints/best.json"}
     assert not [f for f in files if f.endswith(".tmp")]
     assert ppo.read_config(out) == config
-    rows = rundir.read_metrics(out / "metrics.csv")
+    rows = metrics.read_metrics(out / "metrics.csv")
     assert [int(r["generation"]) for r in rows] == [0, 1]
     assert float(rows[1]["share_target_wall"]) == pytest.approx(0.5 / 1.5)
     es_run(tmp_path / "es")
@@ -192,7 +192,7 @@ def test_a_ppo_run_directory_is_an_evolution_runs(tmp_path):
         assert champion.config == config.policy_run_config()
         genomes.append(champion.genome)
     assert not np.array_equal(genomes[0], genomes[1]) and np.array_equal(genomes[0], genomes[2])
-    assert rundir.trained_so_far(out / "checkpoints" / "gen_00001.json") == {"steps": 64,
+    assert checkpoints.trained_so_far(out / "checkpoints" / "gen_00001.json") == {"steps": 64,
                                                                              "seconds": 2.0}
 
 

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from shaper import plots, rundir, settings, training
+from shaper import checkpoints, metrics, plots, rundir, settings, training
 
 from run_helpers import (ROOT, SMALL, TINY, assert_same_final, evolve_module, evolve_script, final, garble,
                          rows, truncate)
@@ -184,8 +184,8 @@ def test_resume_extends_a_finished_run(tmp_path):
     assert_same_final(tmp_path / "ext", tmp_path / "fresh")
     assert json.loads((tmp_path / "ext" / "config.json").read_text())["generations"] == 6
     assert json.loads((tmp_path / "ext" / "champion.json").read_text())["generation"] == 6
-    np.testing.assert_array_equal(rundir.load_champion(tmp_path / "ext").genome,
-                                  rundir.load_champion(tmp_path / "fresh").genome)
+    np.testing.assert_array_equal(checkpoints.load_champion(tmp_path / "ext").genome,
+                                  checkpoints.load_champion(tmp_path / "fresh").genome)
     # Shortening, or any other setting, is refused by name.
     for bad, named in (({"generations": 5}, "generations=5"), ({"generations": 8, "seed": 1}, "seed=0")):
         with pytest.raises(settings.UsageError, match=named):
@@ -205,20 +205,20 @@ def test_resume_extends_a_finished_run(tmp_path):
 
 def test_checkpoints_keep_the_generations_best_agents(tmp_path):
     # Not the whole population: its best CHECKPOINT_AGENTS, best first; the champion is the first.
-    config = settings.RunConfig.of(**{**TINY, "population": rundir.CHECKPOINT_AGENTS + 4, "parents": 4,
+    config = settings.RunConfig.of(**{**TINY, "population": checkpoints.CHECKPOINT_AGENTS + 4, "parents": 4,
                               "generations": 2, "curriculum": "single", "strategy": "openes"})
     training.train(config, tmp_path, progress=False)
     kept = final(tmp_path)
-    assert kept["population"].shape == (rundir.CHECKPOINT_AGENTS, config.policy_config().n_genes)
+    assert kept["population"].shape == (checkpoints.CHECKPOINT_AGENTS, config.policy_config().n_genes)
     assert np.all(np.diff(kept["scores"]) <= 0)
-    np.testing.assert_array_equal(rundir.load_champion(tmp_path).genome, kept["population"][0])
+    np.testing.assert_array_equal(checkpoints.load_champion(tmp_path).genome, kept["population"][0])
     # An evolution strategy's mean replays too; a GA has none, and says so.
-    mean = rundir.load_champion(tmp_path, genome="mean")
-    np.testing.assert_array_equal(mean.genome, kept[rundir.ES_MEAN])
+    mean = checkpoints.load_champion(tmp_path, genome="mean")
+    np.testing.assert_array_equal(mean.genome, kept[checkpoints.ES_MEAN])
     ga = settings.RunConfig.of(**{**TINY, "generations": 1, "curriculum": "single"})
     training.train(ga, tmp_path / "ga", progress=False)
     with pytest.raises(settings.UsageError, match="keeps no distribution mean"):
-        rundir.load_champion(tmp_path / "ga", genome="mean")
+        checkpoints.load_champion(tmp_path / "ga", genome="mean")
 
 
 def test_torn_metrics_row_is_dropped_and_redone(tmp_path, capsys):
@@ -263,13 +263,13 @@ def test_resume_refuses_out_and_preset(tmp_path, capsys):
 def test_full_disk_names_the_file_and_keeps_the_checkpoints(tmp_path, monkeypatch, capsys):
     import errno
     out = tmp_path / "run"
-    real = rundir.atomic_write
+    real = checkpoints.atomic_write
 
     def full_at_generation_2(path, data):
         if path.name == "latest.npz" and (out / "checkpoints" / "latest.json").exists():
             raise OSError(errno.ENOSPC, "No space left on device", str(path) + ".tmp")
         real(path, data)
-    monkeypatch.setattr(rundir, "atomic_write", full_at_generation_2)
+    monkeypatch.setattr(checkpoints, "atomic_write", full_at_generation_2)
     status = evolve_module().main(["--preset", "cpu", "--population", "4", "--parents", "2",
                                     "--generations", "2", "--episode-steps", "30", "--single",
                                     "--backend", "cpu", "--no-progress", "--final-flights", "0",
@@ -277,8 +277,8 @@ def test_full_disk_names_the_file_and_keeps_the_checkpoints(tmp_path, monkeypatc
     err = capsys.readouterr().err.strip().splitlines()
     assert status == 2 and len(err) == 1, err
     assert "latest.npz.tmp': No space left on device" in err[0] and "--resume" in err[0], err
-    assert rundir.load_champion(out / "checkpoints" / "latest.json").generation == 1
-    monkeypatch.setattr(rundir, "atomic_write", real)
+    assert checkpoints.load_champion(out / "checkpoints" / "latest.json").generation == 1
+    monkeypatch.setattr(checkpoints, "atomic_write", real)
     assert evolve_module().main(["--resume", str(out), "--no-progress", "--final-flights", "0"]) == 0
     assert [r["generation"] for r in rows(out)] == ["1", "2"]
 
@@ -295,6 +295,6 @@ def test_resume_keeps_rows_written_before_a_newer_event(tmp_path):
     drop = lambda line: ",".join(c for i, c in enumerate(line.split(",")) if i != column)
     path.write_text("\n".join(map(drop, lines)) + "\n")
     training.train(longer, tmp_path / "old", resume=True, progress=False)
-    kept = rundir.read_metrics(path)
+    kept = metrics.read_metrics(path)
     assert [int(r["generation"]) for r in kept] == [1, 2, 3]
     assert [r["n_goal_approach"] for r in kept[:2]] == ["0", "0"]

@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from shaper import rules, rundir, scene, settings, sweeps, training
+from shaper import checkpoints, metrics, rules, scene, settings, sweeps, training
 
 from helpers import lowerings
 from run_helpers import TINY, evolve_module, evolve_script, final, rows
@@ -39,10 +39,10 @@ def test_every_checkpoint_names_its_best_agent(tmp_path, strategy):
     # population and scores beside it. The last checkpoint's best is the run's champion.
     config = settings.RunConfig.of(**{**TINY, "strategy": strategy, "curriculum": "single"})
     training.train(config, tmp_path, progress=False)
-    champion = rundir.load_champion(tmp_path)
-    latest = rundir.load_champion(tmp_path / "checkpoints" / "latest.json")
+    champion = checkpoints.load_champion(tmp_path)
+    latest = checkpoints.load_champion(tmp_path / "checkpoints" / "latest.json")
     np.testing.assert_array_equal(latest.genome, champion.genome)
-    early = rundir.load_champion(tmp_path / "checkpoints" / "gen_00002.json")
+    early = checkpoints.load_champion(tmp_path / "checkpoints" / "gen_00002.json")
     assert early.generation == 2 and early.genome.shape == champion.genome.shape
     assert early.config == champion.config
     if strategy == "openes":   # a checkpoint from before populations were saved: the mean
@@ -50,8 +50,8 @@ def test_every_checkpoint_names_its_best_agent(tmp_path, strategy):
         with np.load(path) as z:
             kept = {k: z[k] for k in z.files if k not in ("population", "scores")}
         np.savez(path, **kept)
-        np.testing.assert_array_equal(rundir.load_champion(path.with_suffix(".json")).genome,
-                                      kept[rundir.ES_MEAN])
+        np.testing.assert_array_equal(checkpoints.load_champion(path.with_suffix(".json")).genome,
+                                      kept[checkpoints.ES_MEAN])
 
 
 @pytest.mark.parametrize("flags, named", [
@@ -90,7 +90,7 @@ def test_learns_under_the_contact_table(tmp_path):
                                 observation="sincos_intercept", frame="cannon",
                                 obs_scaling="metric", activation="tanh", hidden=(32,), biases=True)
     trainer, _ = training.train(config, tmp_path / "learn", progress=False)
-    champion = rundir.load_champion(tmp_path / "learn")
+    champion = checkpoints.load_champion(tmp_path / "learn")
     random_networks = policy_lib.init_population(trainer.policy_config, jax.random.key(5), 16)
     keys = jax.random.split(jax.random.key(777), 24)
     table = trainer.tables[0]
@@ -189,7 +189,7 @@ def test_generation_of_nan_scores_stops_the_run(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert status == 1, err
     assert "generation 1" in err and "--max-joint-rate" in err, err
-    assert [r["generation"] for r in rundir.read_metrics(out / "metrics.csv")] == ["1"]
+    assert [r["generation"] for r in metrics.read_metrics(out / "metrics.csv")] == ["1"]
     assert not (out / "checkpoints" / "latest.json").exists()
 
 
@@ -199,8 +199,8 @@ def test_summary_names_the_target_share_and_the_champions_held_out_flights(tmp_p
                      "--no-progress", "--out", str(tmp_path / "r"), final_flights=20)
     assert result.returncode == 0, result.stderr
     share = re.search(r"generation 1, .*, (\d+\.\d)% of its flights to the target wall", result.stdout)
-    row = rundir.read_metrics(tmp_path / "r" / "metrics.csv")[-1]
-    assert share and float(share.group(1)) == pytest.approx(100 * rundir.outcome_share(row), abs=0.05)
+    row = metrics.read_metrics(tmp_path / "r" / "metrics.csv")[-1]
+    assert share and float(share.group(1)) == pytest.approx(100 * metrics.outcome_share(row), abs=0.05)
     held = re.search(r"champion held out on (\d+) flights: (.*) \(evaluate", result.stdout)
     assert held and int(held.group(1)) >= 1, result.stdout
     # Each end its own share with its interval, the target wall first.

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from shaper import plots, rundir, settings, training
+from shaper import checkpoints, metrics, plots, rundir, settings, training
 
 from helpers import script_module
 from run_helpers import SMALL, truncate
@@ -37,14 +37,14 @@ def _rewrite_genome(path, change):
 
 def test_champion_genome_not_finite_or_of_another_network_is_refused(run, tmp_path):
     d = _copy(run, tmp_path)
-    n = rundir.load_champion(d).genome.size
+    n = checkpoints.load_champion(d).genome.size
     _rewrite_genome(d / "champion.npz", lambda g: np.full_like(g, np.nan))
     with pytest.raises(settings.UsageError,
                        match=rf"champion.npz': {n} of its genome's {n} weights are not finite"):
-        rundir.load_champion(d)
+        checkpoints.load_champion(d)
     _rewrite_genome(d / "champion.npz", lambda g: np.zeros(100, np.float32))
     with pytest.raises(settings.UsageError) as e:
-        rundir.load_champion(d)
+        checkpoints.load_champion(d)
     assert "champion.npz' holds a genome of 100 genes" in str(e.value)
     assert f"has {n}" in str(e.value) and "\n" not in str(e.value)
 
@@ -60,7 +60,7 @@ def test_damaged_champion_files_are_named(run, tmp_path, damage, named):
     d = _copy(run, tmp_path)
     damage(d)
     with pytest.raises(settings.UsageError, match=named):
-        rundir.load_champion(d)
+        checkpoints.load_champion(d)
 
 
 def test_scripts_refuse_a_damaged_champion_in_one_line(run, tmp_path, capsys):
@@ -91,15 +91,15 @@ def test_garbled_config_is_named_on_resume(run, tmp_path):
 
 def test_torn_metrics_rows_are_left_out(run, tmp_path):
     d = _copy(run, tmp_path)
-    whole = rundir.read_metrics(d / "metrics.csv")
+    whole = metrics.read_metrics(d / "metrics.csv")
     assert [r["generation"] for r in whole] == ["1", "2"]
     text = (d / "metrics.csv").read_bytes()
     header = text.splitlines(keepends=True)[0]
     for tail in (b"1", b"\0" * 300, b"3,defend,1.0\r\n", b"3" + b",," * 10 + b"\r\n"):
         (d / "metrics.csv").write_bytes(text + tail)
         damaged = []
-        assert rundir.read_metrics(d / "metrics.csv", damaged) == whole, tail
+        assert metrics.read_metrics(d / "metrics.csv", damaged) == whole, tail
         assert len(damaged) == 1, tail
         plots.scores_png(d, tmp_path / "scores.png")   # the plot reads the same rows
     (d / "metrics.csv").write_bytes(header + b"1")
-    assert rundir.read_metrics(d / "metrics.csv") == []
+    assert metrics.read_metrics(d / "metrics.csv") == []
