@@ -1,4 +1,5 @@
-"""scripts/bench.py: the cpu part at tiny sizes writes the documented JSON with positive rates."""
+"""scripts/bench.py (shaper.bench): the cpu part at tiny sizes writes the documented JSON with
+positive rates; the MJX variants and start states it measures."""
 
 import json
 import pathlib
@@ -8,6 +9,8 @@ import sys
 import pytest
 
 from shaper import scene
+from shaper.bench import choices
+from shaper.bench import mjx as bench_mjx
 
 from helpers import script_module
 
@@ -19,7 +22,6 @@ def _load_bench():
 
 
 def test_cpu_bench_writes_documented_json(tmp_path):
-    bench = _load_bench()
     out = tmp_path / "bench.json"
     # A subprocess: bench.py sets JAX's global compilation-cache options.
     # 5 s episodes: long enough that flights end and the next polygons are fired.
@@ -41,7 +43,7 @@ def test_cpu_bench_writes_documented_json(tmp_path):
     from shaper.sim import native
     loops = ["native", "batch"] if native.available() is None else ["batch"]
     assert [r["loop"] for r in report["results"]] == loops
-    paths = set(bench.CEILING_PATHS) - (set() if "native" in loops else {"native"})
+    paths = set(choices.CEILING_PATHS) - (set() if "native" in loops else {"native"})
     for record in report["results"]:
         assert record["backend"] == "cpu"
         assert record["population"] == 4 and record["threads"] == 1
@@ -50,7 +52,7 @@ def test_cpu_bench_writes_documented_json(tmp_path):
                     "ratio", "seconds"):
             assert record[key] > 0, key
         assert record["physics_steps_per_second"] == pytest.approx(record["substeps"] * record["steps_per_second"])
-        assert record["ceiling_path"] in bench.CEILING_PATHS
+        assert record["ceiling_path"] in choices.CEILING_PATHS
         assert set(record["ceiling_by_path"]) == paths
         assert record["ceiling_steps_per_second"] == max(record["ceiling_by_path"].values())
         assert "ceiling_sims_not_at_end" not in record
@@ -84,12 +86,11 @@ def test_training_preset_is_checked(capsys):
 
 
 def test_physics_variants_change_only_their_settings():
-    """The MJX scene variants of the physics settings alone (bench.PHYSICS_VARIANTS): the
+    """The MJX scene variants of the physics settings alone (choices.PHYSICS_VARIANTS): the
     solver's iterations and the servos' gain as named, everything else the scene's."""
     import numpy as np
-    bench = _load_bench()
-    as_is = bench.variant_model(scene.load(), "as_is")
-    before = bench.variant_model(scene.load(), "before")
+    as_is = bench_mjx.variant_model(scene.load(), "as_is")
+    before = bench_mjx.variant_model(scene.load(), "before")
     assert (as_is.opt.iterations, as_is.opt.ls_iterations) == (6, 6)
     assert (before.opt.iterations, before.opt.ls_iterations) == (4, 4)
     np.testing.assert_allclose(before.actuator_gainprm[:, 0], 2 * as_is.actuator_gainprm[:, 0])
@@ -98,21 +99,20 @@ def test_physics_variants_change_only_their_settings():
     assert np.isclose(before.opt.timestep, scene.CONTROL_DT / 2)
     assert np.isclose(as_is.opt.timestep, scene.CONTROL_DT / 3)
     with pytest.raises(ValueError, match="before"):
-        bench.variant_model(scene.load(), "no_such_variant")
+        bench_mjx.variant_model(scene.load(), "no_such_variant")
 
 
 def test_flight_starts_are_launched_and_seeded():
-    """bare_flight's start states (bench.flight_starts, which bench_solver.py shares): every
-    polygon launched and moving, every arm under a command within the actuators' range, the
-    same states for the same seed and others for another."""
+    """bare_flight's start states (shaper.bench.mjx.flight_starts, which bench_solver.py
+    shares): every polygon launched and moving, every arm under a command within the actuators'
+    range, the same states for the same seed and others for another."""
     import numpy as np
     from shaper.sim.mjx import MjxBackend
-    bench = _load_bench()
     scn = scene.load()
     backend = MjxBackend(scn)
-    datas, shapes = bench.flight_starts(backend, 6, seed=0)
-    again, _ = bench.flight_starts(backend, 6, seed=0)
-    other, _ = bench.flight_starts(backend, 6, seed=1)
+    datas, shapes = bench_mjx.flight_starts(backend, 6, seed=0)
+    again, _ = bench_mjx.flight_starts(backend, 6, seed=0)
+    other, _ = bench_mjx.flight_starts(backend, 6, seed=1)
     speed = np.linalg.norm(np.asarray(datas.qvel)[:, scn.ids.polygon_dof[:2]], axis=-1)
     assert (speed > 1.0).all()
     ctrl = np.asarray(datas.ctrl)

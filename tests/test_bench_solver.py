@@ -1,10 +1,12 @@
-"""scripts/bench_solver.py: counts MJX's Newton iterations without changing the physics."""
+"""shaper.bench.solver (scripts/bench_solver.py): counts MJX's Newton iterations without changing
+the physics."""
 
 import jax
 import numpy as np
 import pytest
 
 from shaper import scene as scene_lib
+from shaper.bench import solver as solver_lib
 
 from helpers import script_module
 
@@ -15,7 +17,6 @@ def _load():
 
 def test_the_counting_solve_changes_only_the_count():
     from shaper.sim.mjx import MjxBackend, step
-    bench = _load()
     scene = scene_lib.load()
     backend = MjxBackend(scene)
     (_, _, _, data, shape), _ = backend.start(jax.random.key(3))
@@ -30,7 +31,7 @@ def test_the_counting_solve_changes_only_the_count():
     from mujoco.mjx._src import solver
     original = solver.solve
     plain, plain_niter = jax.jit(steps)(data)
-    with bench.counting_solve():
+    with solver_lib.counting_solve():
         counted, niter = jax.jit(lambda d: steps(d))(data)   # a new function: traced again
     np.testing.assert_array_equal(np.asarray(plain.qpos), np.asarray(counted.qpos))
     np.testing.assert_array_equal(np.asarray(plain.qvel), np.asarray(counted.qvel))
@@ -41,8 +42,7 @@ def test_the_counting_solve_changes_only_the_count():
 
 
 def test_a_looser_tolerance_stops_the_batch_sooner():
-    bench = _load()
-    records = bench.count(scene_lib.load(), sims=8, steps=40, tolerances=(1e-8, 1e-5), seed=0)
+    records = solver_lib.count(scene_lib.load(), sims=8, steps=40, tolerances=(1e-8, 1e-5), seed=0)
     tight, loose = records
     assert 0 < tight["mean_per_physics_step"] <= tight["batch_most_per_physics_step"] <= 6
     assert loose["mean_per_physics_step"] <= loose["batch_most_per_physics_step"]
@@ -57,11 +57,10 @@ def test_bad_tolerance_is_a_usage_error(capsys):
 
 
 def test_a_lower_cap_holds_and_is_named(capsys):
-    bench = _load()
-    records = bench.count(scene_lib.load(), sims=8, steps=40, tolerances=(1e-8,), seed=0,
+    records = solver_lib.count(scene_lib.load(), sims=8, steps=40, tolerances=(1e-8,), seed=0,
                           solvers=[(6, 6), (2, 1)])
     assert [(r["iterations"], r["ls_iterations"]) for r in records] == [(6, 6), (2, 1)]
     assert records[1]["batch_most_per_physics_step"] <= 2
     with pytest.raises(SystemExit):
-        bench.main(["--solvers", "6/0"])
+        _load().main(["--solvers", "6/0"])
     assert "'6/0': both counts must be >= 1" in capsys.readouterr().err
