@@ -201,7 +201,7 @@ PRESETS = {
 }
 
 
-def _device_put_replicated(x, devices):
+def device_put_replicated(x, devices):
     """`jax.device_put_replicated`, removed from JAX's API in 0.10 and still called by Brax
     0.14.2's PPO trainer: the drop-in of JAX's pmap migration guide (a leading axis of
     len(devices), one slice per device). The mesh's axis is Brax's pmap axis, so that the
@@ -219,10 +219,10 @@ def _device_put_replicated(x, devices):
 
 
 def _brax_compat():
-    """Give JAX back what Brax's trainer still calls (see _device_put_replicated)."""
+    """Give JAX back what Brax's trainer still calls (see device_put_replicated)."""
     import jax
     if not hasattr(jax, "device_put_replicated"):
-        jax.device_put_replicated = _device_put_replicated
+        jax.device_put_replicated = device_put_replicated
 
 
 def missing_brax() -> str | None:

@@ -2,7 +2,8 @@
 offers under a public name. A static check over scripts/ and tests/: an attribute `x._name`
 (single underscore) read or written, or named as a string to getattr, setattr, hasattr,
 delattr or monkeypatch.setattr, is an offence unless `x` is self, cls or super() or `_name` is
-defined in the same file (a def, a class or an assignment of its own)."""
+defined in the same file (a def, a class or an assignment of its own). And the package's
+modules import each other without circles (the edges: imports run when a module loads)."""
 
 import ast
 import pathlib
@@ -24,12 +25,6 @@ THIRD_PARTY = {
                        "capsule_contacts, which bench_contact.py --against may load)",
     "_PMAP_AXIS_NAME": "Brax's pmap axis, on which the replicated state must be placed",
 }
-# Offences whose fix belongs to a module that another branch is reworking: (file, name).
-PENDING = {
-    ("tests/test_ppo.py", "_device_put_replicated"):
-        "shaper/ppo.py (reworked on branch i39-ppo) is to make it public",
-}
-
 ACCESSORS = {"getattr", "setattr", "hasattr", "delattr"}
 
 
@@ -98,14 +93,14 @@ def test_no_script_or_test_reaches_a_private_name_of_another_module():
     for path in FILES:
         rel = path.relative_to(ROOT).as_posix()
         for line, name, what in reaches(path.read_text()):
-            if name in THIRD_PARTY or (rel, name) in PENDING:
-                used.add(name if name in THIRD_PARTY else (rel, name))
+            if name in THIRD_PARTY:
+                used.add(name)
                 continue
             offences.append(f"{rel}:{line}: {what}")
     assert offences == [], "private names reached (make them public in their module):\n" + \
         "\n".join(offences)
     # An allowance nothing needs any more is removed with the last use.
-    assert set(THIRD_PARTY) | set(PENDING) == used
+    assert set(THIRD_PARTY) == used
 
 
 @pytest.mark.parametrize("name", sorted(THIRD_PARTY))
@@ -114,3 +109,63 @@ def test_the_allowed_private_names_are_not_this_projects(name):
     for path in sorted((ROOT / "shaper").rglob("*.py")):
         tree = ast.parse(path.read_text())
         assert name not in own_names(tree), f"{path.relative_to(ROOT)} defines {name}"
+
+
+def module_imports(path: pathlib.Path) -> set:
+    """The shaper modules a file of shaper/ imports when it is loaded (its top-level imports;
+    an import inside a function runs later and is not an edge), as dotted names."""
+    tree = ast.parse(path.read_text())
+    found = set()
+    for node in tree.body:
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names if a.name.split(".")[0] == "shaper"}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module \
+                and node.module.split(".")[0] == "shaper":
+            # `from shaper import rules` names a module; `from shaper.rules import X`, a name in one.
+            for a in node.names:
+                sub = f"{node.module}.{a.name}"
+                found.add(sub if module_path(sub) is not None else node.module)
+    return found
+
+
+def module_path(name: str):
+    base = ROOT.joinpath(*name.split("."))
+    for path in (base.with_suffix(".py"), base / "__init__.py"):
+        if path.is_file():
+            return path
+    return None
+
+
+def first_cycle(graph: dict):
+    """One import cycle of `graph` ({module: modules it imports}) as a list, or None."""
+    state, stack = {}, []
+
+    def visit(m):
+        state[m] = "open"
+        stack.append(m)
+        for n in sorted(graph.get(m, ())):
+            if state.get(n) == "open":
+                return stack[stack.index(n):] + [n]
+            if n not in state and (cycle := visit(n)):
+                return cycle
+        state[m] = "done"
+        stack.pop()
+        return None
+    for m in sorted(graph):
+        if m not in state and (cycle := visit(m)):
+            return cycle
+    return None
+
+
+def test_the_cycle_check_finds_a_planted_cycle():
+    assert first_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a", "b", "c", "a"]
+    assert first_cycle({"a": {"b"}, "b": set(), "c": {"a", "b"}}) is None
+
+
+def test_the_package_imports_without_circles():
+    graph = {}
+    for path in sorted((ROOT / "shaper").rglob("*.py")):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        graph[name] = module_imports(path) - {name}
+    assert first_cycle(graph) is None, " -> ".join(first_cycle(graph))

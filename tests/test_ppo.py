@@ -61,7 +61,7 @@ def test_replicated_state_is_placed_as_after_a_training_epoch():
     from brax.training.agents.ppo import train as ppo_train
     devices = jax.local_devices()[:1]
     tree = {"w": jnp.ones((3, 2)), "n": jnp.zeros(())}
-    before = ppo._device_put_replicated(tree, devices)
+    before = ppo.device_put_replicated(tree, devices)
     after = jax.pmap(lambda t: jax.tree.map(lambda x: x + 1, t),
                      axis_name=ppo_train._PMAP_AXIS_NAME)(before)
     unpmap = lambda t: jax.tree.map(lambda x: x.addressable_shards[0].data.squeeze(0), t)
