@@ -37,7 +37,7 @@ def parse_args(argv=None):
 @script("champion.py")
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from shaper import rundir
+    from shaper import checkpoints
     checkpoint = pathlib.Path(args.checkpoint)
     if checkpoint.is_dir():
         checkpoint = checkpoint / "checkpoints" / "latest.json"
@@ -48,9 +48,9 @@ def main(argv=None) -> int:
                          "to overwrite it, or another --out")
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {str(out)!r} is a file: give a directory")
-    champion = rundir.load_champion(checkpoint, args.genome)
+    champion = checkpoints.load_champion(checkpoint, args.genome)
     out.mkdir(parents=True, exist_ok=True)
-    rundir.save_genome(out / "champion", champion.config, champion.genome,
+    checkpoints.save_genome(out / "champion", champion.config, champion.genome,
                        generation=champion.generation, table=champion.table,
                        chosen=args.genome, source=str(checkpoint))
     print(f"{target}: the {args.genome} genome of {checkpoint} (generation "
