@@ -41,8 +41,8 @@ KEPT = {
     "champion": dict(
         what="goal box: OpenAI-ES, 512 x 8, tanh 32, `sincos_goal`, `goal` table; the mean at generation 240",
         trained="1,389 s of generations to generation 240, one GPU (H200 for 1-93, H100 for 94-240; 3 calls)",
-        command="`python scripts/evolve.py --preset gpu --observation sincos_goal --single-table goal --generations 300`, "
-                "then `python scripts/champion.py --checkpoint RUN/checkpoints/gen_00240.json --out RUN`"),
+        command="`python scripts/evolve.py --preset goal_gpu`, then "
+                "`python scripts/champion.py --checkpoint RUN --genome mean --out RUN --replace`"),
     "champion-gpu": dict(
         what="defend: the bare GPU run, `--preset gpu` (3-D contact mend)",
         trained="604 s of generations, one H100 (2 calls)",
@@ -128,13 +128,13 @@ def fly_again(report: dict, log=None) -> dict:
     """The report's evaluation flown again from its recorded settings: its checkpoint, flights
     aimed at, seed, episode length, backend and physics (random genomes and the interceptor
     as the report has them)."""
-    from shaper import evaluate, policy, report as report_lib, rundir, scene
+    from shaper import checkpoints, evaluate, report as report_lib, scene
     if report.get("against"):
         raise UsageError("a report of several champions (--against): check it with evaluate.py")
     checkpoint = pathlib.Path(report["checkpoint"])
     if not checkpoint.exists() and (ROOT / checkpoint).exists():
         checkpoint = ROOT / checkpoint
-    champion = rundir.load_champion(checkpoint)
+    champion = checkpoints.load_champion(checkpoint)
     physics = dict(report["physics"])
     physics["shapes"] = tuple(physics["shapes"])
     physics = scene.Physics(**physics)
