@@ -114,3 +114,127 @@ def test_the_allowed_private_names_are_not_this_projects(name):
     for path in sorted((ROOT / "shaper").rglob("*.py")):
         tree = ast.parse(path.read_text())
         assert name not in own_names(tree), f"{path.relative_to(ROOT)} defines {name}"
+
+
+# The fast tier (`pytest -m "not slow"`) reaches every module of shaper/ and every script: each
+# is imported by a test file that has tests not marked slow. Read from the sources, not run.
+TESTS = ROOT / "tests"
+
+
+def is_slow(node) -> bool:
+    """Whether a decorator or pytestmark value is (or lists) pytest.mark.slow."""
+    if isinstance(node, (ast.List, ast.Tuple)):
+        return any(is_slow(item) for item in node.elts)
+    return ast.unparse(node) in ("pytest.mark.slow", "mark.slow")
+
+
+def has_fast_tests(tree) -> bool:
+    """Whether the test file has a test function (module-level or in a class) not marked slow,
+    in a file whose pytestmark is not slow."""
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(
+                isinstance(t, ast.Name) and t.id == "pytestmark" for t in node.targets):
+            if is_slow(node.value):
+                return False
+    functions = [n for n in tree.body if isinstance(n, ast.FunctionDef)]
+    functions += [f for c in tree.body if isinstance(c, ast.ClassDef)
+                  for f in c.body if isinstance(f, ast.FunctionDef)]
+    return any(f.name.startswith("test") and not any(is_slow(d) for d in f.decorator_list)
+               for f in functions)
+
+
+def package_modules() -> set:
+    """Every module of shaper/ by dotted name ("shaper", "shaper.sim", "shaper.sim.cpu")."""
+    names = set()
+    for path in (ROOT / "shaper").rglob("*.py"):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        names.add(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
+    return names
+
+
+def scripts_named(tree) -> set:
+    """The scripts a source reaches: `import evolve` (scripts/ on sys.path),
+    script_module("evolve"), or a path "evolve.py" / ".../scripts/evolve.py" (not in a
+    docstring)."""
+    scripts = {p.stem for p in (ROOT / "scripts").glob("*.py")}
+    docstrings = {id(n.body[0].value) for n in ast.walk(tree)
+                  if isinstance(n, (ast.Module, ast.FunctionDef, ast.ClassDef)) and n.body
+                  and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names} & scripts
+        elif (isinstance(node, ast.Call) and ast.unparse(node.func).endswith("script_module")
+              and node.args and isinstance(node.args[0], ast.Constant)):
+            found |= {node.args[0].value} & scripts
+        elif (isinstance(node, ast.Constant) and isinstance(node.value, str)
+              and id(node) not in docstrings):
+            name = node.value.rpartition("/")[2]
+            if name.endswith(".py") and name[:-3] in scripts:
+                found.add(name[:-3])
+    return found
+
+
+def reached(tree, helpers: dict) -> set:
+    """Modules of shaper/ the test file imports (`from shaper.sim import cpu` counts
+    shaper.sim.cpu, shaper.sim and shaper) and scripts it reaches, itself or through a
+    function of tests/helpers.py or tests/run_helpers.py it imports (helpers: {name: scripts})."""
+    modules = package_modules()
+    found, scripts = set(), scripts_named(tree)
+    for node in ast.walk(tree):
+        names = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            scripts |= {s for a in node.names for s in helpers.get((node.module, a.name), ())}
+        for name in names:
+            parts = name.split(".")
+            found |= {".".join(parts[:i]) for i in range(1, len(parts) + 1)} & modules
+    return found | {f"scripts/{s}.py" for s in scripts}
+
+
+def helper_scripts() -> dict:
+    """{(helper module, function): scripts its body reaches} for tests/'s non-test modules."""
+    found = {}
+    for path in TESTS.glob("*.py"):
+        if not path.name.startswith(("test_", "conftest")):
+            for node in ast.parse(path.read_text()).body:
+                if isinstance(node, ast.FunctionDef):
+                    found[(path.stem, node.name)] = scripts_named(node)
+    return found
+
+
+def fast_tier_reaches() -> dict:
+    """{module or script: [test files with fast tests that reach it]}."""
+    helpers = helper_scripts()
+    reach = {}
+    for path in sorted(TESTS.glob("test_*.py")):
+        tree = ast.parse(path.read_text())
+        if has_fast_tests(tree):
+            for name in reached(tree, helpers):
+                reach.setdefault(name, []).append(path.name)
+    return reach
+
+
+def test_the_tier_check_reads_marks_and_imports():
+    slow_file = ast.parse("import pytest\npytestmark = [pytest.mark.slow]\ndef test_a(): pass")
+    slow_tests = ast.parse("import pytest\n@pytest.mark.slow\ndef test_a(): pass\n"
+                           "class TestB:\n    @pytest.mark.slow\n    def test_c(self): pass")
+    fast = ast.parse("import pytest\n@pytest.mark.slow\ndef test_a(): pass\n"
+                     "@pytest.mark.parametrize('x', [1])\ndef test_b(x): pass")
+    assert not has_fast_tests(slow_file) and not has_fast_tests(slow_tests) and has_fast_tests(fast)
+    tree = ast.parse('"""Tests of evolve.py."""\nfrom shaper.sim import cpu\n'
+                     'from helpers import script_module\nbench = script_module("bench")\n'
+                     'ROOT / "scripts" / "plot.py"\nimport view\n'
+                     'from run_helpers import evolve_script')
+    assert reached(tree, {("run_helpers", "evolve_script"): {"results"}}) == {
+        "shaper", "shaper.sim", "shaper.sim.cpu", "scripts/bench.py", "scripts/plot.py",
+        "scripts/view.py", "scripts/results.py"}
+
+
+def test_the_fast_tier_reaches_every_module_and_script():
+    every = package_modules() | {f"scripts/{p.name}" for p in (ROOT / "scripts").glob("*.py")}
+    reach = fast_tier_reaches()
+    assert sorted(every - set(reach)) == [], \
+        "not imported by any test file with tests not marked slow"
