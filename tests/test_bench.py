@@ -18,6 +18,7 @@ def _load_bench():
     return script_module("bench")
 
 
+@pytest.mark.slow
 def test_cpu_bench_writes_documented_json(tmp_path):
     bench = _load_bench()
     out = tmp_path / "bench.json"
@@ -101,6 +102,7 @@ def test_physics_variants_change_only_their_settings():
         bench.variant_model(scene.load(), "no_such_variant")
 
 
+@pytest.mark.slow
 def test_flight_starts_are_launched_and_seeded():
     """bare_flight's start states (bench.flight_starts, which bench_solver.py shares): every
     polygon launched and moving, every arm under a command within the actuators' range, the

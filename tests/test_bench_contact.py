@@ -29,6 +29,7 @@ def test_placements_are_planar_and_near_the_shape():
     assert np.linalg.norm(nearest - poly[:, :3], axis=-1).max() < 0.25 * np.sqrt(2) + 1e-9
 
 
+@pytest.mark.slow
 def test_the_mend_against_itself_agrees_everywhere(capsys):
     assert _load().main(["--placements", "64", "--repeats", "1",
                          "--against", str(ROOT / "shaper" / "sim" / "collision.py")]) == 0

@@ -13,6 +13,7 @@ def _load():
     return script_module("bench_solver")
 
 
+@pytest.mark.slow
 def test_the_counting_solve_changes_only_the_count():
     from shaper.sim.mjx import MjxBackend, step
     bench = _load()
@@ -40,6 +41,7 @@ def test_the_counting_solve_changes_only_the_count():
     assert solver.solve is original                    # put back on leaving
 
 
+@pytest.mark.slow
 def test_a_looser_tolerance_stops_the_batch_sooner():
     bench = _load()
     records = bench.count(scene_lib.load(), sims=8, steps=40, tolerances=(1e-8, 1e-5), seed=0)
@@ -56,6 +58,7 @@ def test_bad_tolerance_is_a_usage_error(capsys):
     assert "--tolerances [0.0]" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_lower_cap_holds_and_is_named(capsys):
     bench = _load()
     records = bench.count(scene_lib.load(), sims=8, steps=40, tolerances=(1e-8,), seed=0,

@@ -99,6 +99,7 @@ def compared():
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape", scene_lib.SHAPES)
 def test_finds_what_c_mujoco_finds(compared, shape):
     c_dist, _, m_dist, _ = compared[shape]
@@ -144,6 +145,7 @@ def _square_prism(angle, centre):
                       edge=jnp.zeros((12, 2), int), edge_face_normal=f32(np.zeros((12, 2, 3))))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("depth", [0.03, 0.08, 0.14])
 def test_a_corner_through_a_link_is_pushed_back_where_it_is(depth):
     """A square's corner driven `depth` down through a link (a capsule along x, z = 0,
@@ -185,6 +187,7 @@ def test_check_planar_names_what_is_not_planar():
         collision.check_planar(spec.compile())
 
 
+@pytest.mark.slow
 def test_backend_steps_use_the_mend(monkeypatch):
     """shaper.sim.mjx traces its steps with the mend, and leaves MJX's table as it was."""
     from mujoco import mjx

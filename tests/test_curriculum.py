@@ -91,6 +91,7 @@ def run_ga(mean_scores, window):
     return rows
 
 
+@pytest.mark.slow
 def test_ga_doubles_rates_exactly_when_the_mean_plateaus():
     window = 5
     rows = run_ga([10.0] * 12, window)  # flat scores

@@ -25,6 +25,7 @@ def python_blocks():
             yield pytest.param(match.group(1), id=f"{doc.relative_to(ROOT)}:{line}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("code", list(python_blocks()))
 def test_python_block_runs(code, monkeypatch):
     monkeypatch.chdir(ROOT)           # the examples name files from the project root

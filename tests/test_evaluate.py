@@ -68,6 +68,7 @@ def test_episodes_expect_the_flights_aimed_at():
     assert config.steps(1200) == 1200 and evaluate.EvalConfig(episode_steps=7200).steps(1200) == 7200
 
 
+@pytest.mark.slow
 def test_script_report_and_json(checkpoint, tmp_path, capsys):
     out, md = tmp_path / "eval.json", tmp_path / "eval.md"
     argv = ["--checkpoint", str(checkpoint), *SMALL_ARGS, "--json", str(out),
@@ -118,6 +119,7 @@ def test_script_report_and_json(checkpoint, tmp_path, capsys):
     assert "| still |" in md.read_text() and "By flight index" in md.read_text()
 
 
+@pytest.mark.slow
 def test_same_seed_same_numbers_and_same_flights_for_everyone(monkeypatch):
     genome = a_genome()
     first = evaluate.evaluate(evaluate.EvalConfig(**SMALL), genome)
@@ -148,6 +150,7 @@ def test_held_out_keys_are_not_training_keys():
         assert not (held[:, None] == train[None]).all(-1).any()
 
 
+@pytest.mark.slow
 def test_against_flies_two_champions_on_the_same_flights(checkpoint, tmp_path, capsys):
     # The same genome under two paths: flight for flight the same ends, so neither the target
     # wall nor the goal box differs, and both sit in one report beside the baselines.
@@ -182,6 +185,7 @@ def test_bad_settings_exit_2(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_an_old_champion_flies_its_own_physics_or_todays(tmp_path):
     # docs/champion trained before the physics defaults changed: it replays with its own
     # (scene.PHYSICS_BEFORE), and --physics today puts today's step, solver and servos in.

@@ -166,6 +166,7 @@ def bred_once(config, population, fitness, seed=0):
     return np.asarray(children), state
 
 
+@pytest.mark.slow
 def test_selection_keeps_the_best_parents_unchanged_best_first():
     config = GAConfig(population=10, parents=4)
     population = uniform_population(jax.random.key(5), 10, G)
@@ -208,6 +209,7 @@ def test_non_finite_fitness_is_never_selected():
     assert set((out // 1000).astype(int).ravel()) <= {2, 6}
 
 
+@pytest.mark.slow
 def test_same_key_same_population():
     config = GAConfig(population=8, parents=3)
     population = uniform_population(jax.random.key(0), 8, G)
@@ -222,6 +224,7 @@ def test_same_key_same_population():
 # ---------------------------------------------------------------- schedule
 
 
+@pytest.mark.slow
 def test_rates_decay_once_per_breeding_to_their_floors():
     # A window longer than the run: the doubling rule cannot fire.
     config = GAConfig(population=4, parents=2, plateau_window=1000)
@@ -244,6 +247,7 @@ def test_rates_decay_once_per_breeding_to_their_floors():
 # ---------------------------------------------------------------- a toy run
 
 
+@pytest.mark.slow
 def test_ga_improves_a_toy_maximisation():
     n = 20
     config = GAConfig()  # the paper's settings: 16 agents, 6 parents, uniform crossover

@@ -17,6 +17,9 @@ from shaper.sim import mjx as sim_mjx
 
 from helpers import aimed, lowerings, outcomes
 
+# Every test compiles MJX episodes (the shared `mixed` fixture alone a minute on 2 cores).
+pytestmark = pytest.mark.slow
+
 ARROW = scene.load(shapes=("arrow",))
 CONTACT = scoring.table_weights("contact")
 STEPS = 240

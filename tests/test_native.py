@@ -51,6 +51,7 @@ def assert_same(a, b):
         np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
 @needs_native
 def test_native_loop_gives_the_batch_loops_episodes_bitwise():
     # Random networks, every shape, relaunches, a poisoned agent revived every step.
@@ -77,6 +78,7 @@ LOOP_CASES = {**{name: dict(settings.PRESETS[name]) for name in sorted(settings.
                                           obs_scaling="metric")}
 
 
+@pytest.mark.slow
 @needs_native
 @pytest.mark.parametrize("case", sorted(LOOP_CASES))
 def test_native_loop_gives_the_batch_loops_episodes_under_every_presets_rules(case):
@@ -97,6 +99,7 @@ def test_native_loop_gives_the_batch_loops_episodes_under_every_presets_rules(ca
         assert c["launches"] >= 40 and c["timeout"] == 0
 
 
+@pytest.mark.slow
 @needs_native
 def test_native_loop_with_each_agents_own_keys():
     policy, params = agents(3, seed=2)
@@ -105,6 +108,7 @@ def test_native_loop_with_each_agents_own_keys():
     assert_same(runs["batch"], runs["native"])
 
 
+@pytest.mark.slow
 @needs_native
 def test_native_physics_blow_ups_read_as_the_batch_loops(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)   # MuJoCo logs its warnings to ./MUJOCO_LOG.TXT
@@ -136,6 +140,7 @@ def test_blow_up_threshold_is_off_the_clock_grid():
             assert not np.asarray(cpu.blown_up(on_time_jax, jnp.asarray(t), ts)).any()
 
 
+@pytest.mark.slow
 @needs_native
 def test_native_results_do_not_depend_on_threads_length_or_recording():
     policy, params = agents(3, seed=4)
@@ -289,6 +294,7 @@ print(json.dumps({
 """
 
 
+@pytest.mark.slow
 @needs_native
 def test_a_field_added_to_the_state_row_is_one_edit(tmp_path):
     import json

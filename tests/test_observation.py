@@ -31,6 +31,7 @@ def observed(config, v, flight_steps=0):
     return dict(zip(rules.observation_names(config), obs))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("observation", tuple(rules.OBSERVATIONS))
 @pytest.mark.parametrize("scaling", ("program", "metric"))
 def test_every_input_has_a_name(observation, scaling):
@@ -144,6 +145,7 @@ def test_interceptor_stands_in_the_way():
         policy_lib.Interceptor(rules.RulesConfig())
 
 
+@pytest.mark.slow
 def test_interceptor_flies_beside_the_champion():
     rc = settings.RunConfig.of(observation="intercept")
     result = evaluate.evaluate(evaluate.EvalConfig(flights=40, episode_steps=1200, random_genomes=1), None,
@@ -181,6 +183,7 @@ def test_residual_policy_adds_the_network_to_the_interceptor():
         settings.RunConfig.of(base_policy="interceptor")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scaling", ("program", "metric"))
 def test_sincos_angles_do_not_jump_as_a_link_winds(scaling):
     """Winding the shoulder 1.5 turns: the paper's angle input clips after one turn ("program"),

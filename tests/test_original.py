@@ -59,6 +59,7 @@ def one_step(config, objects, dv, before=jnp.array([3.0, 0.0]), pos=(6.9, 0.0), 
     return episode_, after, reset, dict(zip(rules.EVENTS, np.asarray(events).tolist()))
 
 
+@pytest.mark.slow
 def test_the_hit_threshold_is_the_originals_impulse_of_300():
     # 300 (mass x px/s) on the arrow's mass 12 is 25 px/s, 0.25 m/s at 100 px a metre.
     assert rules.impulse_dv() == pytest.approx(0.25)
@@ -71,6 +72,7 @@ def test_the_hit_threshold_is_the_originals_impulse_of_300():
         assert bool(reset.relaunch) == hit and int(after.flight) == int(hit)
 
 
+@pytest.mark.slow
 def test_a_safe_wall_hit_scores_at_every_step_and_the_flight_goes_on():
     dv = [rules.impulse_dv(301.0), 0.0]
     ep = None
@@ -114,6 +116,7 @@ def test_no_flight_timeout():
 
 # ------------------------------------------------------------------------- scripted flights
 
+@pytest.mark.slow
 @pytest.mark.parametrize("loop", ["native", "batch"])
 def test_a_safe_wall_hit_goes_on_flying(loop):
     # Up and back out of the cannon onto the safe (left) wall; then down to the floor.
@@ -132,6 +135,7 @@ def test_a_safe_wall_hit_goes_on_flying(loop):
     assert c["safe_wall"] >= 1 and c["neutral_wall"] == 0
 
 
+@pytest.mark.slow
 def test_a_cannon_hit_goes_on_too():
     result, trace = fly(scripted(89, 4.0), steps=330)
     c = outcomes(result)
@@ -139,6 +143,7 @@ def test_a_cannon_hit_goes_on_too():
     assert float(result.score(ALL)[0, 0]) == 250.0 * c["cannon"] + 50.0 * c["safe_wall"]
 
 
+@pytest.mark.slow
 def test_the_fixed_cannon_and_whole_degree_launches():
     keys = jax.random.split(jax.random.key(3), 16)
     ep, pool, _, placement = jax.vmap(lambda k: launch.reset_episode(RULES, CONSTS, k))(keys)
@@ -190,6 +195,7 @@ def test_drag_is_the_originals_formula():
     assert np.linalg.norm(dv) * 100 == pytest.approx((1 - np.cos(a)) * 300 ** 2 * 0.0002, rel=1e-4)
 
 
+@pytest.mark.slow
 def test_drag_turns_a_flying_arrow_into_its_flight_on_both_loops():
     # A flat, fast shot: without drag the arrow keeps its launch angle while gravity bends the
     # flight down; with drag it turns after the flight (lagging, as the original's did: the
@@ -237,6 +243,7 @@ def test_world_angle_controller_is_the_originals():
     np.testing.assert_allclose(np.asarray(rates), [-1.2, 1.2, 0.0])
 
 
+@pytest.mark.slow
 def test_world_angle_controller_holds_the_links_at_their_targets():
     pc = ORIGINAL.policy_config()
     out = jnp.array([0.8, -0.5, 1.2])      # world targets -0.88, 0.55, -1.32 rad
@@ -281,6 +288,7 @@ def test_single_point_crossover_is_the_originals_default_here():
     assert 1 <= cut <= 49 and np.all(child[:cut] == 0) and np.all(child[cut:] == 1)
 
 
+@pytest.mark.slow
 def test_upward_swap_mutation_nudges_only_the_swapped_genes_in_0_gamma():
     x = jnp.linspace(-0.9, 0.9, 400)
     key, eta, gamma = jax.random.key(5), 0.1, 0.05
@@ -299,6 +307,7 @@ def test_upward_swap_mutation_nudges_only_the_swapped_genes_in_0_gamma():
     assert both.min() < 0 < both.max()
 
 
+@pytest.mark.slow
 def test_the_originals_ga_breeds_clipped_children():
     cfg = ORIGINAL.strategy_config()
     assert (cfg.mutation, cfg.normalisation) == ("swap_up", "clip")
@@ -382,6 +391,7 @@ def test_split_flights_reads_continuing_hits():
     assert len(np.flatnonzero(evaluate.split_flights(events)["end"][0] >= 0)) == 5
 
 
+@pytest.mark.slow
 def test_evaluation_flies_the_fixed_cannon_only(tmp_path):
     pc = ORIGINAL.policy_config()
     config = evaluate.EvalConfig(flights=20, episode_steps=600, random_genomes=1)

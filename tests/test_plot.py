@@ -129,6 +129,7 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
     assert not (tmp_path / "x.png").exists()
 
 
+@pytest.mark.slow
 def test_plots_a_real_run(tmp_path):
     from shaper import training
     config = RunConfig.of(population=4, parents=2, generations=3, episode_steps=120,

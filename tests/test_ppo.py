@@ -30,6 +30,7 @@ SMOKE = ["--preset", "cpu", "--steps", "64", "--num-envs", "4", "--batch-size", 
          "--no-progress"]
 
 
+@pytest.mark.slow
 def test_policy_kind_is_brax_deterministic_policy():
     """The brax_ppo genome flies what Brax's own inference function does in deterministic
     mode (normalised inputs, tanh of the loc), times the joint-rate limit."""

@@ -65,6 +65,7 @@ def test_summary_counts_a_flight_reachable_when_any_motion_gets_there():
     assert low < 0.5 < high
 
 
+@pytest.mark.slow
 def test_the_still_motion_ends_first_flights_as_the_evaluations_still_arm():
     """Motion 0 is the still arm: on the same held-out keys its first flights end as those of
     the evaluation's still arm (the same episodes, sides and physics)."""
@@ -90,6 +91,7 @@ def test_the_script_refuses_bad_settings_without_writing(tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_the_script_writes_its_report(tmp_path):
     out = tmp_path / "reach.json"
     assert reach_script.main(["--flights", "2", "--programs", "2", "--seconds", "1.5",

@@ -91,6 +91,7 @@ def mp4_frames(path):
     return np.stack([np.frombuffer(f, np.uint8).reshape(h, w, 3) for f in reader])
 
 
+@pytest.mark.slow
 def test_script_writes_mp4_gif_and_png(tmp_path, capsys):
     common = ["--policy", "random", "--seconds", "0.5", "--fps", "10", "--size", "160x90",
               "--grid", "2", "--seed", "3"]

@@ -34,6 +34,7 @@ def test_group_is_the_name_without_its_seed():
     assert results.group_of("bare") == "bare"
 
 
+@pytest.mark.slow
 def test_results_of_a_sweep(sweep, tmp_path):
     out, md = tmp_path / "r.json", tmp_path / "r.md"
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "results.py"), str(sweep),
@@ -84,6 +85,7 @@ def test_results_of_a_sweep(sweep, tmp_path):
             f"{100 * p['outcomes']['target_wall']:.1f} % [{100 * lo:.1f}-{100 * hi:.1f}]") in result.stdout
 
 
+@pytest.mark.slow
 def test_results_refuse_an_unfinished_run(tmp_path):
     config = settings.RunConfig.of(population=4, parents=2, generations=3, episode_steps=30,
                            curriculum="single", window=2, backend="cpu")
@@ -105,6 +107,7 @@ def test_results_refuse_an_unfinished_run(tmp_path):
     assert result.returncode == 2 and "neither a run nor a sweep" in result.stderr
 
 
+@pytest.mark.slow
 def test_plot_groups_a_sweep_by_seeds(sweep, tmp_path):
     out = tmp_path / "fig8.png"
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "plot.py"), "--sweep", str(sweep),
@@ -116,6 +119,7 @@ def test_plot_groups_a_sweep_by_seeds(sweep, tmp_path):
     assert result.returncode == 2 and "--sweep alone" in result.stderr
 
 
+@pytest.mark.slow
 def test_a_champion_flies_the_same_flights_through_evaluate_and_results(sweep):
     """evaluate.py's path (one checkpoint) and results.py's (a sweep in one batch) fly the
     same held-out episodes: the same per-flight outcomes for the same champion."""

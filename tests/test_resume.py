@@ -18,6 +18,7 @@ from run_helpers import (ROOT, SMALL, TINY, assert_same_final, evolve_module, ev
                          rows, truncate)
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(tmp_path):
     config = settings.RunConfig.of(**TINY)
     training.train(config, tmp_path / "whole", progress=False)
@@ -34,6 +35,7 @@ def test_resume_equals_uninterrupted(tmp_path):
                                   final(tmp_path / "whole")["population"])
 
 
+@pytest.mark.slow
 def test_kill_9_then_resume(tmp_path):
     flags = ["--preset", "cpu", "--population", "6", "--parents", "2", "--generations", "6",
              "--episode-steps", "120", "--schedule", "2,2,2", "--window", "2", "--no-progress",
@@ -59,6 +61,7 @@ def test_kill_9_then_resume(tmp_path):
     np.testing.assert_array_equal(final(cut)["population"], final(whole)["population"])
 
 
+@pytest.mark.slow
 def test_bad_resume_and_out_leave_files_alone(tmp_path):
     config = settings.RunConfig.of(**TINY)
     training.train(config, tmp_path / "a", progress=False)
@@ -77,6 +80,7 @@ def test_bad_resume_and_out_leave_files_alone(tmp_path):
     assert result.returncode == 2 and "not a run" in result.stderr
 
 
+@pytest.mark.slow
 def test_damaged_checkpoint_resumes_from_the_newest_intact(tmp_path, capsys):
     # A run cut after generation 3 (latest: 3, gen_00002 on disk) whose latest checkpoint is
     # then damaged: the resume starts from gen_00002, says so, redoes generation 3 and ends
@@ -104,6 +108,7 @@ def test_damaged_checkpoint_resumes_from_the_newest_intact(tmp_path, capsys):
     assert (cut / "metrics.csv").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_resume_on_the_other_cpu_loop_is_said_and_on_another_backend_refused(tmp_path, capsys):
     # The defend preset's rules and inputs (the intercept predictions, the cannon's frame) at
     # SMALL's size: its generations ran on the native loop (where a compiler is, else the
@@ -140,6 +145,7 @@ def test_resume_on_the_other_cpu_loop_is_said_and_on_another_backend_refused(tmp
     assert {p: p.stat().st_mtime_ns for p in cut.rglob("*") if p.name != "run.lock"} == before
 
 
+@pytest.mark.slow
 def test_one_writer_per_run_dir(tmp_path):
     config = settings.RunConfig.of(**SMALL)
     out = tmp_path / "run"
@@ -174,6 +180,7 @@ def test_one_writer_per_run_dir(tmp_path):
     rundir.RunLock(tmp_path / "a").acquire()
 
 
+@pytest.mark.slow
 def test_resume_extends_a_finished_run(tmp_path):
     # A finished 4-generation run resumed to 6 is the 6-generation run of the same seed.
     short = settings.RunConfig.of(**{**SMALL, "generations": 4})
@@ -204,6 +211,7 @@ def test_resume_extends_a_finished_run(tmp_path):
     assert_same_final(tmp_path / "sched", tmp_path / "sched-fresh")
 
 
+@pytest.mark.slow
 def test_checkpoints_keep_the_generations_best_agents(tmp_path):
     # Not the whole population: its best CHECKPOINT_AGENTS, best first; the champion is the first.
     config = settings.RunConfig.of(**{**TINY, "population": rundir.CHECKPOINT_AGENTS + 4, "parents": 4,
@@ -222,6 +230,7 @@ def test_checkpoints_keep_the_generations_best_agents(tmp_path):
         rundir.load_champion(tmp_path / "ga", genome="mean")
 
 
+@pytest.mark.slow
 def test_torn_metrics_row_is_dropped_and_redone(tmp_path, capsys):
     # A kill or a full disk mid-row leaves a torn last line of metrics.csv: `1` (the start of
     # row 10,...) or a tail of NULs. The resume drops it, redoes the generation and plots.
@@ -261,6 +270,7 @@ def test_resume_refuses_out_and_preset(tmp_path, capsys):
         assert len(err) == 1 and named in err[0], err
 
 
+@pytest.mark.slow
 def test_full_disk_names_the_file_and_keeps_the_checkpoints(tmp_path, monkeypatch, capsys):
     import errno
     out = tmp_path / "run"
@@ -284,6 +294,7 @@ def test_full_disk_names_the_file_and_keeps_the_checkpoints(tmp_path, monkeypatc
     assert [r["generation"] for r in rows(out)] == ["1", "2"]
 
 
+@pytest.mark.slow
 def test_resume_keeps_rows_written_before_a_newer_event(tmp_path):
     # metrics.csv of a run from before goal_approach: no such column. A resume keeps every
     # row (the newer event counted none in them) and the run goes on to its end.

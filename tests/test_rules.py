@@ -38,6 +38,7 @@ def flights_ended(counts):
     return sum(counts[o] for o in rules.OUTCOMES)
 
 
+@pytest.mark.slow
 def test_clear_shot_hits_target_once_per_flight():
     # Over the hanging arm (which fills z < 0 at x = 0) and under the goal box.
     result, trace = run(aimed(5.0, FASTEST, 0.5))
@@ -52,18 +53,21 @@ def test_clear_shot_hits_target_once_per_flight():
     assert float(result.score(CONTACT)[0, 0]) == -250.0 * c["target_wall"]
 
 
+@pytest.mark.slow
 def test_shot_into_goal_box():
     result, _ = run(aimed(30.0, 9.5, 0.0, aim_at_target=False), steps=300)
     c = outcomes(result)
     assert c["goal_box"] >= 1 and c["goal_box"] == flights_ended(c)
 
 
+@pytest.mark.slow
 def test_goal_box_mirrors_with_the_cannon():
     result, trace = run(aimed(30.0, 9.5, 0.0, side="right", aim_at_target=False), steps=300)
     assert outcomes(result)["goal_box"] >= 1
     np.testing.assert_allclose(trace["placement"].goal_pos[0], [-4.5, 0.0, 2.5])
 
 
+@pytest.mark.slow
 def test_shot_into_the_arm_counts_once_per_contact():
     once, trace = run(aimed(0.0, FASTEST, -0.8), steps=100)
     per_step, _ = run(aimed(0.0, FASTEST, -0.8, count_per_step=True), steps=100)
@@ -76,6 +80,7 @@ def test_shot_into_the_arm_counts_once_per_contact():
     assert float(once.score(CONTACT)[0, 0]) == 10.0 * arm - 250.0 * outcomes(once)["target_wall"]
 
 
+@pytest.mark.slow
 def test_return_shot_into_the_cannon():
     # Straight up out of the muzzle and back down onto the cannon.
     config = aimed(90.0, rules.RulesConfig().speed[0], -1.25, aim_at_target=False)
@@ -92,6 +97,7 @@ def test_timeout_ends_a_stuck_flight():
     assert c["timeout"] >= 4 and c["cannon"] == 0
 
 
+@pytest.mark.slow
 def test_fastest_launches_never_leave_the_arena():
     # >= 1,000 launches at top speed, from the full raw angle ranges, both sides, every shape,
     # with the arm spinning every joint at the limit. (The spun arm's folded links cage about
@@ -141,6 +147,7 @@ def _side_of_links(scn, qpos):
 PHYSICS = {"default": scene.Physics(), "two_substeps": scene.Physics(substeps=2)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("physics", PHYSICS)
 def test_no_pass_through_arm_links(physics):
     # The fastest links against the fastest launches, every shape: the straight arm swung at
@@ -162,6 +169,7 @@ def test_no_pass_through_arm_links(physics):
     assert crossing.sum() == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("physics", PHYSICS)
 def test_actuators_track_under_load(physics):
     # Each joint alone at the limit, either way, the others held: 90 % of the command (joint
@@ -176,6 +184,7 @@ def test_actuators_track_under_load(physics):
     assert np.all(np.abs(rate[:, 4:][np.broadcast_to(moving[:, None], rate[:, 4:].shape)]) > 0.9 * 4.0), rate
 
 
+@pytest.mark.slow
 def test_same_key_same_events():
     config = rules.RulesConfig()
     pc = policy_lib.PolicyConfig()
@@ -187,6 +196,7 @@ def test_same_key_same_events():
     np.testing.assert_array_equal(np.asarray(a[0].counts), np.asarray(b[0].counts))
 
 
+@pytest.mark.slow
 def test_agents_meet_the_same_launches():
     # Common random numbers: agents that fly the same way see the same flights.
     result, trace = run(rules.RulesConfig(), policy_lib.Still(), jnp.zeros((3, 1)), episodes=2,
@@ -195,6 +205,7 @@ def test_agents_meet_the_same_launches():
     assert not np.array_equal(trace["qpos"][0, 0], trace["qpos"][0, 1])
 
 
+@pytest.mark.slow
 def test_nan_in_one_simulation_stays_there():
     pc = policy_lib.PolicyConfig()
     params = policy_lib.init_population(pc, jax.random.key(1), 3)
@@ -240,6 +251,7 @@ def test_observation_shape_and_scaling():
         np.testing.assert_allclose(obs[-1], power / (10.0 if scaling == "program" else 1.0), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_aimed_launches_reach_the_target_wall():
     # The launches' free flights, sampled (not the closed form that chose them): each reaches
     # the target wall's plane without touching the ceiling, the floor or the goal box first.
@@ -275,6 +287,7 @@ def test_bad_rules_config_named():
         scoring.table_weights("no_such_table")
 
 
+@pytest.mark.slow
 def test_arm_contacts_make_no_energy_and_nothing_leaves_the_arena():
     # Random networks (their commands saturate at the joint-rate limit much of the time) on
     # the full scene: no recorded state has the polygon past a wall's outer face, and after an
@@ -323,6 +336,7 @@ def test_contact_speeds_flag_a_polygon_leaving_faster_than_the_bound():
     assert spinning.ratio()[0] < 1
 
 
+@pytest.mark.slow
 def test_physics_check_script_takes_the_physics_and_names_bad_values(tmp_path, capsys):
     out = tmp_path / "check.json"
     assert physics_check.main(["--agents", "2", "--episodes", "1", "--steps", "120",

@@ -12,6 +12,7 @@ from helpers import lowerings
 from run_helpers import TINY, evolve_module, evolve_script, final, rows
 
 
+@pytest.mark.slow
 def test_same_seed_same_run(tmp_path):
     config = settings.RunConfig.of(**TINY)
     drawn = []
@@ -32,6 +33,7 @@ def test_same_seed_same_run(tmp_path):
     assert not np.array_equal(final(tmp_path / "c")["population"], a["population"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["ga", "openes"])
 def test_every_checkpoint_names_its_best_agent(tmp_path, strategy):
     # evaluate.py --checkpoint replays a checkpoint's best agent, also of a run cut short; an
@@ -54,6 +56,7 @@ def test_every_checkpoint_names_its_best_agent(tmp_path, strategy):
                                       kept[rundir.ES_MEAN])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("flags, named", [
     (["--population", "1"], "population=1"),
     # The GA's own settings (the bare run's preset on a CPU is OpenAI-ES, which has no parents).
@@ -75,6 +78,7 @@ def test_bad_input_one_line_exit_2(tmp_path, flags, named):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_learns_under_the_contact_table(tmp_path):
     # A few generations on short episodes of the recipe that defends (OpenAI-ES on a tanh
     # network, RESULTS.md section 2c), then the champion and random networks of its kind meet
@@ -101,6 +105,7 @@ def test_learns_under_the_contact_table(tmp_path):
     assert champion_score > np.percentile(random_scores, 75), (champion_score, random_scores)
 
 
+@pytest.mark.slow
 def test_runs_stepped_together_equal_runs_alone(tmp_path):
     # Two runs of different seeds, populations and curricula in one batched call: each one's
     # generations are exactly those it has alone, and a cut sweep resumes to the same end.
@@ -128,6 +133,7 @@ def test_runs_that_cannot_share_a_call_are_refused(tmp_path):
     assert not (tmp_path / "a").exists()
 
 
+@pytest.mark.slow
 def test_sweep_cli_names_runs_and_resumes(tmp_path):
     out = tmp_path / "sweep"
     flags = ["--preset", "cpu", "--population", "4", "--parents", "2", "--episode-steps", "60",
@@ -148,6 +154,7 @@ def test_sweep_cli_names_runs_and_resumes(tmp_path):
         assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow
 def test_cpu_generations_compile_once():
     # On the cpu backend a generation is an ask call, the episode's start and per-step calls
     # (the native loop: its one episode program) and a tell call. Each is compiled once:
@@ -168,6 +175,7 @@ def test_cpu_generations_compile_once():
         assert first and later == []
 
 
+@pytest.mark.slow
 def test_generation_of_nan_scores_stops_the_run(tmp_path, monkeypatch, capsys):
     # A backend whose every episode blew up: the run writes that generation's metrics row,
     # no checkpoint, and stops with the generation named and what to check; exit status 1.
@@ -193,6 +201,7 @@ def test_generation_of_nan_scores_stops_the_run(tmp_path, monkeypatch, capsys):
     assert not (out / "checkpoints" / "latest.json").exists()
 
 
+@pytest.mark.slow
 def test_summary_names_the_target_share_and_the_champions_held_out_flights(tmp_path):
     result = evolve_script("--preset", "cpu", "--population", "4", "--parents", "2",
                      "--episode-steps", "240", "--generations", "1", "--single", "--backend", "cpu",

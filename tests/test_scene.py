@@ -103,6 +103,7 @@ def test_links_collide_only_with_the_polygon():
                 assert i in polygon or j in polygon, (m.geom(i).name, m.geom(j).name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape", scene.SHAPES)
 def test_touch_sensors_see_the_shape_in_play(shape):
     """One contact sensor per object, matching any geom, reads exactly the contacts between

@@ -6,6 +6,10 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
+pytestmark = pytest.mark.slow   # a subprocess that compiles MJX episodes on 4 devices
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 SCRIPT = r"""

@@ -36,6 +36,7 @@ def evolve(strategy, generations, seed=0, population=16):
     return jax.lax.scan(generation, state, keys)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["openes", "cmaes", "sep_cmaes"])
 def test_evosax_strategies_get_better_at_maximising(name):
     strategy = make_strategy(name, ESConfig(population=16, sigma=0.1), G)
@@ -87,6 +88,7 @@ def test_unknown_strategy_and_wrong_config():
     assert STRATEGIES == ("ga", "openes", "cmaes", "sep_cmaes")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", STRATEGIES)
 def test_a_milestone_switch_restarts_only_the_gas_doubling_window(name):
     # After a switch the scores are on the new table's scale: the GA's plateau window starts

@@ -23,6 +23,7 @@ def test_without_a_display_it_says_so_and_exits_2():
     assert len(lines) == 1 and "no display" in lines[0] and "render.py" in lines[0], result.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="xvfb-run is not installed (apt-get install xvfb)")
 def test_plays_the_champion_under_xvfb():
     # One second of the champion's episode, played to its end in a virtual X server.
