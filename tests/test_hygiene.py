@@ -211,7 +211,8 @@ def fast_tier_reaches() -> dict:
     reach = {}
     for path in sorted(TESTS.glob("test_*.py")):
         tree = ast.parse(path.read_text())
-        if has_fast_tests(tree):
+        # This file names scripts in its own examples: it reaches none.
+        if path.name != "test_hygiene.py" and has_fast_tests(tree):
             for name in reached(tree, helpers):
                 reach.setdefault(name, []).append(path.name)
     return reach
