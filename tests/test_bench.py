@@ -21,6 +21,7 @@ def _load_bench():
     return script_module("bench")
 
 
+@pytest.mark.slow
 def test_cpu_bench_writes_documented_json(tmp_path):
     out = tmp_path / "bench.json"
     # A subprocess: bench.py sets JAX's global compilation-cache options.
@@ -102,6 +103,7 @@ def test_physics_variants_change_only_their_settings():
         bench_mjx.variant_model(scene.load(), "no_such_variant")
 
 
+@pytest.mark.slow
 def test_flight_starts_are_launched_and_seeded():
     """bare_flight's start states (shaper.bench.mjx.flight_starts, which bench_solver.py
     shares): every polygon launched and moving, every arm under a command within the actuators'
@@ -121,3 +123,26 @@ def test_flight_starts_are_launched_and_seeded():
     np.testing.assert_array_equal(np.asarray(again.qvel), np.asarray(datas.qvel))
     np.testing.assert_array_equal(np.asarray(again.ctrl), ctrl)
     assert not np.array_equal(np.asarray(other.ctrl), ctrl)
+
+
+def test_cpu_records_in_process_print_and_summarise(tmp_path, capsys):
+    # The measuring modules without the script: one tiny cpu record through the plan, the
+    # table and the JSON; a training bench that cannot run says why in one record.
+    from shaper import scene
+    from shaper.bench import common, cpu, report, training
+    settings = common.Settings(repeats=1, steps=24, populations=(4,), threads=(1,), studies=(),
+                               loops=("native",), ceiling_paths=("native",))
+    assert cpu.cpu_plan(settings) == [(4, scene.SHAPES, scene.Physics().substeps)]
+    records = [r for batch in cpu.cpu_records(settings) for r in batch]
+    assert [(r["backend"], r["population"], r["threads"], r["loop"]) for r in records] == \
+        [("cpu", 4, 1, "native")]
+    assert records[0]["steps_per_second"] > 0 and records[0]["physics_steps_per_second"] == \
+        pytest.approx(3 * records[0]["steps_per_second"])
+    report.print_table(records)
+    assert "native" in capsys.readouterr().out
+    path = tmp_path / "bench.json"
+    report.write_report({"machine": common.machine_info(), "results": records,
+                         "summary": report.summary(records)}, path, final=True)
+    assert json.loads(path.read_text())["results"][0]["population"] == 4
+    failed = training.training_or_error("no_such_preset", settings)
+    assert failed[0]["kind"] == "training:no_such_preset" and "error" in failed[0]
