@@ -149,7 +149,7 @@ def build_config(args):
 
 def default_preset(backend: str) -> str:
     """The bare run's preset: `gpu` where the backend is mjx on a GPU, else `defend` (what
-    defends, learned in about 7 minutes on 2 cores: RESULTS.md section 2d). An unknown
+    defends, learned in about 7 minutes on 2 cores: docs/history.md section 2d). An unknown
     backend is named later, by RunConfig."""
     from shaper import sim
     on_gpu = sim.gpu_available() and backend in sim.BACKENDS and sim.resolve(backend) == "mjx"

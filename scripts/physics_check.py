@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     p.add_argument("--agents", type=int, default=32, help="random networks")
     p.add_argument("--episodes", type=int, default=2, help="episodes per agent")
     p.add_argument("--steps", type=int, default=1200, help="control steps per episode")
-    # The physics settings the energy of arm contacts depends on (README, "Physics you can
+    # The physics settings the energy of arm contacts depends on (docs/scene.md, "Physics you can
     # trust"); each defaults to the model's (shaper.scene.Physics).
     defaults = scene.Physics()
     for name, what in zip(PHYSICS_FLAGS, ("physics steps per control step", "Newton iterations",

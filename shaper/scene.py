@@ -64,7 +64,7 @@ class Physics:
     # gains, all as models/shaper.xml says (since 2026-12-21; PHYSICS_BEFORE for what ran
     # before): the physics under which no contact with one link gains energy on C MuJoCo or on
     # MJX (of 512 random networks' pinches between links, one on C MuJoCo), nothing escapes,
-    # and every outcome share stays within 1.6 points of a 4x finer step (README, "Physics you
+    # and every outcome share stays within 1.6 points of a 4x finer step (docs/scene.md, "Physics you
     # can trust").
     substeps: int = setting(3, Range(1, 100, integer=True),
                             "physics steps per 1/120 s control step")
@@ -123,7 +123,7 @@ class Physics:
 XML_JOINT_GAIN = 0.5
 
 # The physics before 2026-12-21: 2 substeps, Newton 4/4, the servos at the XML's gains. Arm
-# contacts there gained energy now and then (README). A config.json that lacks one of these
+# contacts there gained energy now and then (docs/scene.md). A config.json that lacks one of these
 # settings ran with it (settings.RunConfig.from_json fills them in).
 PHYSICS_BEFORE = {"substeps": 2, "solver_iterations": 4, "ls_iterations": 4, "joint_gain": 1.0}
 

@@ -319,13 +319,13 @@ def value_like(default, text: str, name: str = "it"):
 
 # Mutation gentler than the original's: its swap mutation shuffles 50-90 % of a child's genes,
 # which makes every child a random network; a 1-5 % swap plus uniform noise of 0.02-0.1
-# lets children inherit. Measured on the cpu preset: see README.
+# lets children inherit. Measured on the cpu preset: docs/history.md.
 GENTLE_MUTATION = dict(eta0=0.05, eta_decay=0.95, eta_floor=0.01, gamma0=0.1, gamma_decay=0.99,
                        gamma_floor=0.02)
 
-# What defends, learned from scratch on a small CPU (RESULTS.md section 2c): OpenAI-ES on a
+# What defends, learned from scratch on a small CPU (docs/history.md, section 2c): OpenAI-ES on a
 # tanh network that sees every flight from the left, inputs in [-1, 1], the 'defend' table.
-# The bare run's on a CPU: about 7 minutes on 2 cores alone (RESULTS.md section 2d).
+# The bare run's on a CPU: about 7 minutes on 2 cores alone (docs/history.md, section 2d).
 DEFEND = dict(population=64, parents=8, generations=150, episode_steps=600,
               episodes_per_agent=8, curriculum="single", single_table="defend",
               strategy="openes", sigma=0.1, learning_rate=0.05,
@@ -356,7 +356,7 @@ PRESETS = {
     # episodes run near their full rate: BENCHMARKS.md), for a less noisy gradient estimate
     # each generation, and a checkpoint every 10 generations for the curve. On an H200: 5 min
     # 17 s, its champion at 0.8 % target wall held out; on an H100 268 s of generations, its
-    # champion at 0.6 % (RESULTS.md section 2f).
+    # champion at 0.6 % (docs/history.md, section 2f).
     "gpu": dict(DEFEND, population=512, parents=32, checkpoint_every=10),
     "defend": DEFEND,
     # The goal box on a small CPU: GOAL for 400 generations (its 150 took 1,019 s on 2 cores
@@ -375,7 +375,7 @@ PRESETS = {
     # score without ending the flight, a hit on a goal box side scores +300 and ends it; no
     # flight time-out; its drag and spin halving; the network's outputs as world-angle targets
     # at up to 1.2 rad/s; single-point crossover, swap mutation nudging the swapped genes by
-    # [0, gamma), genes clipped to [-1, 1]. What differs from it: README, "--preset original".
+    # [0, gamma), genes clipped to [-1, 1]. What differs from it: docs/scene.md, "--preset original".
     "original": dict(population=16, parents=6, generations=700, episode_steps=7200,
                      episodes_per_agent=1, curriculum="single", single_table="all",
                      observation="paper", shapes=("arrow",), cannon_side="left",

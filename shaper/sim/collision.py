@@ -7,7 +7,7 @@ edge, along the segment's normal, and face normals alone overestimate every in-p
 a long segment. In this scene an arm link (a capsule up to 1.75 m long) that cuts 5 cm into a
 polygon (a prism 0.2 m deep) then gets the prism's end cap as its contact: normal along y,
 which no planar joint can follow, 0.15 m deep. The polygon passes on into the link and is
-thrown out when the segment leaves it (README, "Physics you can trust": MJX's arm contacts over
+thrown out when the segment leaves it (docs/scene.md, "Physics you can trust": MJX's arm contacts over
 the energy bound). In shallow cases the same test reports no contact at all.
 
 The scene is planar (`check_planar`): every joint turns about y or slides in the x-z plane,
