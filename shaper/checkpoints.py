@@ -148,12 +148,22 @@ class Champion:
     generation: int
     table: str          # the score table of its last generation
     path: pathlib.Path  # the .json it was loaded from (its .npz lies beside it)
+    # A checkpoint's whole population (P, G) and its scores (P,) (`ranking` orders them);
+    # None for a champion file, which holds one agent.
+    population: np.ndarray | None = None
+    scores: np.ndarray | None = None
 
     def policy(self):
         return policy_lib.make_policy(self.config.policy_config())
 
 
 ES_MEAN = "state/.strategy.inner.mean"
+
+
+def ranking(scores) -> np.ndarray:
+    """The indices of a population's agents, best score first; NaN and inf scores rank last."""
+    scores = np.asarray(scores, np.float64)
+    return np.argsort(-np.where(np.isfinite(scores), scores, -np.inf), kind="stable")
 
 
 GENOMES = ("best", "mean")
@@ -212,8 +222,7 @@ def load_champion(path, genome: str = "best") -> Champion:
     elif "genome" in z:
         genome = z["genome"]
     elif "population" in z and "scores" in z:
-        best = int(np.argmax(np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)))
-        genome = z["population"][best]
+        genome = z["population"][ranking(z["scores"])[0]]
     elif ES_MEAN in z:   # an evosax run's checkpoint from before populations were saved
         genome = z[ES_MEAN]
     else:
@@ -221,9 +230,14 @@ def load_champion(path, genome: str = "best") -> Champion:
     genome = check_genomes(npz, genome, config)
     if genome.ndim != 1:
         raise UsageError(f"{str(npz)!r} holds a {genome.shape} array where one genome belongs")
+    population = scores = None
+    if "population" in z and "scores" in z:
+        population = check_genomes(npz, z["population"], config)
+        scores = np.asarray(z["scores"])
     return Champion(genome=genome, config=config,
                     score=float(meta.get("score", math.nan)), generation=int(meta.get("generation", -1)),
-                    table=meta.get("table") or meta.get("milestone") or "all", path=path)
+                    table=meta.get("table") or meta.get("milestone") or "all", path=path,
+                    population=population, scores=scores)
 
 
 def trained_so_far(path) -> dict:

@@ -158,8 +158,7 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
     from shaper import scoring
     from shaper.evaluate import cached_policy
     from shaper.policy import Still, init_population
-    from shaper.checkpoints import check_genomes, load_champion
-    from shaper.files import read_npz
+    from shaper.checkpoints import load_champion, ranking
     from shaper.settings import RunConfig, UsageError
 
     policy = policy or ("champion" if checkpoint else "random")
@@ -196,15 +195,12 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
         if agents == 1:
             params = jnp.asarray(champion.genome)[None]
         else:
-            z = read_npz(path.with_suffix(".npz"))
-            if "population" not in z or "scores" not in z:
+            if champion.population is None:
                 raise UsageError(f"{str(path)!r} holds one agent: for --grid-of agents give a "
                                  "checkpoint with a population (checkpoints/*.json)")
-            scores = np.where(np.isfinite(z["scores"]), z["scores"], -np.inf)
-            order = np.argsort(-scores)[:agents]
-            params = jnp.asarray(check_genomes(path.with_suffix(".npz"), z["population"][order],
-                                               config))
-            labels = [f"agent {i} (rank {r + 1}, score {scores[i]:.0f})"
+            order = ranking(champion.scores)[:agents]
+            params = jnp.asarray(champion.population[order])
+            labels = [f"agent {i} (rank {r + 1}, score {champion.scores[i]:.0f})"
                       for r, i in enumerate(order)]
     table = table or last_table or "all"
     if table not in scoring.TABLES:

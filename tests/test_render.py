@@ -82,6 +82,20 @@ def test_subject_rejects_bad_requests():
         render.check_out("x.mp4", 161, 90)
 
 
+def test_a_grid_of_agents_shows_a_checkpoints_best_first():
+    from shaper.checkpoints import load_champion, ranking
+    np.testing.assert_array_equal(ranking([1.0, np.nan, 3.0, np.inf, -2.0]), [2, 0, 4, 1, 3])
+    kept = pathlib.Path(__file__).resolve().parent.parent / "docs/champion/checkpoints/gen_00100.json"
+    champion = load_champion(kept)
+    shown = render.subject("champion", checkpoint=kept, grid=3, grid_of="agents")
+    best = np.argsort(-champion.scores)[:3]
+    np.testing.assert_array_equal(np.asarray(shown.params), champion.population[best])
+    np.testing.assert_array_equal(np.asarray(shown.params)[0], champion.genome)
+    assert [label for _, _, label in shown.panels][0].startswith(f"agent {best[0]} (rank 1,")
+    with pytest.raises(UsageError, match="holds one agent"):
+        render.subject("champion", checkpoint=kept.parent.parent, grid=2, grid_of="agents")
+
+
 def mp4_frames(path):
     """Frames of an MP4. (mediapy.read_video passes -vsync, which the ffmpeg 9 that
     imageio-ffmpeg 0.8 ships no longer accepts; imageio-ffmpeg reads it.)"""
