@@ -1,4 +1,4 @@
-"""scripts/bench_contact.py: times the contact tests on planar placements and compares a
+"""scripts/bench_contact.py and shaper.bench.contact: times the contact tests on planar placements and compares a
 version of the module against the mend, placement by placement."""
 
 import pathlib
@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from shaper import scene as scene_lib
+from shaper.bench import contact
 
 from helpers import script_module
 
@@ -18,7 +19,7 @@ def _load():
 
 
 def test_placements_are_planar_and_near_the_shape():
-    shape, poly, cap, size = _load().placements(scene_lib.load(), 50, seed=0)
+    shape, poly, cap, size = contact.placements(scene_lib.load(), 50, seed=0)
     assert set(shape) <= set(range(len(scene_lib.SHAPES)))
     assert np.all(poly[:, 1] == 0) and np.all(cap[:, 1] == 0)
     axis = cap[:, 3:].reshape(-1, 3, 3)[..., :, 2]

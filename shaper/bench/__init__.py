@@ -9,6 +9,7 @@ and generation side by side.
   training.py   an evolve.py preset's episodes and whole generation at its own size
   report.py     the summary of the cpu studies, the printed table and the JSON file
   solver.py     MJX's Newton iterations counted by solver setting (scripts/bench_solver.py)
+  contact.py    the links' contact test alone on planar placements (scripts/bench_contact.py)
 
 A "step" is one control step (1/120 s) of one simulation; each is `substeps` physics steps.
 Throughputs are summed over every simulation running at once: steps_per_second = simulations
