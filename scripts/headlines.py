@@ -43,6 +43,11 @@ KEPT = {
         trained="1,389 s of generations to generation 240, one GPU (H200 for 1-93, H100 for 94-240; 3 calls)",
         command="`python scripts/evolve.py --preset goal_gpu`, then "
                 "`python scripts/champion.py --checkpoint RUN --genome mean --out RUN --replace`"),
+    "goal-cpu": dict(
+        what="goal box on a CPU: `--preset goal_cpu` (64 x 8, tanh 32, `sincos_goal`, `goal` table); the mean at generation 490",
+        trained="1,745 s of generations, this 2-core CPU (400 generations, then resumed to 490)",
+        command="`python scripts/evolve.py --preset goal_cpu`, then "
+                "`python scripts/champion.py --checkpoint RUN --genome mean --out RUN --replace`"),
     "champion-gpu": dict(
         what="defend: the bare GPU run, `--preset gpu` (3-D contact mend)",
         trained="604 s of generations, one H100 (2 calls)",

@@ -359,9 +359,10 @@ PRESETS = {
     # champion at 0.6 % (docs/history.md, section 2f).
     "gpu": dict(DEFEND, population=512, parents=32, checkpoint_every=10),
     "defend": DEFEND,
-    # The goal box on a small CPU: GOAL for 400 generations (its 150 took 1,019 s on 2 cores
-    # beside other work, RESULTS 2m; the whole preset's time is not yet measured).
-    "goal_cpu": dict(GOAL, generations=400),
+    # The goal box on a small CPU: GOAL for the 490 generations that fill 30 minutes of a
+    # 2-core machine (1,745 s of generations, RESULTS 2r). Its champion file is the last
+    # generation's best agent; docs/goal-cpu keeps the distribution's mean, which flew better.
+    "goal_cpu": dict(GOAL, generations=490),
     # The goal box on one GPU: docs/champion's recipe (GOAL at the gpu preset's 512 agents),
     # 240 generations, about 15 minutes alone on one H100 at its 3.64 s a generation. Its
     # champion file is the last generation's best agent; docs/champion is the distribution's

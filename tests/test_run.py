@@ -316,3 +316,11 @@ def test_goal_gpu_preset_is_docs_champions_recipe():
     differ = [n for n in settings.NAMES if n not in unused and preset.get(n) != kept.get(n)]
     assert differ == []
     assert preset.generations == 240 <= kept.generations
+
+
+def test_goal_cpu_preset_is_docs_goal_cpus_run():
+    # docs/goal-cpu is the preset's run (400 generations, resumed to 490), setting for setting.
+    kept = files.read_config(ROOT / "docs" / "goal-cpu" / "config.json")
+    preset = settings.preset_config("goal_cpu")
+    differ = [n for n in settings.NAMES if preset.get(n) != kept.get(n)]
+    assert differ == [] and preset.generations == 490
