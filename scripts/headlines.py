@@ -36,18 +36,19 @@ DOCUMENTS = ("README.md", "RESULTS.md")
 BEGIN, END = "<!-- headlines: begin (scripts/headlines.py --write) -->", "<!-- headlines: end -->"
 COLUMNS = ("target_wall", "goal_box", "cannon", "safe_wall")
 
+# What makes an evolution strategy's run directory's champion its distribution's mean.
+MEAN_CHAMPION = "`python scripts/champion.py --checkpoint RUN --genome mean --out RUN --replace`"
+
 # The kept champions, best first: where each came from. The figures come from their reports.
 KEPT = {
     "champion": dict(
         what="goal box: OpenAI-ES, 512 x 8, tanh 32, `sincos_goal`, `goal` table; the mean at generation 240",
         trained="1,389 s of generations to generation 240, one GPU (H200 for 1-93, H100 for 94-240; 3 calls)",
-        command="`python scripts/evolve.py --preset goal_gpu`, then "
-                "`python scripts/champion.py --checkpoint RUN --genome mean --out RUN --replace`"),
+        command="`python scripts/evolve.py --preset goal_gpu`, then " + MEAN_CHAMPION),
     "goal-cpu": dict(
         what="goal box on a CPU: `--preset goal_cpu` (64 x 8, tanh 32, `sincos_goal`, `goal` table); the mean at generation 490",
         trained="1,745 s of generations, this 2-core CPU (400 generations, then resumed to 490)",
-        command="`python scripts/evolve.py --preset goal_cpu`, then "
-                "`python scripts/champion.py --checkpoint RUN --genome mean --out RUN --replace`"),
+        command="`python scripts/evolve.py --preset goal_cpu`, then " + MEAN_CHAMPION),
     "champion-gpu": dict(
         what="defend: the bare GPU run, `--preset gpu` (3-D contact mend)",
         trained="604 s of generations, one H100 (2 calls)",

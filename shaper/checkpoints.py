@@ -148,10 +148,6 @@ class Champion:
     generation: int
     table: str          # the score table of its last generation
     path: pathlib.Path  # the .json it was loaded from (its .npz lies beside it)
-    # A checkpoint's whole population (P, G) and its scores (P,) (`ranking` orders them);
-    # None for a champion file, which holds one agent.
-    population: np.ndarray | None = None
-    scores: np.ndarray | None = None
 
     def policy(self):
         return policy_lib.make_policy(self.config.policy_config())
@@ -210,10 +206,8 @@ def load_champion(path, genome: str = "best") -> Champion:
     path = checkpoint_json(path)
     if genome == "mean" and path.name == "champion.json":
         path = path.parent / "checkpoints" / "latest.json"
-    path, meta, run_dir = read_checkpoint(path)
-    config = _run_config(meta, run_dir, path)
+    path, meta, config, z = _open(path)
     npz = path.with_suffix(".npz")
-    z = read_npz(npz)
     if genome == "mean":
         if ES_MEAN not in z:
             raise UsageError(f"{str(path)!r}: strategy {config.strategy.name!r} keeps no "
@@ -230,14 +224,33 @@ def load_champion(path, genome: str = "best") -> Champion:
     genome = check_genomes(npz, genome, config)
     if genome.ndim != 1:
         raise UsageError(f"{str(npz)!r} holds a {genome.shape} array where one genome belongs")
-    population = scores = None
-    if "population" in z and "scores" in z:
-        population = check_genomes(npz, z["population"], config)
-        scores = np.asarray(z["scores"])
+    return _champion(genome, config, meta, path)
+
+
+def load_best_agents(path, agents: int) -> tuple:
+    """(the best agent as a Champion, the `agents` best genomes (n, G) best first, their indices
+    in the population (n,), their scores (n,)) of a checkpoint that keeps its population, read
+    once; only the chosen genomes are checked (NaN agents elsewhere do not matter)."""
+    path, meta, config, z = _open(path)
+    npz = path.with_suffix(".npz")
+    if "population" not in z or "scores" not in z:
+        raise UsageError(f"{str(path)!r} holds one agent: give a checkpoint with a population "
+                         "(checkpoints/*.json)")
+    order = ranking(z["scores"])[:agents]
+    genomes = check_genomes(npz, z["population"][order], config)
+    return _champion(genomes[0], config, meta, path), genomes, order, np.asarray(z["scores"])[order]
+
+
+def _open(path) -> tuple:
+    """(its .json, what it holds, the RunConfig that replays it, its npz arrays) of a checkpoint."""
+    path, meta, run_dir = read_checkpoint(path)
+    return path, meta, _run_config(meta, run_dir, path), read_npz(path.with_suffix(".npz"))
+
+
+def _champion(genome, config, meta: dict, path) -> Champion:
     return Champion(genome=genome, config=config,
                     score=float(meta.get("score", math.nan)), generation=int(meta.get("generation", -1)),
-                    table=meta.get("table") or meta.get("milestone") or "all", path=path,
-                    population=population, scores=scores)
+                    table=meta.get("table") or meta.get("milestone") or "all", path=path)
 
 
 def trained_so_far(path) -> dict:

@@ -158,7 +158,7 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
     from shaper import scoring
     from shaper.evaluate import cached_policy
     from shaper.policy import Still, init_population
-    from shaper.checkpoints import load_champion, ranking
+    from shaper.checkpoints import load_best_agents, load_champion
     from shaper.settings import RunConfig, UsageError
 
     policy = policy or ("champion" if checkpoint else "random")
@@ -177,9 +177,12 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
 
     config, last_table, labels = RunConfig(), None, None
     if checkpoint is not None:
-        champion = load_champion(checkpoint)
+        if policy == "champion" and agents > 1:
+            champion, genomes, order, scores = load_best_agents(checkpoint, agents)
+        else:
+            champion = load_champion(checkpoint)
         config = champion.config
-        path, last_table = champion.path, champion.table
+        last_table = champion.table
     if policy == "still":
         if agents > 1:
             raise UsageError("still arms are all alike: use --grid-of episodes")
@@ -195,13 +198,9 @@ def subject(policy: str | None = None, checkpoint=None, grid: int = 1, grid_of: 
         if agents == 1:
             params = jnp.asarray(champion.genome)[None]
         else:
-            if champion.population is None:
-                raise UsageError(f"{str(path)!r} holds one agent: for --grid-of agents give a "
-                                 "checkpoint with a population (checkpoints/*.json)")
-            order = ranking(champion.scores)[:agents]
-            params = jnp.asarray(champion.population[order])
-            labels = [f"agent {i} (rank {r + 1}, score {champion.scores[i]:.0f})"
-                      for r, i in enumerate(order)]
+            params = jnp.asarray(genomes)
+            labels = [f"agent {i} (rank {r + 1}, score {score:.0f})"
+                      for r, (i, score) in enumerate(zip(order, scores))]
     table = table or last_table or "all"
     if table not in scoring.TABLES:
         raise UsageError(f"table={table!r}: choose one of {tuple(scoring.TABLES)}")

@@ -82,18 +82,33 @@ def test_subject_rejects_bad_requests():
         render.check_out("x.mp4", 161, 90)
 
 
-def test_a_grid_of_agents_shows_a_checkpoints_best_first():
-    from shaper.checkpoints import load_champion, ranking
+def test_a_grid_of_agents_shows_a_checkpoints_best_first(tmp_path):
+    import shutil
+
+    from shaper.checkpoints import load_best_agents, load_champion, ranking
     np.testing.assert_array_equal(ranking([1.0, np.nan, 3.0, np.inf, -2.0]), [2, 0, 4, 1, 3])
-    kept = pathlib.Path(__file__).resolve().parent.parent / "docs/champion/checkpoints/gen_00100.json"
-    champion = load_champion(kept)
+    docs = pathlib.Path(__file__).resolve().parent.parent / "docs/champion"
+    # A copy of a kept checkpoint whose worst agent has NaN genes: the best ones still load.
+    (tmp_path / "checkpoints").mkdir()
+    shutil.copy(docs / "config.json", tmp_path)
+    shutil.copy(docs / "checkpoints/gen_00100.json", tmp_path / "checkpoints")
+    with np.load(docs / "checkpoints/gen_00100.npz") as z:
+        arrays = dict(z)
+    worst = int(np.argmin(arrays["scores"]))
+    arrays["population"][worst] = np.nan
+    np.savez(tmp_path / "checkpoints/gen_00100.npz", **arrays)
+    kept = tmp_path / "checkpoints/gen_00100.json"
+    best = np.argsort(-arrays["scores"], kind="stable")[:3]
+    champion, genomes, order, scores = load_best_agents(kept, 3)
+    np.testing.assert_array_equal(order, best)
+    np.testing.assert_array_equal(genomes, arrays["population"][best])
+    np.testing.assert_array_equal(scores, arrays["scores"][best])
+    np.testing.assert_array_equal(load_champion(kept).genome, genomes[0])
     shown = render.subject("champion", checkpoint=kept, grid=3, grid_of="agents")
-    best = np.argsort(-champion.scores)[:3]
-    np.testing.assert_array_equal(np.asarray(shown.params), champion.population[best])
-    np.testing.assert_array_equal(np.asarray(shown.params)[0], champion.genome)
+    np.testing.assert_array_equal(np.asarray(shown.params), genomes)
     assert [label for _, _, label in shown.panels][0].startswith(f"agent {best[0]} (rank 1,")
     with pytest.raises(UsageError, match="holds one agent"):
-        render.subject("champion", checkpoint=kept.parent.parent, grid=2, grid_of="agents")
+        render.subject("champion", checkpoint=docs, grid=2, grid_of="agents")
 
 
 def mp4_frames(path):

@@ -334,3 +334,13 @@ def test_champion_script_keeps_a_checkpoints_mean_and_refuses_to_overwrite(tmp_p
     assert champion_script(["--checkpoint", str(tmp_path / "run"), "--genome", "best",
                             "--out", str(out), "--replace"]) == 0
     np.testing.assert_array_equal(checkpoints.load_champion(out).genome, kept["population"][0])
+
+
+@pytest.mark.parametrize("name", ["champion", "evaluate"])
+def test_scripts_offer_the_genomes_load_champion_takes(name, capsys):
+    # The scripts name the genome choices without importing shaper.checkpoints (and JAX) to
+    # parse their flags; they must be the ones load_champion accepts.
+    with pytest.raises(SystemExit):
+        script_module(name).parse_args(["--checkpoint", "x", "--out", "y", "--genome", "other"])
+    err = capsys.readouterr().err
+    assert "choose from " + ", ".join(repr(g) for g in checkpoints.GENOMES) + ")" in err
