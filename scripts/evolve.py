@@ -5,6 +5,8 @@
     python scripts/evolve.py --preset paper       # 16 agents, 700 generations of 7,200 steps
     python scripts/evolve.py --resume runs/x      # continue a killed run (or sweep)
     python scripts/evolve.py --resume runs/x --generations 800   # ... or extend a finished one
+    python scripts/evolve.py --start-from runs/x --substeps 6 --out runs/y   # a new run from
+                                                  # runs/x's champion, under other settings
     python scripts/evolve.py --preset paper --seeds 5 --vary curriculum=schedule,single --out runs/fig8
                                                   # a sweep: 10 runs stepped together, one
                                                   # directory each under runs/fig8
@@ -215,9 +217,11 @@ def main(argv=None) -> int:
     c = configs[0]
     backend = sim.resolve(c.backend)
     what = (f"{len(configs)} runs of " if len(configs) > 1 else "")
+    start = (f", starting from {c.start_from!r} ({c.start_genome})"
+             if c.start_from is not None and not resume else "")
     print(f"shaper: {what}{c.strategy.population} agents x {c.episodes_per_agent} episodes x "
           f"{c.episode_steps} steps, {c.generations} generations, strategy "
-          f"{c.strategy.name}, curriculum {c.curriculum.mode}, backend {backend}"
+          f"{c.strategy.name}, curriculum {c.curriculum.mode}, backend {backend}{start}"
           f"{' (resuming)' if resume else ''} -> {out}", flush=True)
     t0 = time.perf_counter()
     try:

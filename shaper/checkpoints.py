@@ -21,7 +21,8 @@ from shaper import policy as policy_lib
 from shaper import sim
 from shaper.files import atomic_write, npz_bytes, read_config, read_json, read_npz
 from shaper.metrics import read_metrics
-from shaper.settings import RunConfig, UsageError
+from shaper.settings import (GENOMES, NETWORK_SETTINGS, RunConfig, UsageError, first_difference,
+                             short_name)
 
 
 def _flatten(tree):
@@ -162,9 +163,6 @@ def ranking(scores) -> np.ndarray:
     return np.argsort(-np.where(np.isfinite(scores), scores, -np.inf), kind="stable")
 
 
-GENOMES = ("best", "mean")
-
-
 def checkpoint_json(path) -> pathlib.Path:
     """The .json of a checkpoint given as a run directory (its champion), a champion or a
     checkpoint, with or without its suffix."""
@@ -225,6 +223,27 @@ def load_champion(path, genome: str = "best") -> Champion:
     if genome.ndim != 1:
         raise UsageError(f"{str(npz)!r} holds a {genome.shape} array where one genome belongs")
     return _champion(genome, config, meta, path)
+
+
+def load_start(config: RunConfig) -> np.ndarray | None:
+    """The genome (G,) a fresh run of `config` starts its search from: the `start_genome` of
+    its `start_from` (load_champion), or None where it has none. UsageError naming the path
+    where it does not load, holds no finite genome, or was trained with another network than
+    this run's (settings.NETWORK_SETTINGS: the policy's settings and the observation)."""
+    if config.start_from is None:
+        return None
+    flag = f"--start-from {config.start_from!r}"
+    try:
+        champion = load_champion(config.start_from, config.start_genome)
+    except UsageError as e:
+        raise UsageError(f"{flag}: {e}") from None
+    differ = first_difference([champion.config, config], NETWORK_SETTINGS)
+    if differ:
+        name, have, want = differ
+        raise UsageError(f"{flag}: its network has {short_name(name)}={have!r} but this run "
+                         f"asks for {want!r}: a run starts from a genome of its own network "
+                         "(physics, the other rules, episodes and the strategy may differ)")
+    return check_genomes(champion.path.with_suffix(".npz"), champion.genome, config)
 
 
 def load_best_agents(path, agents: int) -> tuple:

@@ -34,8 +34,8 @@ import time
 import numpy as np
 
 from shaper import sim
-from shaper.checkpoints import (champion_scores, checkpoint_name, load_checkpoint, save_champion,
-                                save_checkpoint)
+from shaper.checkpoints import (champion_scores, checkpoint_name, load_checkpoint, load_start,
+                                save_champion, save_checkpoint)
 from shaper.files import atomic_write, read_config
 from shaper.metrics import append_metrics, metric_names, metric_row, read_metrics, start_metrics
 from shaper.settings import RunConfig, UsageError, setting_name, short_name
@@ -148,7 +148,9 @@ def _check_writable(out: pathlib.Path):
 def prepare_run_dir(out: pathlib.Path, config: RunConfig | None, resume: bool,
                     settings: dict | None = None):
     """Check `out` before anything is written. Returns the config to use. On resume the
-    settings asked for are `config`'s, or `settings` (the flags given) where config is None."""
+    settings asked for are `config`'s, or `settings` (the flags given) where config is None;
+    a fresh run's start_from is checked (checkpoints.load_start), a resume's is not read: it
+    goes on from the run's own checkpoints."""
     cfg_path = out / "config.json"
     if resume:
         if not cfg_path.exists():
@@ -167,6 +169,8 @@ def prepare_run_dir(out: pathlib.Path, config: RunConfig | None, resume: bool,
                              "to continue it, or choose a new --out")
         raise UsageError(f"--out {str(out)!r} exists and is not a run directory: choose a new or "
                          "empty directory")
+    if config is not None:
+        load_start(config)   # its start genome loads and fits this run's network
     return config
 
 
@@ -231,6 +235,7 @@ class RunDir:
 
     def _newest_intact(self):
         """The newest intact checkpoint's state; says on stderr which ones it skipped and why."""
+        # The template is a random start, whatever start_from says: a resume needs no start file.
         skipped, template = [], self.trainer.init()
         for path in _checkpoint_paths(self.ckpt_dir):
             state, why = _intact_state(path, template)
@@ -269,7 +274,7 @@ class RunDir:
 
     def open(self):
         """The state to go on from: the newest intact checkpoint, or a fresh start (written
-        out). Call after take()."""
+        out; from the genome of its start_from where it has one). Call after take()."""
         if self.resume:
             state = self._resumed
             done = int(state.generation)
@@ -294,10 +299,11 @@ class RunDir:
                 atomic_write(self.out / "config.json",
                               json.dumps(self.config.to_json(), indent=1).encode())
             return state
+        state = self.trainer.init(load_start(self.config))   # before the first write
         self.ckpt_dir.mkdir(parents=True, exist_ok=True)
         atomic_write(self.out / "config.json", json.dumps(self.config.to_json(), indent=1).encode())
         start_metrics(self.out / "metrics.csv", self.names)
-        return self.trainer.init()
+        return state
 
     def done(self, state) -> bool:
         return int(state.generation) >= self.config.generations

@@ -39,6 +39,10 @@ SHORT_NAMES = {"strategy.name": "strategy", "curriculum.mode": "curriculum",
                "policy.base": "base_policy"}
 
 
+# The genomes a checkpoint holds (checkpoints.load_champion): its best agent, or an evolution
+# strategy's distribution mean.
+GENOMES = ("best", "mean")
+
 MAX_GENES = 1_000_000             # weights of one network
 MAX_GENOME_BYTES = 16e9           # a population's genomes (float32)
 MAX_SIMULATIONS = 2**20           # population x episodes per agent
@@ -68,6 +72,18 @@ class RunConfig:
     threads: int = setting(0, Range(0, 4096, integer=True, note="0: all cores"),
                            "cpu backend threads (0: all cores)")
     checkpoint_every: int = setting(25, Range(1, integer=True), "generations between checkpoints")
+    # A warm start: a fresh run's search starts from a trained genome (checkpoints.load_start)
+    # instead of random ones, e.g. to go on training a champion under finer physics or longer
+    # episodes, which a resume (the same settings) cannot. Read once, at the start: a resume
+    # goes on from the run's own checkpoints.
+    start_from: str | None = setting(None, help="start the search from this champion: a run "
+                                     "directory, its champion.json or a checkpoint .json, of a "
+                                     "run with this run's network (evolution strategies: as "
+                                     "their mean; the GA: every agent)", metavar="PATH")
+    start_genome: str = setting("best", choices=GENOMES,
+                                help="which genome of --start-from: best (its champion, or a "
+                                     "checkpoint's best agent) or mean (an evolution strategy's "
+                                     "distribution mean)")
     physics: scene_lib.Physics = scene_lib.Physics()
     rules: rules.RulesConfig = rules.RulesConfig()
     policy: policy_lib.PolicySettings = policy_lib.PolicySettings()
@@ -78,6 +94,12 @@ class RunConfig:
         # The run's own settings, and the links between the stages', are checked here; every
         # other setting was checked by its stage's config when that was made.
         check_settings(self, error=UsageError, flag="--")
+        check_setting(self, self.start_from is None or (isinstance(self.start_from, str)
+                                                        and self.start_from.strip() != ""),
+                      "start_from", "give a path (a run directory, its champion.json or a "
+                      "checkpoint .json) or none")
+        check_setting(self, self.start_from is not None or self.start_genome == "best",
+                      "start_genome", "it picks the genome of --start-from: give --start-from too")
         for stage, cls in STAGES.items():
             if not isinstance(getattr(self, stage), cls):
                 raise UsageError(f"{stage}={getattr(self, stage)!r}: must be a {cls.__module__}.{cls.__name__}")
@@ -259,8 +281,11 @@ def default_of(name: str):
 
 def parse_value(name: str, text: str):
     """A setting's value from text, of the type of its default (value_like); 'none' also
-    for one whose declared Range is optional."""
+    for one whose declared Range is optional; the text itself for one whose default is None
+    and has no Range (a path: start_from), or 'none'."""
     default, want = default_of(name), declaration(setting_name(name)).metadata.get("range")
+    if default is None and want is None:   # a path, or none (start_from)
+        return None if text.strip().lower() == "none" else text
     if want is not None and want.optional:
         if text.strip().lower() == "none":
             return None
@@ -271,16 +296,19 @@ def parse_value(name: str, text: str):
 
 def flag_options(field: dataclasses.Field, shown: str | None = None) -> dict:
     """argparse's options of a setting's flag, read from its declaration (usage.setting): its
-    help, with `shown` (what is used where the flag is not given); a metavar of its choices or
-    its type; --x / --no-x for a boolean. The flag defaults to None (not given), its text
-    taken as it comes (the scripts convert it by the setting's type, parse_value)."""
+    help, with `shown` (what is used where the flag is not given); a metavar, its declared one
+    or of its choices or its type; --x / --no-x for a boolean. The flag defaults to None (not
+    given), its text taken as it comes (the scripts convert it by the setting's type,
+    parse_value)."""
     meta, default = field.metadata, field.default
     help = meta.get("help", "") + (f" (default: {shown})" if shown is not None else "")
     options = {"default": None, "help": help.strip()}
     if isinstance(default, bool):
         return {**options, "action": argparse.BooleanOptionalAction}
     want = meta.get("range")
-    if meta.get("choices"):
+    if meta.get("metavar"):
+        metavar = meta["metavar"]
+    elif meta.get("choices"):
         metavar = "{" + ",".join(meta["choices"]) + "}"
     elif isinstance(default, tuple):
         item = {int: "INT", float: "FLOAT"}.get(type(default[0]) if default else str, "NAME")
@@ -397,6 +425,10 @@ def preset_config(name: str) -> RunConfig:
 # Settings that fix the model, the rules and the policy network: agents that differ in none of
 # them can fly in one batch (a sweep's champions on held-out flights).
 MODEL_SETTINGS = tuple(n for n in NAMES if n.partition(".")[0] in ("physics", "rules", "policy"))
+# Settings that fix what a genome means, the network and its inputs: a run may start from
+# another run's genome (start_from) where they agree; its physics, its other rules, its
+# episodes and its strategy may differ.
+NETWORK_SETTINGS = (*(n for n in NAMES if n.partition(".")[0] == "policy"), "rules.observation")
 # And runs stepped together (a sweep) must share the backend and the shape of the batched call too.
 SHARED_SETTINGS = ("backend", "threads", *MODEL_SETTINGS, "episode_steps", "episodes_per_agent")
 

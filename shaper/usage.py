@@ -66,13 +66,14 @@ class Range:
 FINITE = Range()
 
 
-def setting(default, range: Range | None = None, help: str = "", choices=()):
+def setting(default, range: Range | None = None, help: str = "", choices=(), metavar: str = ""):
     """A dataclass field that declares a setting, once: its default, its Range (a numeric
-    setting's), its choices (a named one's) and its help. check_settings reads the range and
-    the choices; scripts/evolve.py makes the setting's flag, its help and its metavar from
-    them; config.json names it by its field."""
+    setting's), its choices (a named one's), its help and the metavar of its flag where
+    neither says it (a path's: "PATH"). check_settings reads the range and the choices;
+    scripts/evolve.py makes the setting's flag, its help and its metavar from them;
+    config.json names it by its field."""
     return dataclasses.field(default=default, metadata={
-        "range": range, "choices": tuple(choices), "help": help})
+        "range": range, "choices": tuple(choices), "help": help, "metavar": metavar})
 
 
 def declared(config, key: str) -> dict:
