@@ -428,7 +428,8 @@ MODEL_SETTINGS = tuple(n for n in NAMES if n.partition(".")[0] in ("physics", "r
 # Settings that fix what a genome means, the network and its inputs: a run may start from
 # another run's genome (start_from) where they agree; its physics, its other rules, its
 # episodes and its strategy may differ.
-NETWORK_SETTINGS = (*(n for n in NAMES if n.partition(".")[0] == "policy"), "rules.observation")
+NETWORK_SETTINGS = (*(n for n in NAMES if n.partition(".")[0] == "policy"), "rules.observation",
+                    "rules.frame", "rules.obs_scaling")
 # And runs stepped together (a sweep) must share the backend and the shape of the batched call too.
 SHARED_SETTINGS = ("backend", "threads", *MODEL_SETTINGS, "episode_steps", "episodes_per_agent")
 
