@@ -73,7 +73,7 @@ def against(args, config, log):
                                   "checkpoint once, none named 'champion'")
     champions = {n: checkpoints.load_champion(p, args.genome)
                  for n, p in zip(names, [args.checkpoint, *args.against])}
-    results.check_one_batch(champions, today=args.physics == "today")
+    results.check_one_batch(champions, today=args.physics == "today", substeps=args.substeps)
     steps = champions["champion"].config.episode_steps
     config = dataclasses.replace(config, episode_steps=config.steps(steps))
     result = results.evaluate_runs(champions, config, args.substeps, log=log,

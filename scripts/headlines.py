@@ -42,6 +42,13 @@ MEAN_CHAMPION = "`python scripts/champion.py --checkpoint RUN --genome mean --ou
 # The kept champions, best first: where each came from. The figures come from their reports.
 KEPT = {
     "champion": dict(
+        what="goal box: `docs/champion-3substeps`'s genome trained on at 6 substeps (OpenAI-ES, 512 x 8, "
+             "learning rate 0.01); the mean at generation 50",
+        trained="1,389 s of generations at 3 substeps (240), then 387 s at 6 (50 generations, one H100)",
+        command="`python scripts/evolve.py --preset goal_gpu --start-from docs/champion-3substeps "
+                "--substeps 6 --learning-rate 0.01 --seed 2 --generations 80 --checkpoint-every 5`, "
+                "generation 50's mean (`docs/champion/README.md`)"),
+    "champion-3substeps": dict(
         what="goal box: OpenAI-ES, 512 x 8, tanh 32, `sincos_goal`, `goal` table; the mean at generation 240",
         trained="1,389 s of generations to generation 240, one GPU (H200 for 1-93, H100 for 94-240; 3 calls)",
         command="`python scripts/evolve.py --preset goal_gpu`, then " + MEAN_CHAMPION),
@@ -49,6 +56,10 @@ KEPT = {
         what="goal box on a CPU: `--preset goal_cpu` (64 x 8, tanh 32, `sincos_goal`, `goal` table); the mean at generation 490",
         trained="1,745 s of generations, this 2-core CPU (400 generations, then resumed to 490)",
         command="`python scripts/evolve.py --preset goal_cpu`, then " + MEAN_CHAMPION),
+    "defend-seed6": dict(
+        what="defend: the bare CPU command at `--seed 6` (`--preset defend`); beats the interceptor on fresh flights",
+        trained="150 generations, a device's CPU cores (2 threads; 2 calls)",
+        command="`python scripts/evolve.py --seed 6`"),
     "champion-gpu": dict(
         what="defend: the bare GPU run, `--preset gpu` (3-D contact mend)",
         trained="604 s of generations, one H100 (2 calls)",

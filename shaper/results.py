@@ -68,12 +68,16 @@ def load_champions(runs: dict, which: str = "champion") -> dict:
     return champions
 
 
-def check_one_batch(champions: dict, what: str = "champions", today: bool = False) -> None:
+def check_one_batch(champions: dict, what: str = "champions", today: bool = False,
+                    substeps: int | None = None) -> None:
     """UsageError unless the champions ({name: Champion}) share the settings that fix the
     model, the rules and the network (settings.MODEL_SETTINGS): else they cannot fly in one
-    batch. With `today` the physics settings that evaluate.flown_physics replaces by today's
-    may differ: every champion flies today's."""
+    batch. The physics settings that evaluate.flown_physics replaces may differ, as every
+    champion flies the replacement: with `today` today's step, solver and servo, with
+    `substeps` (not None) that step."""
     replaced = {f"physics.{f}" for f in scene_lib.PHYSICS_BEFORE} if today else set()
+    if substeps is not None:
+        replaced.add("physics.substeps")
     differ = settings.first_difference([c.config for c in champions.values()],
                                        [n for n in settings.MODEL_SETTINGS if n not in replaced])
     if differ:

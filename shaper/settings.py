@@ -391,10 +391,11 @@ PRESETS = {
     # 2-core machine (1,745 s of generations, RESULTS 2r). Its champion file is the last
     # generation's best agent; docs/goal-cpu keeps the distribution's mean, which flew better.
     "goal_cpu": dict(GOAL, generations=490),
-    # The goal box on one GPU: docs/champion's recipe (GOAL at the gpu preset's 512 agents),
-    # 240 generations, about 15 minutes alone on one H100 at its 3.64 s a generation. Its
-    # champion file is the last generation's best agent; docs/champion is the distribution's
-    # mean (scripts/champion.py --genome mean), which flew better on validation flights.
+    # The goal box on one GPU: docs/champion-3substeps's recipe (GOAL at the gpu preset's 512
+    # agents), 240 generations, about 15 minutes alone on one H100 at its 3.64 s a generation.
+    # Its champion file is the last generation's best agent; docs/champion-3substeps is the
+    # distribution's mean (scripts/champion.py --genome mean), which flew better on validation
+    # flights. docs/champion went on from it at 6 substeps (--start-from, docs/champion/README.md).
     "goal_gpu": dict(GOAL, population=512, parents=32, checkpoint_every=10, generations=240),
     # The original pymunk program's rules as read in its code (../shared/reference), at the
     # paper's size, with its GA and its scores all at once (one table, 'all'). Its arrow alone,

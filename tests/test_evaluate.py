@@ -215,3 +215,26 @@ def test_an_old_champion_flies_its_own_physics_or_todays(tmp_path):
             "--episode-steps", "120", "--random-genomes", "0", "--quiet"]
     assert evaluate_script.main(pair) == 2
     assert evaluate_script.main([*pair, "--physics", "today"]) == 0
+
+
+def test_champions_of_other_steps_fly_one_batch_only_at_a_step_given(checkpoint, tmp_path):
+    # Two champions trained at 3 and 6 substeps cannot share a batch under their own steps;
+    # with --substeps both fly that step, so they can (a fine-tuned champion against its start).
+    import shutil
+    from shaper import checkpoints, results
+    finer = tmp_path / "finer"
+    shutil.copytree(checkpoint, finer)
+    meta = json.loads((finer / "champion.json").read_text())
+    meta["run"]["physics"]["substeps"] = 6
+    (finer / "champion.json").write_text(json.dumps(meta))
+    champions = {"champion": checkpoints.load_champion(checkpoint),
+                 "finer": checkpoints.load_champion(finer)}
+    assert champions["finer"].config.physics.substeps == 6 != champions["champion"].config.physics.substeps
+    with pytest.raises(settings.UsageError, match="physics.substeps"):
+        results.check_one_batch(champions)
+    results.check_one_batch(champions, substeps=12)
+    meta["run"]["physics"]["gravity"] = 7.0     # another setting still refuses
+    (finer / "champion.json").write_text(json.dumps(meta))
+    champions["finer"] = checkpoints.load_champion(finer)
+    with pytest.raises(settings.UsageError, match="physics.gravity"):
+        results.check_one_batch(champions, substeps=12)

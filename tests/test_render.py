@@ -87,7 +87,7 @@ def test_a_grid_of_agents_shows_a_checkpoints_best_first(tmp_path):
 
     from shaper.checkpoints import load_best_agents, load_champion, ranking
     np.testing.assert_array_equal(ranking([1.0, np.nan, 3.0, np.inf, -2.0]), [2, 0, 4, 1, 3])
-    docs = pathlib.Path(__file__).resolve().parent.parent / "docs/champion"
+    docs = pathlib.Path(__file__).resolve().parent.parent / "docs/champion-3substeps"
     # A copy of a kept checkpoint whose worst agent has NaN genes: the best ones still load.
     (tmp_path / "checkpoints").mkdir()
     shutil.copy(docs / "config.json", tmp_path)

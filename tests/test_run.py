@@ -307,15 +307,32 @@ def test_unwritable_out_is_one_line(tmp_path, capsys):
         assert len(err) == 1 and named in err[0], err
 
 
-def test_goal_gpu_preset_is_docs_champions_recipe():
-    # Every setting that shapes learning is docs/champion's run's (its config.json); only how
-    # long it runs and settings its single table leaves unused may differ.
-    kept = files.read_config(ROOT / "docs" / "champion" / "config.json")
+def test_goal_gpu_preset_is_docs_champion_3substeps_recipe():
+    # Every setting that shapes learning is docs/champion-3substeps's run's (its config.json);
+    # only how long it runs and settings its single table leaves unused may differ.
+    kept = files.read_config(ROOT / "docs" / "champion-3substeps" / "config.json")
     preset = settings.preset_config("goal_gpu")
     unused = {"generations", "curriculum.milestones"}
     differ = [n for n in settings.NAMES if n not in unused and preset.get(n) != kept.get(n)]
     assert differ == []
     assert preset.generations == 240 <= kept.generations
+
+
+def test_docs_champion_is_the_goal_gpu_preset_trained_on_at_6_substeps():
+    # docs/champion went on from docs/champion-3substeps's genome: the goal_gpu preset but for
+    # the start, the finer step, the smaller learning rate and how long it ran; and the network
+    # its start was trained with, so the start loads into it.
+    kept = files.read_config(ROOT / "docs" / "champion" / "config.json")
+    preset = settings.preset_config("goal_gpu")
+    fine = dict(start_from="docs/champion-3substeps", substeps=6, learning_rate=0.01, seed=2,
+                generations=80, checkpoint_every=5)
+    differ = {n for n in settings.NAMES if preset.get(n) != kept.get(n)}
+    assert differ == {settings.setting_name(n) for n in fine}
+    for name, value in fine.items():
+        assert kept.get(settings.setting_name(name)) == value, name
+    assert kept.start_genome == "best"   # champion-3substeps's champion file: its mean
+    from shaper import checkpoints
+    assert checkpoints.load_start(kept) is not None
 
 
 def test_goal_cpu_preset_is_docs_goal_cpus_run():
