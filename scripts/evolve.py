@@ -239,6 +239,20 @@ def main(argv=None) -> int:
               f"mean {float(last.get('mean', 'nan')):.1f} ({last.get('milestone')}), {target}; "
               f"champion {o / 'champion.json'}, plot {o / 'scores.png'}")
     print(f"done in {time.perf_counter() - t0:.0f} s", flush=True)
+    from shaper import results
+    for o in outs:
+        t1 = time.perf_counter()
+        record = results.choose_champion(o, backend="mjx" if backend == "mjx" else "cpu")
+        if record:
+            def said(g):
+                ends = (f"{record['outcomes'][g]['target_wall']:.1%} target wall, "
+                        f"{record['outcomes'][g]['goal_box']:.1%} goal box"
+                        if record["flights"][g] else "no flight completed")
+                return f"{g} {record['episode_score'][g]:.0f} ({ends})"
+            print(f"{o}: champion chosen on validation flights (seed {record['seed']}, "
+                  f"{record['flights_aimed']} aimed at; '{record['table']}' points an episode): "
+                  f"{said('best')}, {said('mean')}: the {record['chosen']} "
+                  f"({time.perf_counter() - t1:.0f} s)", flush=True)
     if args.final_flights:
         from shaper import evaluate, report
         for o in outs:

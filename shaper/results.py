@@ -18,6 +18,7 @@ import numpy as np
 from shaper import checkpoints
 from shaper import evaluate as evaluate_lib
 from shaper import metrics, settings, sweeps
+from shaper import report as report_lib
 from shaper import scene as scene_lib
 from shaper import stats
 
@@ -196,3 +197,55 @@ def markdown(summary: dict, runs: dict | None = None, reports: dict | None = Non
                                           for k in SHARES)
                              + f" | {training_seconds(d):.0f} |")
     return "\n".join(lines)
+
+
+# Validation flights: neither training's keys nor the held-out reports' (seed 0).
+VALIDATION_SEED = 1
+
+
+def episode_score(policy: dict, table: str) -> float:
+    """A policy's mean score per episode under `table` (report.policy_stats), what training's
+    fitness averages; per flight where the evaluation kept no episode counts."""
+    if policy.get("per_episode"):
+        return policy["per_episode"]["score"][table][0]
+    return policy["mean_score"][table]
+
+
+def choose_champion(run_dir, backend: str = "cpu", log=None) -> dict | None:
+    """The champion of a finished run whose config asks for validation flights
+    (validation_flights) and whose strategy keeps a distribution mean: its champion file's
+    genome (the last generation's best agent) and that generation's mean fly the same
+    validation flights (seed VALIDATION_SEED), and the one with the higher mean episode score
+    under the champion's table is written as champion.{npz,json}, which records the choice and
+    both results. Returns that record, or None where there is nothing to choose: no champion
+    yet, none asked, the GA, or a champion chosen already (here or by scripts/champion.py)."""
+    run_dir = pathlib.Path(run_dir)
+    if not (run_dir / "champion.json").exists():
+        return None
+    meta = checkpoints.read_checkpoint(run_dir / "champion.json")[1]
+    best = checkpoints.load_champion(run_dir)
+    flights = best.config.validation_flights
+    if not flights or "chosen" in meta or best.config.strategy.name == "ga":
+        return None
+    mean = checkpoints.load_champion(run_dir, "mean")
+    if mean.generation != best.generation:
+        raise settings.UsageError(
+            f"{str(run_dir)!r}: its champion is of generation {best.generation} but its latest "
+            f"checkpoint of {mean.generation}: resume the run to its end first")
+    config = evaluate_lib.EvalConfig(flights=flights, seed=VALIDATION_SEED, random_genomes=0,
+                                     scripted=False, backend=backend,
+                                     episodes_per_run=1000 if backend == "mjx" else 10)
+    result = evaluate_runs({"best": best, "mean": mean}, config, log=log)
+    flown = {g: report_lib.policy_stats(result, g) for g in checkpoints.GENOMES}
+    scores = {g: episode_score(p, best.table) for g, p in flown.items()}
+    chosen = "mean" if scores["mean"] > scores["best"] else "best"
+    record = {"chosen": chosen, "flights_aimed": flights, "seed": VALIDATION_SEED,
+              "table": best.table, "episode_score": scores,
+              "flights": {g: p["flights"] for g, p in flown.items()},
+              "outcomes": {g: p["outcomes"] for g, p in flown.items()}}
+    extra = {"score": best.score} if chosen == "best" else {}
+    checkpoints.save_genome(run_dir / "champion", best.config,
+                            (mean if chosen == "mean" else best).genome, **extra,
+                            generation=best.generation, table=best.table,
+                            engine=meta.get("engine"), chosen=chosen, validation=record)
+    return record

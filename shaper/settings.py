@@ -84,6 +84,16 @@ class RunConfig:
                                 help="which genome of --start-from: best (its champion, or a "
                                      "checkpoint's best agent) or mean (an evolution strategy's "
                                      "distribution mean)")
+    # The champion at a run's end: an evolution strategy's distribution mean often flies
+    # better than the best agent its last generation sampled (docs/champion-3substeps,
+    # docs/goal-cpu), not always (the defend runs, RESULTS 2q): validation flights decide
+    # (results.choose_champion, scripts/evolve.py).
+    validation_flights: int = setting(0, Range(0, 100_000, integer=True, note="0: none"),
+                                      "at the run's end an evolution strategy's best agent and "
+                                      "distribution mean fly this many validation flights "
+                                      "(seed 1), and the one with the higher mean episode score "
+                                      "under the last table becomes champion.json (0: the best "
+                                      "agent, unflown)")
     physics: scene_lib.Physics = scene_lib.Physics()
     rules: rules.RulesConfig = rules.RulesConfig()
     policy: policy_lib.PolicySettings = policy_lib.PolicySettings()
@@ -388,15 +398,18 @@ PRESETS = {
     "gpu": dict(DEFEND, population=512, parents=32, checkpoint_every=10),
     "defend": DEFEND,
     # The goal box on a small CPU: GOAL for the 490 generations that fill 30 minutes of a
-    # 2-core machine (1,745 s of generations, RESULTS 2r). Its champion file is the last
-    # generation's best agent; docs/goal-cpu keeps the distribution's mean, which flew better.
-    "goal_cpu": dict(GOAL, generations=490),
+    # 2-core machine (1,745 s of generations, RESULTS 2r). docs/goal-cpu keeps the
+    # distribution's mean, which flew better than the last generation's best agent; the
+    # preset's champion file is the one of the two its validation flights pick.
+    "goal_cpu": dict(GOAL, generations=490, validation_flights=1000),
     # The goal box on one GPU: docs/champion-3substeps's recipe (GOAL at the gpu preset's 512
     # agents), 240 generations, about 15 minutes alone on one H100 at its 3.64 s a generation.
-    # Its champion file is the last generation's best agent; docs/champion-3substeps is the
-    # distribution's mean (scripts/champion.py --genome mean), which flew better on validation
-    # flights. docs/champion went on from it at 6 substeps (--start-from, docs/champion/README.md).
-    "goal_gpu": dict(GOAL, population=512, parents=32, checkpoint_every=10, generations=240),
+    # docs/champion-3substeps is the distribution's mean (then chosen by hand, scripts/
+    # champion.py --genome mean), which flew better on validation flights than the best agent;
+    # the preset's validation flights now make that choice. docs/champion went on from it at 6
+    # substeps (--start-from, docs/champion/README.md).
+    "goal_gpu": dict(GOAL, population=512, parents=32, checkpoint_every=10, generations=240,
+                     validation_flights=1000),
     # The original pymunk program's rules as read in its code (../shared/reference), at the
     # paper's size, with its GA and its scores all at once (one table, 'all'). Its arrow alone,
     # from a cannon fixed at pixel (300, 325) firing right; whole-degree elevations with no

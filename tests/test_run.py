@@ -312,10 +312,12 @@ def test_goal_gpu_preset_is_docs_champion_3substeps_recipe():
     # only how long it runs and settings its single table leaves unused may differ.
     kept = files.read_config(ROOT / "docs" / "champion-3substeps" / "config.json")
     preset = settings.preset_config("goal_gpu")
-    unused = {"generations", "curriculum.milestones"}
+    # validation_flights came later: it chooses the champion the run's was chosen by hand.
+    unused = {"generations", "curriculum.milestones", "validation_flights"}
     differ = [n for n in settings.NAMES if n not in unused and preset.get(n) != kept.get(n)]
     assert differ == []
     assert preset.generations == 240 <= kept.generations
+    assert (preset.validation_flights, kept.validation_flights) == (1000, 0)
 
 
 def test_docs_champion_is_the_goal_gpu_preset_trained_on_at_6_substeps():
@@ -327,7 +329,7 @@ def test_docs_champion_is_the_goal_gpu_preset_trained_on_at_6_substeps():
     fine = dict(start_from="docs/champion-3substeps", substeps=6, learning_rate=0.01, seed=2,
                 generations=80, checkpoint_every=5)
     differ = {n for n in settings.NAMES if preset.get(n) != kept.get(n)}
-    assert differ == {settings.setting_name(n) for n in fine}
+    assert differ == {settings.setting_name(n) for n in fine} | {"validation_flights"}
     for name, value in fine.items():
         assert kept.get(settings.setting_name(name)) == value, name
     assert kept.start_genome == "best"   # champion-3substeps's champion file: its mean
@@ -340,4 +342,6 @@ def test_goal_cpu_preset_is_docs_goal_cpus_run():
     kept = files.read_config(ROOT / "docs" / "goal-cpu" / "config.json")
     preset = settings.preset_config("goal_cpu")
     differ = [n for n in settings.NAMES if preset.get(n) != kept.get(n)]
-    assert differ == [] and preset.generations == 490
+    # validation_flights came later: it chooses the champion docs/goal-cpu chose by hand.
+    assert differ == ["validation_flights"] and preset.generations == 490
+    assert (preset.validation_flights, kept.validation_flights) == (1000, 0)
