@@ -242,7 +242,7 @@ def main(argv=None) -> int:
     from shaper import results
     for o in outs:
         t1 = time.perf_counter()
-        record = results.choose_champion(o, backend="mjx" if backend == "mjx" else "cpu")
+        record = results.choose_champion(o, backend=backend)
         if record:
             def said(g):
                 ends = (f"{record['outcomes'][g]['target_wall']:.1%} target wall, "
@@ -258,9 +258,7 @@ def main(argv=None) -> int:
         for o in outs:
             if not (o / "champion.json").exists():
                 continue
-            config = evaluate.EvalConfig(flights=args.final_flights, random_genomes=0, scripted=False,
-                                         backend="mjx" if backend == "mjx" else "cpu",
-                                         episodes_per_run=1000 if backend == "mjx" else 10)
+            config = evaluate.closing_config(args.final_flights, backend)
             t1 = time.perf_counter()
             stats = report.policy_stats(evaluate.evaluate_checkpoint(o, config), "champion")
             if not stats["flights"]:

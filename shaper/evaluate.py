@@ -111,6 +111,14 @@ class EvalConfig:
         return 2 * math.ceil(self.flights / per_episode / 2)
 
 
+def closing_config(flights: int, backend: str, seed: int = 0) -> EvalConfig:
+    """The flights a run's end flies on its own backend ("cpu" or "mjx"; scripts/evolve.py's
+    closing report, results.choose_champion's validation): the champions alone, no baselines;
+    on mjx 1,000 episodes a backend call, so that one call fills the card."""
+    return EvalConfig(flights=flights, seed=seed, random_genomes=0, scripted=False,
+                      backend=backend, episodes_per_run=1000 if backend == "mjx" else 10)
+
+
 def parse_episode_steps(text: str) -> int:
     """An episode length as the scripts take it: an integer, or "paper" (PAPER_EPISODE_STEPS)."""
     if text == "paper":

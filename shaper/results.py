@@ -205,10 +205,8 @@ VALIDATION_SEED = 1
 
 def episode_score(policy: dict, table: str) -> float:
     """A policy's mean score per episode under `table` (report.policy_stats), what training's
-    fitness averages; per flight where the evaluation kept no episode counts."""
-    if policy.get("per_episode"):
-        return policy["per_episode"]["score"][table][0]
-    return policy["mean_score"][table]
+    fitness averages."""
+    return policy["per_episode"]["score"][table][0]
 
 
 def choose_champion(run_dir, backend: str = "cpu", log=None) -> dict | None:
@@ -232,9 +230,7 @@ def choose_champion(run_dir, backend: str = "cpu", log=None) -> dict | None:
         raise settings.UsageError(
             f"{str(run_dir)!r}: its champion is of generation {best.generation} but its latest "
             f"checkpoint of {mean.generation}: resume the run to its end first")
-    config = evaluate_lib.EvalConfig(flights=flights, seed=VALIDATION_SEED, random_genomes=0,
-                                     scripted=False, backend=backend,
-                                     episodes_per_run=1000 if backend == "mjx" else 10)
+    config = evaluate_lib.closing_config(flights, backend, seed=VALIDATION_SEED)
     result = evaluate_runs({"best": best, "mean": mean}, config, log=log)
     flown = {g: report_lib.policy_stats(result, g) for g in checkpoints.GENOMES}
     scores = {g: episode_score(p, best.table) for g, p in flown.items()}

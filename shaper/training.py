@@ -67,17 +67,13 @@ class Trainer:
 
     def init(self, start=None) -> TrainState:
         """A fresh state: the search started from random genomes, or from the genome `start`
-        (G,) (a fresh run's start_from: checkpoints.load_start), an evolution strategy's mean
-        or every agent of the GA's population (its mutation spreads them). Without `start`
+        (G,) (a fresh run's start_from: checkpoints.load_start), which each strategy's init
+        takes as its own (an evolution strategy's mean, every agent of the GA). Without `start`
         also the template a resume loads its checkpoint into: it reads no file."""
         k_init, k_strategy = jax.random.split(jax.random.fold_in(self.key, -1 % 2**31))
-        population = policy_lib.init_population(self.policy_config, k_init, self.config.strategy.population)
-        if start is not None:
-            start = jnp.asarray(start, jnp.float32)
-            # The GA starts from a population; evosax's from the mean (G,) itself: a population
-            # of copies would give it their row mean, rounded.
-            population = (jnp.broadcast_to(start, population.shape)
-                          if self.config.strategy.name == "ga" else start)
+        population = (policy_lib.init_population(self.policy_config, k_init,
+                                                 self.config.strategy.population)
+                      if start is None else jnp.asarray(start, jnp.float32))
         return TrainState(strategy=self.strategy.init(k_strategy, population),
                           curriculum=curriculum_lib.init(self.curriculum_config),
                           generation=jnp.int32(0))

@@ -330,11 +330,15 @@ class GA:
 
     @partial(jax.jit, static_argnums=0)
     def init(self, key: jax.Array, population: jax.Array) -> GAState:
-        """Start a run from an initial population (P, G) (e.g. uniform in [-1, 1]).
+        """Start a run from an initial population (P, G) (e.g. uniform in [-1, 1]), or from one
+        genome (G,) that every agent copies (a warm start; breeding spreads them).
 
         key is unused (the population is given); it keeps the Strategy signature.
         """
         del key
+        population = jnp.asarray(population, jnp.float32)
+        if population.ndim == 1:
+            population = jnp.broadcast_to(population, (self.config.population, population.shape[0]))
         self._check_population(population)
         cfg = self.config
         return GAState(
