@@ -9,6 +9,7 @@
     python scripts/plot.py --slices eval.json --out slices.png    # target-wall share per slice
     python scripts/plot.py --curve es:r1.json,r2.json ppo:r3.json --out curves.png
                                                                   # held-out share against steps
+    python scripts/plot.py --curve es:r1.json ppo:r3.json --outcome goal_box --out goal.png
     python scripts/plot.py --figures original:runs/o/a,runs/o/b paper:runs/p/a --out figs.png
                                                                   # beside the paper's Figs 5-8
 
@@ -30,7 +31,7 @@ from shaper.usage import script  # noqa: E402
 
 
 def parse_args(argv=None):
-    from shaper import plots, scoring
+    from shaper import plots, rules, scoring
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("runs", nargs="*", help="run directories (each holds metrics.csv)")
@@ -47,8 +48,11 @@ def parse_args(argv=None):
     p.add_argument("--curve", nargs="+", metavar="LABEL:REPORT.json,REPORT.json",
                    help="evaluate.py reports of checkpoints (one each, or one report of "
                         "a run's checkpoints flown --against each other), a colour per label: "
-                        "the held-out target-wall share against the steps each had trained, "
+                        "the held-out share of --outcome against the steps each had trained, "
                         "a line per run")
+    p.add_argument("--outcome", default="target_wall", choices=rules.OUTCOMES,
+                   help="--curve: the outcome whose held-out share is plotted (the target "
+                        "wall with a dashed line at 5 %%, the goal box at the 25 %% of issue 37)")
     p.add_argument("--figures", nargs="+", metavar="LABEL:RUN,RUN",
                    help="runs beside the paper's Figures 5-8, a colour per label: a milestone "
                         "run's windows go to Figures 5-7, a single-table run to Figure 8")
@@ -109,7 +113,8 @@ def main(argv=None) -> int:
                     except (OSError, ValueError) as e:
                         raise ValueError(f"--curve {f!r}: not a readable evaluate.py report "
                                          f"({e})") from None
-            plots.steps_curve_png(groups, args.out, title=args.title)
+            plots.steps_curve_png(groups, args.out, outcome=args.outcome,
+                                  goal=plots.CURVE_LINES.get(args.outcome), title=args.title)
             print(f"wrote {args.out}")
             return 0
         if args.figures:

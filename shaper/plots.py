@@ -251,7 +251,13 @@ def curve_points(reports, outcome: str = "target_wall") -> dict:
     return {run: sorted(points) for run, points in runs.items()}
 
 
-def steps_curve_png(groups: dict, path, outcome: str = "target_wall", goal: float | None = 0.05,
+# The dashed line of a --curve plot, by outcome: the target wall's 5 % (a defender's first bar),
+# the goal box's 25 % (issue 37's bar for a goal-box champion).
+CURVE_LINES = {"target_wall": 0.05, "goal_box": 0.25}
+
+
+def steps_curve_png(groups: dict, path, outcome: str = "target_wall",
+                    goal: float | None = CURVE_LINES["target_wall"],
                     title: str | None = None):
     """Held-out share of `outcome` against simulated control steps: a line per run (a colour
     per group, e.g. a training method), the 95 % intervals as error bars, `goal` as a dashed

@@ -226,10 +226,13 @@ def test_runs_beside_the_papers_figures(tmp_path, capsys):
     assert "--figures 'nolabel'" in capsys.readouterr().err
 
 
-def checkpoint_report(checkpoint, share):
-    """An evaluate.py report of `checkpoint` whose champion sent `share` to the target wall."""
+def checkpoint_report(checkpoint, share, goal_box=0.5):
+    """An evaluate.py report of `checkpoint` whose champion sent `share` to the target wall and
+    `goal_box` to the goal box."""
     return {"checkpoint": str(checkpoint), "policies": {"champion": {
-        "outcomes": {"target_wall": share}, "intervals": {"target_wall": [share - 0.01, share + 0.01]}}}}
+        "outcomes": {"target_wall": share, "goal_box": goal_box},
+        "intervals": {"target_wall": [share - 0.01, share + 0.01],
+                      "goal_box": [goal_box - 0.02, goal_box + 0.02]}}}}
 
 
 def test_curve_of_checkpoints_against_their_steps(tmp_path, capsys):
@@ -266,6 +269,17 @@ def test_curve_of_checkpoints_against_their_steps(tmp_path, capsys):
     out = tmp_path / "curve.png"
     assert plot_script.main(["--curve", f"es:{reports[0]}", f"ppo:{reports[1]}", "--out", str(out)]) == 0
     assert png_size(out) == (800, 420)
+    # --outcome plots another outcome's share: the goal box's, read from its own column.
+    goal = checkpoint_report(es / "checkpoints" / "gen_00004.json", 0.3, goal_box=0.6)
+    assert plots.curve_points([goal], "goal_box") == {
+        str(es): [(4 * per, 0.6, pytest.approx(0.58), pytest.approx(0.62))]}
+    out = tmp_path / "goal.png"
+    assert plot_script.main(["--curve", f"es:{reports[0]}", "--outcome", "goal_box",
+                             "--out", str(out)]) == 0
+    assert png_size(out) == (800, 420)
+    with pytest.raises(SystemExit):   # an outcome that is none of the rules' is refused by argparse
+        plot_script.main(["--curve", f"es:{reports[0]}", "--outcome", "goal", "--out", str(out)])
+    assert "invalid choice: 'goal'" in capsys.readouterr().err
     # A file that is not a report of a checkpoint is refused by name, and nothing is written.
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"policies": {}}))
