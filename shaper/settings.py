@@ -403,7 +403,8 @@ PRESETS = {
     # preset's champion file is the one of the two its validation flights pick.
     "goal_cpu": dict(GOAL, generations=490, validation_flights=1000),
     # The goal box on one GPU: docs/champion-3substeps's recipe (GOAL at the gpu preset's 512
-    # agents), 240 generations, about 15 minutes alone on one H100 at its 3.64 s a generation.
+    # agents), 240 generations: 936 s of generations in one piece on one H100 (seed 1, whose
+    # champion learned the goal box but not the target wall: RESULTS 2s).
     # docs/champion-3substeps is the distribution's mean (then chosen by hand, scripts/
     # champion.py --genome mean), which flew better on validation flights than the best agent;
     # the preset's validation flights now make that choice. docs/champion went on from it at 6
