@@ -56,6 +56,12 @@ KEPT = {
         what="goal box on a CPU: `--preset goal_cpu` (64 x 8, tanh 32, `sincos_goal`, `goal` table); the mean at generation 490",
         trained="1,745 s of generations, this 2-core CPU (400 generations, then resumed to 490)",
         command="`python scripts/evolve.py --preset goal_cpu`, then " + MEAN_CHAMPION),
+    "goal-cpu-strict": dict(
+        what="goal box on a CPU: `docs/goal-cpu` trained on under the `goal_strict` table (target wall -2,000), "
+             "learning rate 0.01; the mean at generation 100",
+        trained="1,745 s of generations (`docs/goal-cpu`), then 267 s (100 generations), this 2-core CPU",
+        command="`python scripts/evolve.py --preset goal_cpu --start-from docs/goal-cpu --single-table goal_strict "
+                "--learning-rate 0.01 --generations 100`"),
     "defend-seed6": dict(
         what="defend: the bare CPU command at `--seed 6` (`--preset defend`); beats the interceptor on fresh flights",
         trained="150 generations, a device's CPU cores (2 threads; 2 calls)",

@@ -29,7 +29,9 @@ TABLES = {
     "goal": {"goal_box": 500.0, "goal_approach": 50.0, "safe_wall": 50.0, "cannon": 100.0,
              "target_wall": -500.0},
     # 'goal' with the target wall at four times the goal box: under 'goal' a champion traded
-    # 36 % goal box for 11 % target wall (held out), a trade this table makes a loss.
+    # 36 % goal box for 11 % target wall (held out), a trade this table makes a loss. From random
+    # genomes it keeps the search from the box; as a second stage after 'goal' it keeps the box
+    # and gives up the target wall (RESULTS 2t, docs/goal-cpu-strict).
     "goal_strict": {"goal_box": 500.0, "goal_approach": 50.0, "safe_wall": 50.0, "cannon": 100.0,
                     "target_wall": -2000.0},
 }
