@@ -244,15 +244,8 @@ def main(argv=None) -> int:
         t1 = time.perf_counter()
         record = results.choose_champion(o, backend=backend)
         if record:
-            def said(g):
-                ends = (f"{record['outcomes'][g]['target_wall']:.1%} target wall, "
-                        f"{record['outcomes'][g]['goal_box']:.1%} goal box"
-                        if record["flights"][g] else "no flight completed")
-                return f"{g} {record['episode_score'][g]:.0f} ({ends})"
-            print(f"{o}: champion chosen on validation flights (seed {record['seed']}, "
-                  f"{record['flights_aimed']} aimed at; '{record['table']}' points an episode): "
-                  f"{said('best')}, {said('mean')}: the {record['chosen']} "
-                  f"({time.perf_counter() - t1:.0f} s)", flush=True)
+            print(f"{o}: {results.choice_line(record)} ({time.perf_counter() - t1:.0f} s)",
+                  flush=True)
     if args.final_flights:
         from shaper import evaluate, report
         for o in outs:

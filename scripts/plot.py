@@ -113,8 +113,7 @@ def main(argv=None) -> int:
                     except (OSError, ValueError) as e:
                         raise ValueError(f"--curve {f!r}: not a readable evaluate.py report "
                                          f"({e})") from None
-            plots.steps_curve_png(groups, args.out, outcome=args.outcome,
-                                  goal=plots.CURVE_LINES.get(args.outcome), title=args.title)
+            plots.steps_curve_png(groups, args.out, outcome=args.outcome, title=args.title)
             print(f"wrote {args.out}")
             return 0
         if args.figures:

@@ -256,12 +256,12 @@ def curve_points(reports, outcome: str = "target_wall") -> dict:
 CURVE_LINES = {"target_wall": 0.05, "goal_box": 0.25}
 
 
-def steps_curve_png(groups: dict, path, outcome: str = "target_wall",
-                    goal: float | None = CURVE_LINES["target_wall"],
-                    title: str | None = None):
+def steps_curve_png(groups: dict, path, outcome: str = "target_wall", title: str | None = None):
     """Held-out share of `outcome` against simulated control steps: a line per run (a colour
     per group, e.g. a training method), the 95 % intervals as error bars, `goal` as a dashed
-    line. groups: {label: [evaluate.py report, ...]} (curve_points)."""
+    line (CURVE_LINES, where the outcome has one). groups: {label: [evaluate.py report, ...]}
+    (curve_points)."""
+    goal = CURVE_LINES.get(outcome)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.2), dpi=100)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]

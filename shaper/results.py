@@ -209,6 +209,22 @@ def episode_score(policy: dict, table: str) -> float:
     return policy["per_episode"]["score"][table][0]
 
 
+def choice_line(record: dict) -> str:
+    """choose_champion's record as one sentence: both genomes' episode scores and where their
+    validation flights ended (the target wall, the goal box, the cannon and the safe wall apart),
+    and which became the champion."""
+    def said(genome):
+        if not record["flights"][genome]:
+            return f"{genome} {record['episode_score'][genome]:.0f} (no flight completed)"
+        o = record["outcomes"][genome]
+        ends = ", ".join(f"{o[k]:.1%} {k.replace('_', ' ')}"
+                         for k in ("target_wall", "goal_box", "cannon", "safe_wall"))
+        return f"{genome} {record['episode_score'][genome]:.0f} ({ends})"
+    return (f"champion chosen on validation flights (seed {record['seed']}, "
+            f"{record['flights_aimed']} aimed at; '{record['table']}' points an episode): "
+            f"{said('best')}, {said('mean')}: the {record['chosen']}")
+
+
 def choose_champion(run_dir, backend: str = "cpu", log=None) -> dict | None:
     """The champion of a finished run whose config asks for validation flights
     (validation_flights) and whose strategy keeps a distribution mean: its champion file's
@@ -223,7 +239,7 @@ def choose_champion(run_dir, backend: str = "cpu", log=None) -> dict | None:
     meta = checkpoints.read_checkpoint(run_dir / "champion.json")[1]
     best = checkpoints.load_champion(run_dir)
     flights = best.config.validation_flights
-    if not flights or "chosen" in meta or best.config.strategy.name == "ga":
+    if not flights or "chosen" in meta or not best.config.strategy.keeps_mean:
         return None
     mean = checkpoints.load_champion(run_dir, "mean")
     if mean.generation != best.generation:

@@ -88,3 +88,14 @@ def test_evolve_chooses_and_says_so(tmp_path, capsys):
     assert evolve_module().main(["--validation-flights", "-1", "--out", str(tmp_path / "bad")]) == 2
     assert "--validation-flights=-1" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_the_choice_said_in_one_line_with_each_outcome_apart():
+    ends = {"target_wall": 0.012, "goal_box": 0.5, "cannon": 0.03, "safe_wall": 0.1}
+    record = {"chosen": "mean", "flights_aimed": 6, "seed": 1, "table": "goal",
+              "episode_score": {"best": 10.4, "mean": 20.6}, "flights": {"best": 0, "mean": 7},
+              "outcomes": {"best": {}, "mean": ends}}
+    assert results.choice_line(record) == (
+        "champion chosen on validation flights (seed 1, 6 aimed at; 'goal' points an episode): "
+        "best 10 (no flight completed), mean 21 (1.2% target wall, 50.0% goal box, 3.0% cannon, "
+        "10.0% safe wall): the mean")

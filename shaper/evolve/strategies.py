@@ -113,6 +113,12 @@ class StrategyConfig(ESConfig, GASettings):
                              "use an even population")
         self.resolve()
 
+    @property
+    def keeps_mean(self) -> bool:
+        """Whether the strategy searches around a distribution mean (evosax's do; the GA keeps
+        a population only): what a run's validation choice and `--genome mean` need."""
+        return self.name != "ga"
+
     def resolve(self, plateau_window: int = GAConfig.plateau_window):
         """The chosen strategy's config (make_strategy's), with the GA's plateau window (the
         curriculum's, which RunConfig links)."""
