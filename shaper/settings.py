@@ -121,6 +121,10 @@ class RunConfig:
         self._check_sizes()
         with flags_named("strategy"):
             self.strategy_config()
+        check_setting(self.strategy, self.strategy.final_learning_rate is None
+                      or len(curriculum_lib.tables(self.curriculum)) > 1, "final_learning_rate",
+                      "it is the last milestone's, and this run scores one table: give "
+                      "--milestones A/B with --schedule (or --plateau), or none")
 
     def _check_sizes(self):
         """The sizes that multiply, refused with what they would take before any work: far past

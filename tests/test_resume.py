@@ -344,3 +344,22 @@ def test_scripts_offer_the_genomes_load_champion_takes(name, capsys):
         script_module(name).parse_args(["--checkpoint", "x", "--out", "y", "--genome", "other"])
     err = capsys.readouterr().err
     assert "choose from " + ", ".join(repr(g) for g in checkpoints.GENOMES) + ")" in err
+
+
+@pytest.mark.slow
+def test_a_final_learning_rate_switches_with_the_last_milestone_and_resumes(tmp_path):
+    # The two-stage goal recipe in one run: the rate in metrics.csv (the next generation's)
+    # changes with the switch to the last table, and Adam's state with its rate survives a cut.
+    config = settings.RunConfig.of(strategy="openes", population=6, generations=4,
+                                   episode_steps=60, curriculum="schedule",
+                                   milestones=("goal", "goal_strict"), schedule=(2, 2),
+                                   learning_rate=0.05, final_learning_rate=0.01,
+                                   checkpoint_every=1, backend="cpu")
+    training.train(config, tmp_path / "whole", progress=False)
+    training.train(config, tmp_path / "cut", progress=False, stop_after=2)
+    training.train(config, tmp_path / "cut", resume=True, progress=False)
+    whole = rows(tmp_path / "whole")
+    assert [r["milestone"] for r in whole] == ["goal", "goal", "goal_strict", "goal_strict"]
+    assert [round(float(r["learning_rate"]), 4) for r in whole] == [0.05, 0.01, 0.01, 0.01]
+    assert rows(tmp_path / "cut") == whole
+    assert_same_final(tmp_path / "cut", tmp_path / "whole")

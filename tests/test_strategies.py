@@ -10,6 +10,7 @@ from shaper.evolve.strategies import (
     STRATEGIES,
     ESConfig,
     Strategy,
+    StrategyConfig,
     make_strategy,
     to_evosax_fitness,
 )
@@ -96,8 +97,8 @@ def test_a_milestone_switch_restarts_only_the_gas_doubling_window(name):
     config = GAConfig(population=16, parents=6, plateau_window=3) if name == "ga" else None
     strategy = make_strategy(name, config, G)
     state, _ = evolve(strategy, 5)
-    kept = strategy.milestone_switched(state, jnp.bool_(False))
-    switched = strategy.milestone_switched(state, jnp.bool_(True))
+    kept = strategy.milestone_switched(state, jnp.bool_(False), jnp.bool_(False))
+    switched = strategy.milestone_switched(state, jnp.bool_(True), jnp.bool_(True))
     assert_same_state(kept, state)
     if name == "ga":
         assert int(switched.history_count) == 0
@@ -114,3 +115,43 @@ def assert_same_state(a, b):
     data = lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(data(x), data(y))
+
+
+def test_a_final_learning_rate_restarts_adam_at_the_last_milestone_only():
+    # RESULTS 2t's second stage as part of one run: at the switch to the last milestone Adam
+    # starts afresh at the final rate from the same mean, as a run started from that mean would.
+    strategy = make_strategy("openes", ESConfig(population=16, learning_rate=0.05,
+                                                final_learning_rate=0.01), G)
+    state, _ = evolve(strategy, 5)
+    assert float(strategy.rates(state)["learning_rate"]) == pytest.approx(0.05)
+    assert int(state.inner.opt_state[0].count) == 5
+    assert_same_state(strategy.milestone_switched(state, jnp.bool_(True), jnp.bool_(False)), state)
+    last = strategy.milestone_switched(state, jnp.bool_(True), jnp.bool_(True))
+    assert float(strategy.rates(last)["learning_rate"]) == pytest.approx(0.01)
+    adam = last.inner.opt_state[0]
+    assert int(adam.count) == 0
+    assert not np.any(np.asarray(adam.mu)) and not np.any(np.asarray(adam.nu))
+    np.testing.assert_array_equal(strategy.mean(last), strategy.mean(state))
+    # Adam's first step from fresh moments moves every gene by the rate itself (m/sqrt(v) is
+    # the gradient's sign): 0.01 after the restart, where the old state would step otherwise.
+    def step(s):
+        genomes, s = strategy.ask(jax.random.key(3), s)
+        return np.abs(np.asarray(strategy.mean(strategy.tell(genomes, score(genomes), s))
+                             - strategy.mean(s)))
+    np.testing.assert_allclose(step(last), 0.01, rtol=1e-3)
+    assert not np.allclose(step(state), 0.01, rtol=1e-3)
+
+
+def test_without_a_final_learning_rate_adam_keeps_its_plain_state():
+    # The checkpoints written before the setting hold the state without the flag: a run
+    # without it keeps that structure, so they still resume.
+    plain = make_strategy("openes", ESConfig(population=16), G)
+    state, _ = evolve(plain, 2)
+    assert state.final is None
+    final = make_strategy("openes", ESConfig(population=16, final_learning_rate=0.01), G)
+    flagged, _ = evolve(final, 2)
+    assert len(jax.tree.leaves(flagged)) == len(jax.tree.leaves(state)) + 1
+    assert_same_state(plain.milestone_switched(state, jnp.bool_(True), jnp.bool_(True)), state)
+    assert set(plain.rates(state)) == {"std"}
+    with pytest.raises(ValueError, match=r"final_learning_rate=0.01: only openes"):
+        StrategyConfig(name="cmaes", population=16, final_learning_rate=0.01)

@@ -423,9 +423,12 @@ class GA:
             best_fitness=jnp.where(improved, ranked[top], state.best_fitness),
         )
 
-    def milestone_switched(self, state: GAState, switched: jax.Array) -> GAState:
+    def milestone_switched(self, state: GAState, switched: jax.Array,
+                           to_last: jax.Array) -> GAState:
         """The state after a generation that ended a milestone where `switched` (bool scalar):
-        the next table puts scores on a new scale, so the doubling rule's window restarts."""
+        the next table puts scores on a new scale, so the doubling rule's window restarts
+        (whichever milestone comes next: `to_last` changes nothing here)."""
+        del to_last
         return state.replace(history_count=jnp.where(switched, 0, state.history_count))
 
     def rates(self, state: GAState) -> dict[str, jax.Array]:

@@ -5,7 +5,7 @@ Every strategy offers
     init(key, population_or_mean) -> state
     ask(key, state) -> (population (P, G), state)
     tell(population (P, G), fitness (P,), state) -> state     # fitness: HIGHER IS BETTER
-    milestone_switched(state, switched) -> state              # the scores' scale changed
+    milestone_switched(state, switched, to_last) -> state     # the scores' scale changed
     rates(state) -> dict of loggable scalars
     best(state) -> (genome (G,), fitness)                     # best ever told, higher is better
 so the training loop can swap the GA for another strategy without touching the simulator.
@@ -55,7 +55,7 @@ class Strategy(Protocol):
 
     def tell(self, population: jax.Array, fitness: jax.Array, state: Any) -> Any: ...
 
-    def milestone_switched(self, state: Any, switched: jax.Array) -> Any: ...
+    def milestone_switched(self, state: Any, switched: jax.Array, to_last: jax.Array) -> Any: ...
 
     def rates(self, state: Any) -> dict[str, jax.Array]: ...
 
@@ -86,6 +86,12 @@ class ESConfig(Population):
                            "(openes's constant noise std, cmaes's initial step size)")
     learning_rate: float = setting(0.05, Range(0, 100, open_low=True),
                                    "openes: Adam's step size for the mean (unused by cmaes)")
+    # A last stage of finer steps (RESULTS 2t: a goal champion trained on under goal_strict at
+    # 0.01 lost most of its target wall, where one command at 0.05 throughout did not).
+    final_learning_rate: float | None = setting(
+        None, Range(0, 100, open_low=True, optional=True, note="or none: --learning-rate throughout"),
+        "openes: Adam's step size under the curriculum's last milestone; at the switch to it "
+        "Adam starts afresh from the distribution's mean")
 
     def __post_init__(self):
         check_settings(self)
@@ -111,6 +117,10 @@ class StrategyConfig(ESConfig, GASettings):
         if self.name == "openes" and isinstance(self.population, int) and self.population % 2:
             raise ValueError(f"population={self.population!r}: openes samples antithetic pairs: "
                              "use an even population")
+        if self.final_learning_rate is not None and self.name != "openes":
+            raise ValueError(f"final_learning_rate={self.final_learning_rate!r}: only openes "
+                             f"steps with a learning rate, this run's strategy is {self.name!r}: "
+                             "give none")
         self.resolve()
 
     @property
@@ -129,10 +139,13 @@ class StrategyConfig(ESConfig, GASettings):
 
 @pytree.dataclass
 class ESState:
-    """An evosax state plus the key its next tell uses (our tell takes no key)."""
+    """An evosax state plus the key its next tell uses (our tell takes no key); `final` (bool
+    scalar) where a final learning rate is set: whether the tells step at it (the last
+    milestone's); None, no leaf, elsewhere, so that those states are as they always were."""
 
     inner: Any
     tell_key: jax.Array
+    final: jax.Array | None = None
 
 
 class EvosaxStrategy:
@@ -141,11 +154,15 @@ class EvosaxStrategy:
     Genomes are not normalised: the distribution's mean and step size keep them in range.
     """
 
-    def __init__(self, name: str, algorithm: Any, params: Any, n_genes: int):
+    def __init__(self, name: str, algorithm: Any, params: Any, n_genes: int,
+                 final: tuple[float, float, Any] | None = None):
+        """final: (learning_rate, final_learning_rate, the algorithm that steps at the final
+        one) for OpenAI-ES with a last stage of other steps; None otherwise."""
         self.name = name
         self.algorithm = algorithm
         self.params = params
         self.n_genes = int(n_genes)
+        self.final = final
 
     @partial(jax.jit, static_argnums=0)
     def init(self, key: jax.Array, population_or_mean: jax.Array) -> ESState:
@@ -159,31 +176,52 @@ class EvosaxStrategy:
             )
         k_init, k_tell = jax.random.split(key)
         inner = self.algorithm.init(k_init, mean, self.params)
-        return ESState(inner=inner, tell_key=k_tell)
+        final = None if self.final is None else jnp.zeros((), bool)
+        return ESState(inner=inner, tell_key=k_tell, final=final)
 
     @partial(jax.jit, static_argnums=0)
     def ask(self, key: jax.Array, state: ESState) -> tuple[jax.Array, ESState]:
         """Sample a population (P, G) from the search distribution."""
         k_ask, k_tell = jax.random.split(key)
         population, inner = self.algorithm.ask(k_ask, state.inner, self.params)
-        return population, ESState(inner=inner, tell_key=k_tell)
+        return population, state.replace(inner=inner, tell_key=k_tell)
 
     @partial(jax.jit, static_argnums=0)
     def tell(self, population: jax.Array, fitness: jax.Array, state: ESState) -> ESState:
         """Update the distribution with scores (P,), higher is better (negated for evosax)."""
-        inner, _metrics = self.algorithm.tell(
-            state.tell_key, population, to_evosax_fitness(fitness), state.inner, self.params
-        )
+        def tell_by(algorithm):
+            return lambda: algorithm.tell(state.tell_key, population, to_evosax_fitness(fitness),
+                                          state.inner, self.params)[0]
+        if self.final is None:
+            inner = tell_by(self.algorithm)()
+        else:   # the same state either way; only Adam's step size differs
+            inner = jax.lax.cond(state.final, tell_by(self.final[2]), tell_by(self.algorithm))
         return state.replace(inner=inner)
 
-    def milestone_switched(self, state: ESState, switched: jax.Array) -> ESState:
-        """Unchanged: evosax's algorithms keep no plateau window to restart."""
+    def milestone_switched(self, state: ESState, switched: jax.Array,
+                           to_last: jax.Array) -> ESState:
+        """The state after a generation that ended a milestone where `switched`: unchanged
+        (evosax's algorithms keep no plateau window to restart), except where `to_last` (the
+        next milestone is the curriculum's last) and a final learning rate is set: from then on
+        the tells step at that rate, and Adam starts afresh (no moments, step count 0) from the
+        same mean, as a run started from the mean would (--start-from)."""
         del switched
-        return state
+        if self.final is None:
+            return state
+        fresh = self.algorithm.optimizer.init(jnp.zeros((self.n_genes,), jnp.float32))
+        opt_state = jax.tree.map(lambda new, old: jnp.where(to_last, new, old), fresh,
+                                 state.inner.opt_state)
+        return state.replace(inner=state.inner.replace(opt_state=opt_state),
+                             final=state.final | to_last)
 
     def rates(self, state: ESState) -> dict[str, jax.Array]:
-        """Loggable numbers: the distribution's step size `std`."""
-        return {"std": jnp.asarray(state.inner.std, jnp.float32)}
+        """Loggable numbers: the distribution's step size `std`, and Adam's `learning_rate`
+        (of the next tell) where a final one is set."""
+        rates = {"std": jnp.asarray(state.inner.std, jnp.float32)}
+        if self.final is not None:
+            first, last, _ = self.final
+            rates["learning_rate"] = jnp.where(state.final, jnp.float32(last), jnp.float32(first))
+        return rates
 
     def best(self, state: ESState) -> tuple[jax.Array, jax.Array]:
         """Best genome ever told (G,) and its score, higher is better (-inf before any tell)."""
@@ -222,13 +260,20 @@ def make_strategy(name: str, config: Any = None, n_genes: int = 3100) -> Strateg
             raise ValueError(
                 f"openes samples antithetic pairs: population must be even, got {config.population}"
             )
-        algorithm = evosax_algorithms.Open_ES(
-            population_size=config.population,
-            solution=solution,
-            optimizer=optax.adam(config.learning_rate),
-            std_schedule=optax.constant_schedule(config.sigma),
-        )
-        params = algorithm.default_params
+        def open_es(learning_rate):
+            return evosax_algorithms.Open_ES(
+                population_size=config.population,
+                solution=solution,
+                optimizer=optax.adam(learning_rate),
+                std_schedule=optax.constant_schedule(config.sigma),
+            )
+        algorithm = open_es(config.learning_rate)
+        # A final learning rate: a second algorithm, the same but for Adam's step size (its
+        # state has the same shape), for the tells of the last milestone.
+        final = (None if config.final_learning_rate is None else
+                 (config.learning_rate, config.final_learning_rate,
+                  open_es(config.final_learning_rate)))
+        return EvosaxStrategy(name, algorithm, algorithm.default_params, n_genes, final)
     else:
         # cmaes: a full G x G covariance, eigendecomposed every ask (O(G^3): at the paper's
         # 3,100 genes it costs seconds a generation on a CPU); sep_cmaes: its diagonal, O(G).
