@@ -62,6 +62,16 @@ KEPT = {
         trained="1,745 s of generations (`docs/goal-cpu`), then 267 s (100 generations), this 2-core CPU",
         command="`python scripts/evolve.py --preset goal_cpu --start-from docs/goal-cpu --single-table goal_strict "
                 "--learning-rate 0.01 --generations 100`"),
+    "goal-strict-gpu": dict(
+        what="goal box on one GPU in 15 minutes: `--preset goal_strict_gpu` (512 x 8; 150 generations of `goal`, "
+             "then 40 of `goal_strict` at learning rate 0.01), seed 2; the mean at generation 190",
+        trained="741 s of generations, one H100 (2 calls; 14 min 33 s the two commands)",
+        command="`python scripts/evolve.py --preset goal_strict_gpu --seed 2`"),
+    "goal-strict-cpu": dict(
+        what="goal box on a CPU in 30 minutes: `--preset goal_strict_cpu` (64 x 8; 390 generations of `goal`, "
+             "then 100 of `goal_strict` at learning rate 0.01); the mean at generation 490",
+        trained="1,670 s of generations, this 2-core CPU (28 min 59 s the command)",
+        command="`python scripts/evolve.py --preset goal_strict_cpu`"),
     "defend-seed6": dict(
         what="defend: the bare CPU command at `--seed 6` (`--preset defend`); beats the interceptor on fresh flights",
         trained="150 generations, a device's CPU cores (2 threads; 2 calls)",

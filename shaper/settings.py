@@ -384,6 +384,12 @@ DEFEND = dict(population=64, parents=8, generations=150, episode_steps=600,
 GOAL = dict(DEFEND, single_table="goal", observation="sincos_goal",
             milestones=("contact", "safe_wall", "goal"))
 
+# The goal recipe in two stages, as one command (RESULTS 2u): the 'goal' table to find the box,
+# then 'goal_strict' (the target wall at -2,000) at learning rate 0.01, Adam started afresh at
+# the switch, to keep the flights off the target wall (RESULTS 2t's separate second stage).
+GOAL_STRICT = dict(GOAL, curriculum="schedule", milestones=("goal", "goal_strict"),
+                   final_learning_rate=0.01, validation_flights=1000)
+
 PRESETS = {
     # The paper: 16 agents, 6 parents, 700 generations of 7,200-step episodes, milestones in
     # the windows of its Figures 5-7.
@@ -415,6 +421,14 @@ PRESETS = {
     # substeps (--start-from, docs/champion/README.md).
     "goal_gpu": dict(GOAL, population=512, parents=32, checkpoint_every=10, generations=240,
                      validation_flights=1000),
+    # The two stages on a small CPU: 390 + 100 generations, the 30 minutes of a 2-core machine
+    # (docs/goal-strict-cpu: 1,670 s of generations, 1.1 % target wall, 58.0 % goal box).
+    "goal_strict_cpu": dict(GOAL_STRICT, schedule=(390, 100), generations=490),
+    # The two stages on one GPU: 150 + 40 generations of 512 agents, inside 15 minutes on one
+    # H100 (docs/goal-strict-gpu, seed 2: 741 s of generations, 0.8 % target wall, 56.9 % goal
+    # box).
+    "goal_strict_gpu": dict(GOAL_STRICT, population=512, parents=32, checkpoint_every=10,
+                            schedule=(150, 40), generations=190),
     # The original pymunk program's rules as read in its code (../shared/reference), at the
     # paper's size, with its GA and its scores all at once (one table, 'all'). Its arrow alone,
     # from a cannon fixed at pixel (300, 325) firing right; whole-degree elevations with no

@@ -264,7 +264,7 @@ def test_settings_by_dotted_name_and_help_shows_the_defaults_used():
     assert config.strategy.mutation == "swap" and config.rules.count_per_step
     assert config.strategy.population == 16
     shown = evolve_script("--help").stdout
-    assert "(default: presets paper 16, cpu 32, gpu 512, defend 64, goal_cpu 64, goal_gpu 512, original 16)" in " ".join(shown.split())
+    assert "(default: presets paper 16, cpu 32, gpu 512, defend 64, goal_cpu 64, goal_gpu 512, goal_strict_cpu 64, goal_strict_gpu 512, original 16)" in " ".join(shown.split())
     assert "None" not in shown
 
 
@@ -335,6 +335,24 @@ def test_docs_champion_is_the_goal_gpu_preset_trained_on_at_6_substeps():
     assert kept.start_genome == "best"   # champion-3substeps's champion file: its mean
     from shaper import checkpoints
     assert checkpoints.load_start(kept) is not None
+
+
+@pytest.mark.parametrize("preset, kept, differ", [("goal_strict_gpu", "goal-strict-gpu", {"seed"}),
+                                                  ("goal_strict_cpu", "goal-strict-cpu", set())])
+def test_goal_strict_presets_are_their_kept_runs_and_the_goal_recipe_with_a_last_stage(
+        preset, kept, differ):
+    # docs/goal-strict-{gpu,cpu} are the presets' runs (the gpu one at --seed 2); each preset is
+    # its goal preset but for the last stage: the goal_strict table, learning rate 0.01.
+    run = files.read_config(ROOT / "docs" / kept / "config.json")
+    config = settings.preset_config(preset)
+    assert {n for n in settings.NAMES if config.get(n) != run.get(n)} == differ
+    goal = settings.preset_config(preset.replace("_strict", ""))
+    assert {n for n in settings.NAMES if config.get(n) != goal.get(n)} - {"generations"} == {
+        "curriculum.mode", "curriculum.milestones", "curriculum.schedule",
+        "strategy.final_learning_rate"}
+    assert config.curriculum.milestones == ("goal", "goal_strict")
+    assert config.generations == sum(config.curriculum.schedule)
+    assert (config.strategy.learning_rate, config.strategy.final_learning_rate) == (0.05, 0.01)
 
 
 def test_goal_cpu_preset_is_docs_goal_cpus_run():
