@@ -28,6 +28,14 @@ def test_every_kept_champion_is_a_directory_with_a_champion():
             assert (ROOT / "docs" / name / "champion.json").exists(), name
 
 
+def test_every_kept_report_is_of_its_champion_alone_so_check_can_fly_it():
+    # --check flies a report's evaluation again, which it cannot for one made with --against
+    # (several champions): those are kept beside it, as against.json.
+    for path in headlines.kept_reports():
+        policies = set(json.loads(path.read_text())["policies"])
+        assert policies <= {"champion", "still", "interceptor", "random"}, (path, policies)
+
+
 def test_check_says_match_and_mismatch(tmp_path, capsys):
     stored = tmp_path / "tiny" / "heldout-5s.json"
     assert evaluate_script.main(["--checkpoint", "docs/champion-2c", "--flights", "4",

@@ -87,7 +87,8 @@ class ESConfig(Population):
     learning_rate: float = setting(0.05, Range(0, 100, open_low=True),
                                    "openes: Adam's step size for the mean (unused by cmaes)")
     # A last stage of finer steps (RESULTS 2t: a goal champion trained on under goal_strict at
-    # 0.01 lost most of its target wall, where one command at 0.05 throughout did not).
+    # 0.01 lost most of its target wall, where one command at 0.05 throughout did not; 2u: the
+    # goal_strict presets, that stage inside one run).
     final_learning_rate: float | None = setting(
         None, Range(0, 100, open_low=True, optional=True, note="or none: --learning-rate throughout"),
         "openes: Adam's step size under the curriculum's last milestone; at the switch to it "
