@@ -114,3 +114,15 @@ def test_readme_table_of_bad_input_names_tests_that_exist():
 def test_sizes_that_multiply_are_refused_with_what_they_would_take(change, said):
     with pytest.raises(settings.UsageError, match=said):
         settings.preset_config("defend").replace(**change)
+
+
+def test_a_final_learning_rate_needs_openes_and_a_last_milestone():
+    # It is the last milestone's rate: a run of one table has none, the GA steps without one.
+    with pytest.raises(settings.UsageError, match=r"^--final-learning-rate=0.01: it is the last "
+                                                  r"milestone's, and this run scores one table"):
+        settings.preset_config("defend").replace(final_learning_rate=0.01)
+    with pytest.raises(settings.UsageError, match=r"^--final-learning-rate=0.01: only openes .*'ga'"):
+        settings.preset_config("paper").replace(final_learning_rate=0.01)
+    two = settings.preset_config("goal_strict_cpu")
+    assert two.replace(final_learning_rate=None).strategy.final_learning_rate is None
+    assert two.replace(final_learning_rate=0.02).strategy.final_learning_rate == 0.02
