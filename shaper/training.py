@@ -94,7 +94,8 @@ class Trainer:
         strategy_state = self.strategy.tell(population, jnp.where(finite, fitness, -jnp.inf),
                                             state.strategy)
         curriculum, switched = curriculum_lib.update(self.curriculum_config, state.curriculum, mean)
-        to_last = switched & (curriculum.milestone == len(self.table_names) - 1)
+        last = curriculum_lib.last_milestone(self.curriculum_config)
+        to_last = switched & (curriculum.milestone == last)
         strategy_state = self.strategy.milestone_switched(strategy_state, switched, to_last)
         stats = {"fitness": fitness, "finite": finite, "mean": mean, "switched": switched,
                  "counts": counts.sum(axis=(0, 1)), "population": population}

@@ -195,6 +195,11 @@ def tables(config: CurriculumConfig) -> tuple[str, ...]:
     return (config.single_table,) if config.mode == "single" else config.milestones
 
 
+def last_milestone(config: CurriculumConfig) -> int:
+    """The index of the run's last milestone (the one never left)."""
+    return len(tables(config)) - 1
+
+
 def init(config: CurriculumConfig) -> CurriculumState:
     """The state at the start of a run: first milestone, empty window."""
     return CurriculumState(
@@ -219,8 +224,7 @@ def update(
     """
     history, count = record(state.mean_history, state.count, mean_score)
     generations = state.generations_in_milestone + 1
-    last = len(tables(config)) - 1
-    can_advance = state.milestone < last
+    can_advance = state.milestone < last_milestone(config)
 
     if config.mode == "single":
         switched = jnp.zeros((), bool)

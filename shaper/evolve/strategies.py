@@ -156,14 +156,16 @@ class EvosaxStrategy:
     """
 
     def __init__(self, name: str, algorithm: Any, params: Any, n_genes: int,
-                 final: tuple[float, float, Any] | None = None):
-        """final: (learning_rate, final_learning_rate, the algorithm that steps at the final
-        one) for OpenAI-ES with a last stage of other steps; None otherwise."""
+                 final_algorithm: Any = None, learning_rates: tuple[float, float] | None = None):
+        """final_algorithm: OpenAI-ES's algorithm for the last milestone, `algorithm` but for
+        Adam's step size, and learning_rates (the first, the final) where a final learning
+        rate is set; None otherwise."""
         self.name = name
         self.algorithm = algorithm
         self.params = params
         self.n_genes = int(n_genes)
-        self.final = final
+        self.final_algorithm = final_algorithm
+        self.learning_rates = learning_rates
 
     @partial(jax.jit, static_argnums=0)
     def init(self, key: jax.Array, population_or_mean: jax.Array) -> ESState:
@@ -177,7 +179,7 @@ class EvosaxStrategy:
             )
         k_init, k_tell = jax.random.split(key)
         inner = self.algorithm.init(k_init, mean, self.params)
-        final = None if self.final is None else jnp.zeros((), bool)
+        final = None if self.final_algorithm is None else jnp.zeros((), bool)
         return ESState(inner=inner, tell_key=k_tell, final=final)
 
     @partial(jax.jit, static_argnums=0)
@@ -193,10 +195,11 @@ class EvosaxStrategy:
         def tell_by(algorithm):
             return lambda: algorithm.tell(state.tell_key, population, to_evosax_fitness(fitness),
                                           state.inner, self.params)[0]
-        if self.final is None:
+        if self.final_algorithm is None:
             inner = tell_by(self.algorithm)()
         else:   # the same state either way; only Adam's step size differs
-            inner = jax.lax.cond(state.final, tell_by(self.final[2]), tell_by(self.algorithm))
+            inner = jax.lax.cond(state.final, tell_by(self.final_algorithm),
+                                 tell_by(self.algorithm))
         return state.replace(inner=inner)
 
     def milestone_switched(self, state: ESState, switched: jax.Array,
@@ -207,7 +210,7 @@ class EvosaxStrategy:
         the tells step at that rate, and Adam starts afresh (no moments, step count 0) from the
         same mean, as a run started from the mean would (--start-from)."""
         del switched
-        if self.final is None:
+        if self.final_algorithm is None:
             return state
         fresh = self.algorithm.optimizer.init(jnp.zeros((self.n_genes,), jnp.float32))
         opt_state = jax.tree.map(lambda new, old: jnp.where(to_last, new, old), fresh,
@@ -219,9 +222,9 @@ class EvosaxStrategy:
         """Loggable numbers: the distribution's step size `std`, and Adam's `learning_rate`
         (of the next tell) where a final one is set."""
         rates = {"std": jnp.asarray(state.inner.std, jnp.float32)}
-        if self.final is not None:
-            first, last, _ = self.final
-            rates["learning_rate"] = jnp.where(state.final, jnp.float32(last), jnp.float32(first))
+        if self.final_algorithm is not None:
+            first, final = self.learning_rates
+            rates["learning_rate"] = jnp.where(state.final, jnp.float32(final), jnp.float32(first))
         return rates
 
     def best(self, state: ESState) -> tuple[jax.Array, jax.Array]:
@@ -269,12 +272,13 @@ def make_strategy(name: str, config: Any = None, n_genes: int = 3100) -> Strateg
                 std_schedule=optax.constant_schedule(config.sigma),
             )
         algorithm = open_es(config.learning_rate)
+        if config.final_learning_rate is None:
+            return EvosaxStrategy(name, algorithm, algorithm.default_params, n_genes)
         # A final learning rate: a second algorithm, the same but for Adam's step size (its
         # state has the same shape), for the tells of the last milestone.
-        final = (None if config.final_learning_rate is None else
-                 (config.learning_rate, config.final_learning_rate,
-                  open_es(config.final_learning_rate)))
-        return EvosaxStrategy(name, algorithm, algorithm.default_params, n_genes, final)
+        return EvosaxStrategy(name, algorithm, algorithm.default_params, n_genes,
+                              final_algorithm=open_es(config.final_learning_rate),
+                              learning_rates=(config.learning_rate, config.final_learning_rate))
     else:
         # cmaes: a full G x G covariance, eigendecomposed every ask (O(G^3): at the paper's
         # 3,100 genes it costs seconds a generation on a CPU); sep_cmaes: its diagonal, O(G).
