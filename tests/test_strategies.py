@@ -142,6 +142,31 @@ def test_a_final_learning_rate_restarts_adam_at_the_last_milestone_only():
     assert not np.allclose(step(state), 0.01, rtol=1e-3)
 
 
+def test_a_falling_learning_rate_steps_adam_linearly_down_then_holds():
+    # --learning-rate-end: 0.1 at the first tell, 0.1 - k x 0.03 at the k-th, 0.01 from the
+    # third on; Adam's first step from fresh moments moves every gene by the rate itself.
+    strategy = make_strategy("openes", ESConfig(population=16, learning_rate=0.1,
+                                                learning_rate_end=0.01, decay_generations=3), G)
+    state = strategy.init(jax.random.key(0), jnp.zeros(G))
+    genomes, asked = strategy.ask(jax.random.key(3), state)
+    first = strategy.tell(genomes, score(genomes), asked)
+    np.testing.assert_allclose(np.abs(np.asarray(strategy.mean(first) - strategy.mean(state))),
+                               0.1, rtol=1e-3)
+    rates = [float(strategy.rates(state)["learning_rate"])]
+    for k in range(5):
+        genomes, state = strategy.ask(jax.random.key(k), state)
+        state = strategy.tell(genomes, score(genomes), state)
+        rates.append(float(strategy.rates(state)["learning_rate"]))
+    np.testing.assert_allclose(rates, [0.1, 0.07, 0.04, 0.01, 0.01, 0.01], rtol=1e-5)
+    # The same run without it steps at 0.1 throughout and logs no rate.
+    plain = make_strategy("openes", ESConfig(population=16, learning_rate=0.1), G)
+    assert set(plain.rates(plain.init(jax.random.key(0), jnp.zeros(G)))) == {"std"}
+    with pytest.raises(ValueError, match=r"learning_rate_end=0.01: only openes"):
+        StrategyConfig(name="ga", population=16, learning_rate_end=0.01)
+    with pytest.raises(ValueError, match=r"learning_rate_end=0.01: .* give one of them"):
+        ESConfig(population=16, learning_rate_end=0.01, final_learning_rate=0.01)
+
+
 def test_without_a_final_learning_rate_adam_keeps_its_plain_state():
     # The checkpoints written before the setting hold the state without the flag: a run
     # without it keeps that structure, so they still resume.

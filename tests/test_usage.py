@@ -47,6 +47,8 @@ def test_non_finite_settings_are_refused_naming_the_value(name):
     ("gravity", math.inf, "--gravity=inf: must be a finite number >= 0 m/s^2"),
     ("learning_rate", math.inf, "--learning-rate=inf: must be in (0, 100]"),
     ("final_learning_rate", math.inf, "--final-learning-rate=inf: must be in (0, 100]"),
+    ("learning_rate_end", -0.1, "--learning-rate-end=-0.1: must be in (0, 100]"),
+    ("decay_generations", 0, "--decay-generations=0: must be an integer in [1, 1,000,000]"),
     ("output_scale", math.inf, "--output-scale=inf: must be in [0, 100] rad/s"),
     ("episode_steps", 10**9, "--episode-steps=1000000000: must be an integer in [1, 432,000]"),
     ("substeps", 10**9, "--substeps=1000000000: must be an integer in [1, 100]"),

@@ -93,9 +93,32 @@ class ESConfig(Population):
         None, Range(0, 100, open_low=True, optional=True, note="or none: --learning-rate throughout"),
         "openes: Adam's step size under the curriculum's last milestone; at the switch to it "
         "Adam starts afresh from the distribution's mean")
+    # Large early steps, fine late ones, in one run (RESULTS 2v: the bare GPU run at the
+    # 3-minute mark).
+    learning_rate_end: float | None = setting(
+        None, Range(0, 100, open_low=True, optional=True, note="or none: --learning-rate throughout"),
+        "openes: Adam's step size falls linearly from --learning-rate to this over "
+        "--decay-generations generations, then stays at it")
+    decay_generations: int = setting(30, Range(1, 10**6, integer=True),
+                                     "openes with --learning-rate-end: the generations over "
+                                     "which Adam's step size falls")
 
     def __post_init__(self):
         check_settings(self)
+        if self.learning_rate_end is not None and self.final_learning_rate is not None:
+            raise ValueError(f"learning_rate_end={self.learning_rate_end!r}: a run's step size "
+                             "either falls over its first generations (--learning-rate-end) or "
+                             "drops at its last milestone (--final-learning-rate="
+                             f"{self.final_learning_rate!r}): give one of them")
+
+    def learning_rate_schedule(self):
+        """Adam's step size: the number, or (with learning_rate_end) an optax schedule of the
+        tell's count."""
+        if self.learning_rate_end is None:
+            return self.learning_rate
+        import optax
+        return optax.linear_schedule(self.learning_rate, self.learning_rate_end,
+                                     self.decay_generations)
 
 
 def _values(config, cls) -> dict:
@@ -118,10 +141,10 @@ class StrategyConfig(ESConfig, GASettings):
         if self.name == "openes" and isinstance(self.population, int) and self.population % 2:
             raise ValueError(f"population={self.population!r}: openes samples antithetic pairs: "
                              "use an even population")
-        if self.final_learning_rate is not None and self.name != "openes":
-            raise ValueError(f"final_learning_rate={self.final_learning_rate!r}: only openes "
-                             f"steps with a learning rate, this run's strategy is {self.name!r}: "
-                             "give none")
+        for name in ("final_learning_rate", "learning_rate_end"):
+            if getattr(self, name) is not None and self.name != "openes":
+                raise ValueError(f"{name}={getattr(self, name)!r}: only openes steps with a "
+                                 f"learning rate, this run's strategy is {self.name!r}: give none")
         self.resolve()
 
     @property
@@ -156,16 +179,19 @@ class EvosaxStrategy:
     """
 
     def __init__(self, name: str, algorithm: Any, params: Any, n_genes: int,
-                 final_algorithm: Any = None, learning_rates: tuple[float, float] | None = None):
+                 final_algorithm: Any = None, learning_rates: tuple[float, float] | None = None,
+                 learning_rate_schedule: Any = None):
         """final_algorithm: OpenAI-ES's algorithm for the last milestone, `algorithm` but for
         Adam's step size, and learning_rates (the first, the final) where a final learning
-        rate is set; None otherwise."""
+        rate is set; None otherwise. learning_rate_schedule: Adam's step size as a function of
+        its step count, where it falls over the first generations (logged by `rates`)."""
         self.name = name
         self.algorithm = algorithm
         self.params = params
         self.n_genes = int(n_genes)
         self.final_algorithm = final_algorithm
         self.learning_rates = learning_rates
+        self.learning_rate_schedule = learning_rate_schedule
 
     @partial(jax.jit, static_argnums=0)
     def init(self, key: jax.Array, population_or_mean: jax.Array) -> ESState:
@@ -220,8 +246,13 @@ class EvosaxStrategy:
 
     def rates(self, state: ESState) -> dict[str, jax.Array]:
         """Loggable numbers: the distribution's step size `std`, and Adam's `learning_rate`
-        (of the next tell) where a final one is set."""
+        (of the next tell) where it changes during a run (a final one, or a falling one)."""
         rates = {"std": jnp.asarray(state.inner.std, jnp.float32)}
+        if self.learning_rate_schedule is not None:   # Adam's count: the tells so far
+            import optax
+            count, = (s.count for s in state.inner.opt_state
+                      if isinstance(s, optax.ScaleByScheduleState))
+            rates["learning_rate"] = jnp.asarray(self.learning_rate_schedule(count), jnp.float32)
         if self.final_algorithm is not None:
             first, final = self.learning_rates
             rates["learning_rate"] = jnp.where(state.final, jnp.float32(final), jnp.float32(first))
@@ -271,9 +302,12 @@ def make_strategy(name: str, config: Any = None, n_genes: int = 3100) -> Strateg
                 optimizer=optax.adam(learning_rate),
                 std_schedule=optax.constant_schedule(config.sigma),
             )
-        algorithm = open_es(config.learning_rate)
+        schedule = config.learning_rate_schedule()
+        algorithm = open_es(schedule)
         if config.final_learning_rate is None:
-            return EvosaxStrategy(name, algorithm, algorithm.default_params, n_genes)
+            return EvosaxStrategy(name, algorithm, algorithm.default_params, n_genes,
+                                  learning_rate_schedule=None if config.learning_rate_end is None
+                                  else schedule)
         # A final learning rate: a second algorithm, the same but for Adam's step size (its
         # state has the same shape), for the tells of the last milestone.
         return EvosaxStrategy(name, algorithm, algorithm.default_params, n_genes,
