@@ -93,8 +93,13 @@ def test_return_shot_into_the_cannon():
 def test_timeout_ends_a_stuck_flight():
     config = aimed(90.0, rules.RulesConfig().speed[0], -1.25, aim_at_target=False,
                    flight_timeout=0.5)
-    c = outcomes(run(config, steps=300)[0])
+    result, _ = run(config, steps=300)
+    c = outcomes(result)
     assert c["timeout"] >= 4 and c["cannon"] == 0
+    # Under 'defend_hold' a flight that outlasts the time-out costs as much as the target wall;
+    # under 'defend' it costs nothing (the trap that table leaves: RESULTS 2v).
+    assert float(result.score(scoring.table_weights("defend_hold"))[0, 0]) == -500.0 * c["timeout"]
+    assert float(result.score(scoring.table_weights("defend"))[0, 0]) == 0.0
 
 
 @pytest.mark.slow

@@ -128,3 +128,8 @@ def test_a_final_learning_rate_needs_openes_and_a_last_milestone():
     two = settings.preset_config("goal_strict_cpu")
     assert two.replace(final_learning_rate=None).strategy.final_learning_rate is None
     assert two.replace(final_learning_rate=0.02).strategy.final_learning_rate == 0.02
+    # A falling rate (--learning-rate-end) and a final one are two schedules: one of them.
+    with pytest.raises(settings.UsageError, match=r"^--learning-rate-end=0.01: .*--final-learning-"
+                                                  r"rate=0.01\): give one of them$"):
+        two.replace(learning_rate_end=0.01)
+    assert settings.preset_config("gpu").replace(learning_rate_end=0.01).strategy.decay_generations == 30
