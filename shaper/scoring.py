@@ -22,11 +22,6 @@ TABLES = {
     # Ours, for the held-out goal (few target-wall flights): the target wall costs twice as
     # much, and arm contacts earn nothing (under 'all', touching a polygon many times pays).
     "defend": {"safe_wall": 50.0, "goal_box": 300.0, "target_wall": -500.0, "cannon": 250.0},
-    # 'defend' with a flight that outlasts the time-out (--flight-timeout: the arm holds or
-    # juggles the polygon) costing as the target wall: under 'defend' holding scores 0 and
-    # keeps the next launch away, a trap some seeds never leave (RESULTS 2v).
-    "defend_hold": {"safe_wall": 50.0, "goal_box": 300.0, "target_wall": -500.0, "cannon": 250.0,
-                    "timeout": -500.0},
     # The goal box as the aim (issue 37): it pays most, the cannon little more than a safe
     # wall, and each level of approach to the box's mouth after the arm struck the polygon
     # (RulesConfig.goal_approach) pays a share of it, so that a flight steered nearly into the
@@ -40,6 +35,11 @@ TABLES = {
     "goal_strict": {"goal_box": 500.0, "goal_approach": 50.0, "safe_wall": 50.0, "cannon": 100.0,
                     "target_wall": -2000.0},
 }
+# 'defend' with a flight that outlasts the time-out (--flight-timeout: the arm holds or juggles
+# the polygon) costing as the target wall: under 'defend' holding scores 0 and keeps the next
+# launch away, a trap some seeds never leave (RESULTS 2v).
+TABLES["defend_hold"] = dict(TABLES["defend"], timeout=TABLES["defend"]["target_wall"])
+
 NAN_SCORE = -1.0e9  # the score of an episode whose physics blew up: worse than any real one
 _NAN = EVENTS.index("nan")
 
