@@ -93,8 +93,8 @@ class ESConfig(Population):
         None, Range(0, 100, open_low=True, optional=True, note="or none: --learning-rate throughout"),
         "openes: Adam's step size under the curriculum's last milestone; at the switch to it "
         "Adam starts afresh from the distribution's mean")
-    # Large early steps, fine late ones, in one run (RESULTS 2v: the bare GPU run at the
-    # 3-minute mark).
+    # Large early steps, fine late ones, in one run: meant for the bare GPU run at the 3-minute
+    # mark, not yet measured there (RESULTS 2v).
     learning_rate_end: float | None = setting(
         None, Range(0, 100, open_low=True, optional=True, note="or none: --learning-rate throughout"),
         "openes: Adam's step size falls linearly from --learning-rate to this over "
@@ -306,8 +306,7 @@ def make_strategy(name: str, config: Any = None, n_genes: int = 3100) -> Strateg
         algorithm = open_es(schedule)
         if config.final_learning_rate is None:
             return EvosaxStrategy(name, algorithm, algorithm.default_params, n_genes,
-                                  learning_rate_schedule=None if config.learning_rate_end is None
-                                  else schedule)
+                                  learning_rate_schedule=schedule if callable(schedule) else None)
         # A final learning rate: a second algorithm, the same but for Adam's step size (its
         # state has the same shape), for the tells of the last milestone.
         return EvosaxStrategy(name, algorithm, algorithm.default_params, n_genes,
